@@ -1,0 +1,38 @@
+# Two set-up commands that work on a fresh machine: `make demo` and `make test`.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+TORCH_PIN := torch==2.13.0
+STAMP := $(VENV)/.installed
+
+.PHONY: install demo test test-all lint bench clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# torch first, pinned: on these machines that takes the CPU wheel; unpinned it pulls a CUDA build.
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q $(TORCH_PIN)
+	$(BIN)/pip install -q -e ".[sim,train,orca,plot,dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: install
+	$(BIN)/mardpg demo
+
+lint: install
+	$(BIN)/ruff check .
+
+test: install lint
+	$(BIN)/python -m pytest -n 2 tests
+
+test-all: install
+	$(BIN)/python -m pytest -n 2 -m "" tests
+
+bench: install
+	$(BIN)/mardpg bench sim --json out/bench_sim.json
+
+clean:
+	rm -rf $(VENV) build *.egg-info

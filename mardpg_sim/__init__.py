@@ -1,0 +1,21 @@
+"""mardpg_sim: PyBullet multi-UAV worlds, rangefinders, kinematics, reward and the PettingZoo env.
+
+Importing the package does not import pybullet: ``mardpg_sim.spec`` and
+``mardpg_sim.frames`` are pure numpy so the onboard runtime can use them.
+"""
+
+from __future__ import annotations
+
+from .spec import DEFAULT_SPEC, Spec, build_observation
+
+__all__ = ["DEFAULT_SPEC", "Spec", "build_observation", "make_env", "SCENES"]
+
+SCENES = ("pillars", "cylinders", "forest", "rings")
+
+
+def __getattr__(name: str):
+    if name == "make_env":
+        from .env import make_env
+
+        return make_env
+    raise AttributeError(f"module 'mardpg_sim' has no attribute {name!r}")
