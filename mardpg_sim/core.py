@@ -1,0 +1,247 @@
+"""Multi-UAV simulation core: numpy state over agents, one world, one batched ray test per step.
+
+Used directly by the evaluation harness and the batched collector, and wrapped
+by the PettingZoo env. Per step, for the agents still flying:
+
+1. equation (1) kinematics (:func:`mardpg_sim.spec.step_kinematics`);
+2. clearance ``d_min`` = min over obstacles (signed distance − R), floor and
+   ceiling (z − R, height − z − R) and other flying UAVs (distance − 2R);
+3. events: collided if ``d_min < 0`` or the UAV left the world box; arrived if
+   within ``arrival_radius_m`` of its goal; trapped at the time limit;
+4. all rangefinder rays of all flying UAVs in one ``rayTestBatch``;
+5. reward (4): r = δ1·α·(d_{t−1} − d_t) + δ2·(−λ·exp(−σ·d_min)) + δ3·r_free·[forward ray
+   reads no hit] + δ4·r_step, plus the optional terminal extras ``arrival_bonus``
+   and ``collision_penalty`` (0 by default: the paper's reward has none).
+
+Finished UAVs are removed from the world (their bodies parked out of reach): an
+arrived UAV lands, a collided one is down.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .spec import (
+    DEFAULT_SPEC,
+    Spec,
+    add_range_noise,
+    build_observation,
+    ray_directions_world,
+    step_kinematics,
+    validate_action,
+)
+from .world import SCENES, World, WorldConfig, custom_world, resolve_scene
+
+EVENT_NONE, EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED = 0, 1, 2, 3
+EVENT_NAMES = (None, "arrived", "collided", "trapped")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Reward (4) with the paper's constants (Section VI.A) as defaults."""
+
+    alpha: float = 3.0
+    """Transfer reward scale α (2)."""
+    lam: float = 5.0
+    """Collision penalty scale λ (3)."""
+    sigma: float = 15.0
+    """Collision penalty decay σ (3), 1/m."""
+    r_free: float = 0.1
+    """Free-space reward when the forward rangefinder detects nothing."""
+    r_step: float = -0.6
+    """Per-step penalty."""
+    delta: tuple[float, float, float, float] = (0.45, 0.3, 0.15, 0.1)
+    """Scale factors δ1..δ4 of (4)."""
+    arrival_bonus: float = 0.0
+    """Extra (not in the paper): added once on arrival."""
+    collision_penalty: float = 0.0
+    """Extra (not in the paper): added once on collision (use a negative value)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scene: str = "pillars"
+    """pillars | cylinders | forest | rings | all (a random family per episode)."""
+    density: float = 0.2
+    """Fraction of the world volume occupied by obstacles, in [0, 0.5]."""
+    n_uavs: int = 5
+    noise_sigma: float = 0.0
+    """Gaussian rangefinder noise σ, m (clipped to the valid range)."""
+    max_steps: int = 400
+    """Time limit, steps (40 s at 10 Hz); UAVs still flying then are trapped."""
+    arrival_radius_m: float = 2.0
+    spec: Spec = DEFAULT_SPEC
+    reward: RewardConfig = RewardConfig()
+    world: WorldConfig = WorldConfig()
+    obstacles: tuple | None = None
+    """Custom world: obstacle dicts (with ``starts`` and ``goals``) instead of a generated one."""
+    starts: tuple | None = None
+    goals: tuple | None = None
+    extra: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.scene not in SCENES + ("all", "custom"):
+            raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {self.scene!r}")
+        if not (isinstance(self.density, (int, float)) and 0.0 <= self.density <= 0.5):
+            raise ValueError(f"density must be in [0, 0.5], got {self.density!r}")
+        if not isinstance(self.n_uavs, (int, np.integer)) or self.n_uavs < 1:
+            raise ValueError(f"n_uavs must be an integer >= 1, got {self.n_uavs!r}")
+        if not (np.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
+            raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
+        if (self.obstacles is None) != (self.starts is None) or (self.starts is None) != (
+            self.goals is None
+        ):
+            raise ValueError("a custom world needs obstacles, starts and goals together")
+        if self.starts is not None and len(self.starts) != self.n_uavs:
+            raise ValueError(f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}")
+
+    def replace(self, **kw) -> SimConfig:
+        return dataclasses.replace(self, **kw)
+
+
+class MultiUAVSim:
+    """See module docstring and docs/CORE_API.md."""
+
+    def __init__(self, config: SimConfig = SimConfig()):
+        self.config = config
+        self.spec = config.spec
+        self.n_uavs = config.n_uavs
+        self.world: World | None = None
+        self._rng = np.random.default_rng(0)
+        self._noise_rng = np.random.default_rng(0)
+        self._fwd_ray = self._forward_ray_index()
+
+    def _forward_ray_index(self) -> int:
+        s = self.spec
+        rows = list(s.ray_pitch_deg)
+        cols = list(s.ray_yaw_deg)
+        r = int(np.argmin(np.abs(rows)))
+        c = int(np.argmin(np.abs(cols)))
+        return r * len(cols) + c
+
+    # -- episode ---------------------------------------------------------------------
+    def reset(self, seed: int) -> np.ndarray:
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        self._noise_rng = np.random.default_rng([seed, 1])
+        if self.world is not None:
+            self.world.close()
+        if cfg.obstacles is not None:
+            self.scene = "custom"
+            self.world = custom_world(list(cfg.obstacles), np.asarray(cfg.starts),
+                                      np.asarray(cfg.goals), self.spec, cfg.world)  # fmt: skip
+        else:
+            self.scene = resolve_scene(cfg.scene, rng)
+            self.world = World.generate(self.scene, cfg.density, cfg.n_uavs, rng, self.spec, cfg.world)
+        n = self.n_uavs
+        self.start = self.world.starts.copy()
+        self.goal = self.world.goals.copy()
+        self.pos = self.start.copy()
+        d = self.goal - self.start
+        self.heading = np.arctan2(d[:, 1], d[:, 0])  # initially facing the goal
+        self.climb = np.zeros(n)
+        self.active = np.ones(n, dtype=bool)
+        self.outcome = np.zeros(n, dtype=np.int8)
+        self.path_length_m = np.zeros(n)
+        self.t = 0
+        self.dist_goal = np.linalg.norm(self.goal - self.pos, axis=1)
+        self.world.set_uav_positions(self.pos, self.active)
+        self._sense(self.active)
+        self.obs = self._observe()
+        return self.obs.copy()
+
+    @property
+    def all_done(self) -> bool:
+        return not self.active.any()
+
+    def _sense(self, who: np.ndarray) -> None:
+        """Cast the rays of the UAVs in ``who`` (one batched call); others keep old readings."""
+        if not hasattr(self, "ranges_m"):
+            self.ranges_m = np.full((self.n_uavs, self.spec.n_rays), self.spec.range_max_m)
+            self.ray_dirs = ray_directions_world(self.heading, self.spec)
+        idx = np.flatnonzero(who)
+        if idx.size == 0:
+            return
+        dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
+        k, r = dirs.shape[:2]
+        origins = np.repeat(self.pos[idx], r, axis=0)
+        owner = np.repeat(idx, r)
+        ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(k, r)
+        self.ranges_m[idx] = ranges
+        self.ray_dirs[idx] = dirs
+
+    def _observe(self) -> np.ndarray:
+        ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)
+        return build_observation(self.heading, self.climb, ranges, self.pos, self.goal, self.spec)
+
+    def clearance(self) -> np.ndarray:
+        """(n,) d_min of each UAV: obstacles, floor/ceiling and other flying UAVs, minus radii."""
+        R = self.spec.uav_radius_m
+        d = self.world.clearance_m(self.pos) - R
+        act = np.flatnonzero(self.active)
+        if act.size > 1:
+            pa = self.pos[act]
+            dd = np.linalg.norm(pa[:, None, :] - pa[None, :, :], axis=-1)
+            np.fill_diagonal(dd, np.inf)
+            d[act] = np.minimum(d[act], dd.min(axis=1) - 2 * R)
+        return d
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if self.world is None:
+            raise RuntimeError("call reset(seed) before step()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.n_uavs, 2):
+            raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
+        was = self.active.copy()
+        a = np.where(was[:, None], a, 0.0)
+        validate_action(a)
+        cfg, rc = self.config, self.config.reward
+        new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
+        m = was[:, None]
+        moved = np.linalg.norm(new_pos - self.pos, axis=1)
+        self.pos = np.where(m, new_pos, self.pos)
+        self.heading = np.where(was, new_h, self.heading)
+        self.climb = np.where(was, new_c, self.climb)
+        self.path_length_m += np.where(was, moved, 0.0)
+        self.t += 1
+
+        dmin = self.clearance()
+        new_dist = np.linalg.norm(self.goal - self.pos, axis=1)
+        event = np.zeros(self.n_uavs, dtype=np.int8)
+        collided = was & ((dmin < 0.0) | ~self.world.in_bounds(self.pos))
+        arrived = was & ~collided & (new_dist <= cfg.arrival_radius_m)
+        event[collided] = EVENT_COLLIDED
+        event[arrived] = EVENT_ARRIVED
+        if self.t >= cfg.max_steps:
+            event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
+
+        # rays of everyone who flew this step (their final observation too), then remove the finished
+        self.world.set_uav_positions(self.pos, was)
+        self._sense(was)
+        d1, d2, d3, d4 = rc.delta
+        r_trans = rc.alpha * (self.dist_goal - new_dist)
+        r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
+        r_free = rc.r_free * (self.ranges_m[:, self._fwd_ray] >= self.spec.range_max_m)
+        reward = d1 * r_trans + d2 * r_col + d3 * r_free + d4 * rc.r_step
+        reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
+        reward = np.where(was, reward, 0.0)
+        self.dist_goal = new_dist
+
+        finished = event != EVENT_NONE
+        self.outcome[finished] = event[finished]
+        self.active = was & ~finished
+        self.world.set_uav_positions(self.pos, self.active)
+        obs = self._observe()
+        self.obs = np.where(m, obs, self.obs)
+        self.last_dmin = dmin
+        return self.obs.copy(), reward, event, ~self.active
+
+    def close(self) -> None:
+        if self.world is not None:
+            self.world.close()
+            self.world = None

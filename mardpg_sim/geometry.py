@@ -1,0 +1,146 @@
+"""Analytic signed distances for the obstacle primitives, vectorised over points and obstacles.
+
+Pure numpy. Used for clearance (reward d_min, collisions) and for measuring the
+occupied volume fraction (density) of generated worlds. Obstacles are the
+JSON-serialisable dicts of ``World.obstacles``:
+
+- box:      ``half_extents`` [hx, hy, hz]
+- cylinder: ``radius``, ``height`` (axis = local z, centred on ``position``)
+- sphere:   ``radius``
+- torus:    ``major_radius``, ``minor_radius`` (axis = local z)
+
+``orientation`` is a quaternion (x, y, z, w) from local to world.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SHAPES = ("box", "cylinder", "sphere", "torus")
+
+
+def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (x, y, z, w) -> (..., 3, 3) rotation matrices world-from-local."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=-2,
+    )
+
+
+def _box(local: np.ndarray, half: np.ndarray) -> np.ndarray:
+    q = np.abs(local) - half
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    return outside + np.minimum(q.max(axis=-1), 0.0)
+
+
+def _cylinder(local: np.ndarray, radius: np.ndarray, half_h: np.ndarray) -> np.ndarray:
+    a = np.hypot(local[..., 0], local[..., 1]) - radius
+    b = np.abs(local[..., 2]) - half_h
+    outside = np.hypot(np.maximum(a, 0.0), np.maximum(b, 0.0))
+    return outside + np.minimum(np.maximum(a, b), 0.0)
+
+
+def _torus(local: np.ndarray, major: np.ndarray, minor: np.ndarray) -> np.ndarray:
+    a = np.hypot(local[..., 0], local[..., 1]) - major
+    return np.hypot(a, local[..., 2]) - minor
+
+
+class ObstacleSet:
+    """Obstacles grouped by shape into arrays, for fast batched signed distances."""
+
+    def __init__(self, obstacles: list[dict]):
+        self.groups: dict[str, dict[str, np.ndarray]] = {}
+        for shape in SHAPES:
+            obs = [o for o in obstacles if o["shape"] == shape]
+            if not obs:
+                continue
+            g = {
+                "c": np.array([o["position"] for o in obs], dtype=np.float64),
+                "R": quat_xyzw_to_matrix(np.array([o["orientation"] for o in obs])),
+            }
+            if shape == "box":
+                g["half"] = np.array([o["half_extents"] for o in obs], dtype=np.float64)
+                g["bound"] = np.linalg.norm(g["half"], axis=1)
+            elif shape == "cylinder":
+                g["r"] = np.array([o["radius"] for o in obs], dtype=np.float64)
+                g["hh"] = np.array([o["height"] for o in obs], dtype=np.float64) / 2
+                g["bound"] = np.hypot(g["r"], g["hh"])
+            elif shape == "sphere":
+                g["r"] = np.array([o["radius"] for o in obs], dtype=np.float64)
+                g["bound"] = g["r"]
+            else:
+                g["R0"] = np.array([o["major_radius"] for o in obs], dtype=np.float64)
+                g["r"] = np.array([o["minor_radius"] for o in obs], dtype=np.float64)
+                g["bound"] = g["R0"] + g["r"]
+            lo_hi = [obstacle_aabb(o) for o in obs]
+            g["lo"] = np.array([a for a, _ in lo_hi])
+            g["hi"] = np.array([b for _, b in lo_hi])
+            self.groups[shape] = g
+        self.n = len(obstacles)
+
+    def sdf(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
+        """(m, 3) points -> (m,) signed distance to the nearest obstacle.
+
+        With a finite ``cutoff`` only obstacles whose bounding box lies within ``cutoff``
+        of a point are evaluated exactly; a point with none reads ``cutoff`` (a lower
+        bound of its true distance). The result is exact wherever it is < cutoff.
+        """
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        best = np.full(p.shape[0], cutoff if np.isfinite(cutoff) else np.inf)
+        for shape, g in self.groups.items():
+            if np.isfinite(cutoff):
+                gap = np.maximum(g["lo"][None] - p[:, None], p[:, None] - g["hi"][None])
+                near = np.einsum("mkj,mkj->mk", np.maximum(gap, 0), np.maximum(gap, 0)) < cutoff**2
+                mi, ki = np.nonzero(near)
+                if mi.size == 0:
+                    continue
+                d = p[mi] - g["c"][ki]  # (pairs, 3)
+                s = self._exact(shape, g, d, ki)
+                np.minimum.at(best, mi, s)
+            else:
+                k = np.arange(len(g["c"]))
+                d = p[:, None, :] - g["c"][None, :, :]  # (m, K, 3)
+                s = self._exact(shape, g, d, k[None, :])
+                np.minimum(best, s.min(axis=1), out=best)
+        return best
+
+    @staticmethod
+    def _exact(shape: str, g: dict, d: np.ndarray, k: np.ndarray) -> np.ndarray:
+        if shape == "sphere":
+            return np.linalg.norm(d, axis=-1) - g["r"][k]
+        local = np.einsum("...j,...ji->...i", d, g["R"][k])
+        if shape == "box":
+            return _box(local, g["half"][k])
+        if shape == "cylinder":
+            return _cylinder(local, g["r"][k], g["hh"][k])
+        return _torus(local, g["R0"][k], g["r"][k])
+
+
+def obstacle_sdf(obstacle: dict, points: np.ndarray) -> np.ndarray:
+    """Signed distance from (m, 3) points to one obstacle."""
+    return ObstacleSet([obstacle]).sdf(points)
+
+
+def obstacle_aabb(obstacle: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Conservative axis-aligned bounds (lo, hi) of one obstacle."""
+    c = np.asarray(obstacle["position"], dtype=np.float64)
+    R = quat_xyzw_to_matrix(np.asarray(obstacle["orientation"]))
+    shape = obstacle["shape"]
+    if shape == "box":
+        ext = np.abs(R) @ np.asarray(obstacle["half_extents"], dtype=np.float64)
+    elif shape == "cylinder":
+        r, hh = obstacle["radius"], obstacle["height"] / 2
+        ext = np.abs(R) @ np.array([r, r, hh])
+    elif shape == "sphere":
+        ext = np.full(3, obstacle["radius"])
+    else:
+        r = obstacle["major_radius"] + obstacle["minor_radius"]
+        ext = np.abs(R) @ np.array([r, r, obstacle["minor_radius"]])
+    return c - ext, c + ext

@@ -1,0 +1,397 @@
+"""Procedural multi-UAV worlds in PyBullet (paper Fig. 6, Section VI.A).
+
+Each :class:`World` owns one PyBullet client (DIRECT) holding static collision
+shapes: the scene's obstacles, a floor at z = 0 and a ceiling at z = height, and
+one sphere per UAV (so UAVs see each other in the rangefinders).
+
+Scene families:
+
+- ``pillars``   square columns, floor to ceiling, random yaw, side 2–6 m
+- ``cylinders`` vertical cylinders, floor to ceiling, radius 1–4 m
+- ``forest``    trunks (cylinders, radius 0.3–1 m, 10–50 m tall) with canopies
+                (spheres, radius 2–6 m) at the top; irregular sizes
+- ``rings``     tori in the air, random orientation, major radius 3–7.5 m,
+                tube radius 0.75–1.75 m (PyBullet has no torus primitive: each is
+                a concave triangle mesh, 32 × 12 segments, vertices on the surface)
+
+Collision shapes: boxes are exact 12-triangle meshes and cylinders 64-gon prisms
+circumscribing the true cylinder (≤ 5 mm off at r = 4 m): Bullet's ray test
+against triangle meshes is 5–10× faster than against its convex cylinder
+(measured 1.25 vs 14.5 µs/ray among 120 columns). Spheres are primitives.
+
+Density (∈ [0, 0.5]) is the fraction of the world box
+``[0, size_x] × [0, size_y] × [0, height]`` occupied by obstacles (their union),
+measured on the centres of a 1 m voxel grid with the analytic signed distance of
+each primitive (:mod:`mardpg_sim.geometry`). Obstacles are added in random order
+until the measured fraction reaches the request; obstacles may overlap (their
+union is what is measured). Every start and goal keeps ``clear_radius_m`` of free
+space around it. ``World.density_measured`` reports the achieved value.
+
+Starts and goals: UAV i starts on a circle of radius 28–36 m around the centre at
+angle 2πi/n (jittered) and its goal lies roughly opposite (angle + π ± 0.35 rad),
+so all paths cross near the centre, as in the paper's Fig. 7. Altitudes are drawn
+in [15, 45] m; goals differ from starts by at most ±10 m in altitude.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from pybullet_utils import bullet_client
+
+from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
+from .spec import DEFAULT_SPEC, Spec
+
+SCENES = ("pillars", "cylinders", "forest", "rings")
+MAX_RAYS_PER_BATCH = 16383
+PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    size_x_m: float = 80.0
+    size_y_m: float = 80.0
+    height_m: float = 60.0
+    """Altitude band [0, height_m] (paper: [0, 60] m); floor and ceiling are obstacles."""
+    voxel_m: float = 1.0
+    """Voxel size of the density measurement, m."""
+    clear_radius_m: float = 3.0
+    """Free space kept around every start and goal, m."""
+    min_start_separation_m: float = 3.0
+
+
+def _yaw_quat(yaw: float) -> list[float]:
+    return [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+
+
+def _random_quat(rng: np.random.Generator) -> list[float]:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return [float(x) for x in q]
+
+
+def _sample_obstacle(scene: str, rng: np.random.Generator, cfg: WorldConfig) -> list[dict]:
+    """One obstacle 'unit' (a forest tree is trunk + canopy)."""
+    x = float(rng.uniform(0, cfg.size_x_m))
+    y = float(rng.uniform(0, cfg.size_y_m))
+    H = cfg.height_m
+    if scene == "pillars":
+        h = float(rng.uniform(1.0, 3.0))
+        return [{"shape": "box", "position": [x, y, H / 2], "orientation": _yaw_quat(float(rng.uniform(0, math.pi / 2))),
+                 "half_extents": [h, h, H / 2]}]  # fmt: skip
+    if scene == "cylinders":
+        r = float(rng.uniform(1.0, 4.0))
+        return [{"shape": "cylinder", "position": [x, y, H / 2], "orientation": [0.0, 0.0, 0.0, 1.0],
+                 "radius": r, "height": H}]  # fmt: skip
+    if scene == "forest":
+        th = float(rng.uniform(10.0, 50.0))
+        tr = float(rng.uniform(0.3, 1.0))
+        cr = float(rng.uniform(2.0, 6.0))
+        return [
+            {"shape": "cylinder", "position": [x, y, th / 2], "orientation": [0.0, 0.0, 0.0, 1.0],
+             "radius": tr, "height": th},
+            {"shape": "sphere", "position": [x, y, th], "orientation": [0.0, 0.0, 0.0, 1.0], "radius": cr},
+        ]  # fmt: skip
+    if scene == "rings":
+        R = float(rng.choice(TORUS_MAJOR))
+        r = float(rng.choice(TORUS_MINOR))
+        z = float(rng.uniform(R + r, H - R - r))
+        return [{"shape": "torus", "position": [x, y, z], "orientation": _random_quat(rng),
+                 "major_radius": R, "minor_radius": r}]  # fmt: skip
+    raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
+
+
+# Torus sizes are drawn from a few classes so each PyBullet client builds only a few meshes.
+TORUS_MAJOR = (3.0, 4.5, 6.0, 7.5)
+TORUS_MINOR = (0.75, 1.25, 1.75)
+
+
+def torus_mesh(major: float, minor: float, n_major: int = 32, n_minor: int = 12):
+    u = np.arange(n_major) * 2 * np.pi / n_major
+    v = np.arange(n_minor) * 2 * np.pi / n_minor
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    verts = np.stack(
+        [(major + minor * np.cos(vv)) * np.cos(uu), (major + minor * np.cos(vv)) * np.sin(uu), minor * np.sin(vv)],
+        axis=-1,
+    ).reshape(-1, 3)  # fmt: skip
+    idx = []
+    for i in range(n_major):
+        for j in range(n_minor):
+            a = i * n_minor + j
+            b = ((i + 1) % n_major) * n_minor + j
+            c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
+            d = i * n_minor + (j + 1) % n_minor
+            idx += [a, b, c, a, c, d]
+    return verts.tolist(), idx
+
+
+def box_mesh(half_extents) -> tuple[list, list]:
+    """Exact triangle mesh of a box (12 triangles)."""
+    hx, hy, hz = half_extents
+    v = [[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    idx = [i for a, b, c, d in quads for i in (a, b, c, a, c, d)]
+    return v, idx
+
+
+def cylinder_mesh(radius: float, height: float, n: int = 64) -> tuple[list, list]:
+    """Capped n-gon prism circumscribing the cylinder (error ≤ r·(1/cos(π/n) − 1), 5 mm at r = 4 m)."""
+    a = np.arange(n) * 2 * np.pi / n
+    rr = radius / np.cos(np.pi / n)
+    ring = np.stack([rr * np.cos(a), rr * np.sin(a)], axis=-1)
+    h = height / 2
+    v = [[x, y, -h] for x, y in ring] + [[x, y, h] for x, y in ring] + [[0, 0, -h], [0, 0, h]]
+    idx = []
+    for i in range(n):
+        j = (i + 1) % n
+        idx += [i, j, n + j, i, n + j, n + i, 2 * n, j, i, 2 * n + 1, n + i, n + j]
+    return v, idx
+
+
+def sample_starts_goals(
+    n: int, rng: np.random.Generator, cfg: WorldConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) starts and goals on crossing paths around the world centre."""
+    cx, cy = cfg.size_x_m / 2, cfg.size_y_m / 2
+    starts = np.zeros((n, 3))
+    goals = np.zeros((n, 3))
+    for i in range(n):
+        for _attempt in range(200):
+            ang = 2 * np.pi * i / n + rng.uniform(-0.3, 0.3) * (2 * np.pi / max(n, 3))
+            rs, rg = rng.uniform(28.0, 36.0, size=2)
+            zs = rng.uniform(15.0, 45.0)
+            zg = np.clip(zs + rng.uniform(-10.0, 10.0), 15.0, 45.0)
+            ga = ang + np.pi + rng.uniform(-0.35, 0.35)
+            s = np.array([cx + rs * np.cos(ang), cy + rs * np.sin(ang), zs])
+            g = np.array([cx + rg * np.cos(ga), cy + rg * np.sin(ga), zg])
+            if i == 0 or (
+                np.linalg.norm(starts[:i] - s, axis=1).min() >= cfg.min_start_separation_m
+                and np.linalg.norm(goals[:i] - g, axis=1).min() >= cfg.min_start_separation_m
+            ):
+                break
+        starts[i], goals[i] = s, g
+    return starts, goals
+
+
+def generate_obstacles(
+    scene: str,
+    density: float,
+    rng: np.random.Generator,
+    keep_clear: np.ndarray,
+    cfg: WorldConfig = WorldConfig(),
+) -> tuple[list[dict], float]:
+    """Obstacles of ``scene`` filling ``density`` of the world box; returns (obstacles, measured)."""
+    vx = cfg.voxel_m
+    nx, ny, nz = (int(round(s / vx)) for s in (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
+    occ = np.zeros((nx, ny, nz), dtype=bool)
+    total = occ.size
+    filled = 0
+    obstacles: list[dict] = []
+    if density <= 0.0:
+        return obstacles, 0.0
+    target = density * total
+    attempts = 0
+    while filled < target:
+        attempts += 1
+        if attempts > 200_000:
+            raise RuntimeError(f"could not reach density {density} in scene {scene!r}")
+        unit = _sample_obstacle(scene, rng, cfg)
+        if any((obstacle_sdf(o, keep_clear) < cfg.clear_radius_m).any() for o in unit):
+            continue
+        for o in unit:
+            lo, hi = obstacle_aabb(o)
+            i0 = np.clip(np.floor(lo / vx).astype(int), 0, [nx, ny, nz])
+            i1 = np.clip(np.ceil(hi / vx).astype(int), 0, [nx, ny, nz])
+            if np.any(i1 <= i0):
+                continue
+            gx, gy, gz = (
+                (np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3)
+            )
+            pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
+            inside = (obstacle_sdf(o, pts.reshape(-1, 3)) < 0.0).reshape(pts.shape[:3])
+            sub = occ[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
+            filled += int(np.count_nonzero(inside & ~sub))
+            sub |= inside
+            obstacles.append(o)
+    return obstacles, filled / total
+
+
+class World:
+    """One PyBullet world: static obstacles + floor/ceiling + one sphere body per UAV."""
+
+    def __init__(
+        self,
+        obstacles: list[dict],
+        starts: np.ndarray,
+        goals: np.ndarray,
+        *,
+        scene: str = "custom",
+        density_requested: float = 0.0,
+        density_measured: float = 0.0,
+        spec: Spec = DEFAULT_SPEC,
+        cfg: WorldConfig = WorldConfig(),
+    ):
+        self.spec = spec
+        self.cfg = cfg
+        self.scene = scene
+        self.density_requested = density_requested
+        self.density_measured = density_measured
+        self.obstacles = obstacles
+        self.starts = np.asarray(starts, dtype=np.float64)
+        self.goals = np.asarray(goals, dtype=np.float64)
+        self.n_uavs = len(self.starts)
+        self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
+        self.obstacle_set = ObstacleSet(obstacles)
+        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        self._build()
+
+    @classmethod
+    def generate(
+        cls,
+        scene: str,
+        density: float,
+        n_uavs: int,
+        rng: np.random.Generator,
+        spec: Spec = DEFAULT_SPEC,
+        cfg: WorldConfig = WorldConfig(),
+    ) -> World:
+        starts, goals = sample_starts_goals(n_uavs, rng, cfg)
+        obstacles, measured = generate_obstacles(
+            scene, density, rng, np.concatenate([starts, goals]), cfg
+        )
+        return cls(obstacles, starts, goals, scene=scene, density_requested=density,
+                   density_measured=measured, spec=spec, cfg=cfg)  # fmt: skip
+
+    # -- PyBullet -----------------------------------------------------------------
+    def _build(self) -> None:
+        c = self.client
+        cfg = self.cfg
+        big = [cfg.size_x_m * 2, cfg.size_y_m * 2, 0.5]
+        slab = c.createCollisionShape(p.GEOM_BOX, halfExtents=big)
+        mid = [cfg.size_x_m / 2, cfg.size_y_m / 2]
+        self.floor_id = c.createMultiBody(0, slab, basePosition=[*mid, -0.5])
+        self.ceiling_id = c.createMultiBody(0, slab, basePosition=[*mid, cfg.height_m + 0.5])
+        torus_shapes: dict[tuple[float, float], int] = {}
+        concave = p.GEOM_FORCE_CONCAVE_TRIMESH
+        self.obstacle_ids = []
+        for o in self.obstacles:
+            s = o["shape"]
+            if s == "box":
+                v, idx = box_mesh(o["half_extents"])
+                cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
+            elif s == "cylinder":
+                v, idx = cylinder_mesh(o["radius"], o["height"])
+                cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
+            elif s == "sphere":
+                cs = c.createCollisionShape(p.GEOM_SPHERE, radius=o["radius"])
+            elif s == "torus":
+                key = (o["major_radius"], o["minor_radius"])
+                if key not in torus_shapes:
+                    v, idx = torus_mesh(*key)
+                    torus_shapes[key] = c.createCollisionShape(
+                        p.GEOM_MESH, vertices=v, indices=idx, flags=p.GEOM_FORCE_CONCAVE_TRIMESH
+                    )
+                cs = torus_shapes[key]
+            else:
+                raise ValueError(f"obstacle shape must be one of box/cylinder/sphere/torus, got {s!r}")
+            self.obstacle_ids.append(
+                c.createMultiBody(0, cs, basePosition=o["position"], baseOrientation=o["orientation"])
+            )
+        uav_shape = c.createCollisionShape(p.GEOM_SPHERE, radius=self.spec.uav_radius_m)
+        self.uav_ids = np.array(
+            [
+                c.createMultiBody(0, uav_shape, basePosition=[0.0, 0.0, PARK_Z - 10.0 * i])
+                for i in range(self.n_uavs)
+            ]
+        )
+        self._uav_pos = np.zeros((self.n_uavs, 3))
+        self._uav_pos[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
+        self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
+
+    def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
+        """Move the UAV bodies; inactive UAVs are parked out of every ray's reach."""
+        target = np.where(active[:, None], pos_m, self._park())
+        reset = self.client.resetBasePositionAndOrientation
+        q = (0.0, 0.0, 0.0, 1.0)
+        for i in np.flatnonzero(np.any(target != self._uav_pos, axis=1)):
+            reset(int(self.uav_ids[i]), target[i].tolist(), q)
+        self._uav_pos = target
+
+    def _park(self) -> np.ndarray:
+        park = np.zeros((self.n_uavs, 3))
+        park[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
+        return park
+
+    def cast_rays(self, origins: np.ndarray, dirs: np.ndarray, owner: np.ndarray) -> np.ndarray:
+        """Ranges (m) of rays from UAV centres: one batched ray test for all rays of the world.
+
+        origins (m, 3) UAV centres, dirs (m, 3) unit directions, owner (m,) UAV index per ray.
+        Rays start just outside the caster's own sphere (so its body cannot block them); a
+        hit on the caster's own body is masked as no hit. No hit reads range_max_m.
+        """
+        rmax = self.spec.range_max_m
+        r0 = self.spec.uav_radius_m * 1.02
+        start = origins + dirs * r0
+        end = origins + dirs * rmax
+        m = len(origins)
+        frac = np.empty(m)
+        hit_ids = np.empty(m, dtype=np.int64)
+        for k in range(0, m, MAX_RAYS_PER_BATCH):
+            res = self.client.rayTestBatch(
+                start[k : k + MAX_RAYS_PER_BATCH], end[k : k + MAX_RAYS_PER_BATCH], numThreads=1
+            )
+            frac[k : k + len(res)] = [r[2] for r in res]
+            hit_ids[k : k + len(res)] = [r[0] for r in res]
+        ranges = r0 + frac * (rmax - r0)
+        own = hit_ids == self.uav_ids[owner]
+        ranges[own | (hit_ids < 0)] = rmax
+        return ranges
+
+    def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
+        """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative inside).
+
+        Exact below ``cutoff_m``; farther obstacles are skipped by a bounding-box test, so a
+        value ≥ cutoff_m means "at least that far" (the reward's exp(−15·d) is 0 there anyway).
+        """
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        d = np.minimum(pts[:, 2], self.cfg.height_m - pts[:, 2])
+        if self.obstacle_set.n:
+            d = np.minimum(d, self.obstacle_set.sdf(pts, cutoff=cutoff_m))
+        return d
+
+    def in_bounds(self, points: np.ndarray) -> np.ndarray:
+        lo, hi = np.asarray(self.bounds_m[0]), np.asarray(self.bounds_m[1])
+        return np.all((points >= lo) & (points <= hi), axis=-1)
+
+    def close(self) -> None:
+        if self.client is not None:
+            try:
+                self.client.disconnect()
+            except p.error:
+                pass
+            self.client = None
+
+    def __del__(self) -> None:  # each world owns its client; free it
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def resolve_scene(scene: str, rng: np.random.Generator) -> str:
+    if scene == "all":
+        return str(rng.choice(SCENES))
+    if scene not in SCENES:
+        raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {scene!r}")
+    return scene
+
+
+def custom_world(
+    obstacles: Sequence[dict], starts: np.ndarray, goals: np.ndarray, spec: Spec = DEFAULT_SPEC,
+    cfg: WorldConfig = WorldConfig(),
+) -> World:  # fmt: skip
+    return World(list(obstacles), starts, goals, scene="custom", spec=spec, cfg=cfg)
