@@ -21,7 +21,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train MARDPG / MADDPG / RDPG"),
     "export": ("export", "export a trained actor to ONNX with its spec in the metadata"),
     "fly": ("fly", "onboard runtime: fly one UAV over MAVLink with an ONNX policy"),
-    "mock-autopilot": ("mock_autopilot", "PX4-like (or ArduPilot-like) mock autopilot over MAVLink"),
+    "mock-autopilot": (
+        "mock_autopilot",
+        "PX4-like (or ArduPilot-like) mock autopilot over MAVLink",
+    ),
     "hil": ("hil", "hardware-in-the-loop: PyBullet bridge + mock autopilots + runtimes"),
 }
 BENCHES: dict[str, tuple[str, str]] = {

@@ -98,7 +98,9 @@ class SimConfig:
         ):
             raise ValueError("a custom world needs obstacles, starts and goals together")
         if self.starts is not None and len(self.starts) != self.n_uavs:
-            raise ValueError(f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}")
+            raise ValueError(
+                f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}"
+            )
 
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
@@ -137,7 +139,9 @@ class MultiUAVSim:
                                       np.asarray(cfg.goals), self.spec, cfg.world)  # fmt: skip
         else:
             self.scene = resolve_scene(cfg.scene, rng)
-            self.world = World.generate(self.scene, cfg.density, cfg.n_uavs, rng, self.spec, cfg.world)
+            self.world = World.generate(
+                self.scene, cfg.density, cfg.n_uavs, rng, self.spec, cfg.world
+            )
         n = self.n_uavs
         self.start = self.world.starts.copy()
         self.goal = self.world.goals.copy()
@@ -235,7 +239,8 @@ class MultiUAVSim:
         finished = event != EVENT_NONE
         self.outcome[finished] = event[finished]
         self.active = was & ~finished
-        self.world.set_uav_positions(self.pos, self.active)
+        # finished bodies are parked by the next step's single set_uav_positions call; before
+        # that only clearance() reads positions, and it ignores inactive UAVs.
         obs = self._observe()
         self.obs = np.where(m, obs, self.obs)
         self.last_dmin = dmin

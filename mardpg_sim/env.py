@@ -33,7 +33,7 @@ class MultiUAVEnv(ParallelEnv):
         self._episode = 0
         self.render_mode = None
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo expects
+    @functools.cache  # noqa: B019 - one space object per agent, as PettingZoo expects
     def observation_space(self, agent: str) -> spaces.Box:
         lo = np.full(self.spec.obs_dim, -1.0, dtype=np.float32)
         hi = np.full(self.spec.obs_dim, 1.0, dtype=np.float32)
@@ -41,7 +41,7 @@ class MultiUAVEnv(ParallelEnv):
         lo[-3], hi[-3] = 0.0, self.spec.goal_dist_clip
         return spaces.Box(lo, hi, dtype=np.float32)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Box:
         return spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
 
@@ -66,7 +66,9 @@ class MultiUAVEnv(ParallelEnv):
         if seed is not None:
             self._seed, self._episode = int(seed), 0
         # a fresh world per episode, deterministic in (seed, episode index)
-        obs = self.sim.reset(int(np.random.SeedSequence([self._seed, self._episode]).generate_state(1)[0]))
+        obs = self.sim.reset(
+            int(np.random.SeedSequence([self._seed, self._episode]).generate_state(1)[0])
+        )
         self._episode += 1
         self.agents = list(self.possible_agents)
         return (

@@ -56,7 +56,9 @@ def ray_quaternions_frd(spec: Spec = DEFAULT_SPEC) -> np.ndarray:
     (MAV_SENSOR_ROTATION_CUSTOM), in the spec's ray order.
     """
     pitch = np.deg2rad(np.asarray(spec.ray_pitch_deg))[:, None]
-    yaw_frd = -np.deg2rad(np.asarray(spec.ray_yaw_deg))[None, :]  # FLU left-positive -> FRD right-positive
+    yaw_frd = -np.deg2rad(np.asarray(spec.ray_yaw_deg))[
+        None, :
+    ]  # FLU left-positive -> FRD right-positive
     pitch, yaw_frd = np.broadcast_arrays(pitch, yaw_frd)
     cz, sz = np.cos(yaw_frd / 2), np.sin(yaw_frd / 2)
     cy, sy = np.cos(pitch / 2), np.sin(pitch / 2)

@@ -121,7 +121,9 @@ class Spec:
         if unknown:
             raise ValueError(f"spec JSON has unknown fields {sorted(unknown)}")
         if d.get("version", SPEC_VERSION) != SPEC_VERSION:
-            raise ValueError(f"spec version {d.get('version')} is not supported (expected {SPEC_VERSION})")
+            raise ValueError(
+                f"spec version {d.get('version')} is not supported (expected {SPEC_VERSION})"
+            )
         for k in ("ray_yaw_deg", "ray_pitch_deg"):
             if k in d:
                 d[k] = tuple(float(x) for x in d[k])
@@ -141,7 +143,9 @@ def ray_directions_body(spec: Spec = DEFAULT_SPEC) -> np.ndarray:
     pitch = np.deg2rad(np.asarray(spec.ray_pitch_deg, dtype=np.float64))[:, None]
     yaw = np.deg2rad(np.asarray(spec.ray_yaw_deg, dtype=np.float64))[None, :]
     d = np.stack(
-        np.broadcast_arrays(np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)),
+        np.broadcast_arrays(
+            np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)
+        ),
         axis=-1,
     )
     return d.reshape(-1, 3)
@@ -164,7 +168,9 @@ def validate_action(action: np.ndarray, name: str = "action") -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != 2:
         raise ValueError(f"{name} must have shape (n_uavs, 2), got {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} contains NaN or inf: {a[~np.isfinite(a).all(axis=1)][:3].tolist()}")
+        raise ValueError(
+            f"{name} contains NaN or inf: {a[~np.isfinite(a).all(axis=1)][:3].tolist()}"
+        )
     if np.any(np.abs(a) > 1.0 + 1e-6):
         raise ValueError(f"{name} must lie in [-1, 1], got max |a| = {np.abs(a).max():.4g}")
     return np.clip(a, -1.0, 1.0)
@@ -230,11 +236,12 @@ def build_observation(
         raise ValueError(f"ranges_m must have shape ({n}, {spec.n_rays}), got {ranges.shape}")
     pos = np.asarray(pos_m, dtype=np.float64).reshape(n, 3)
     goal = np.asarray(goal_m, dtype=np.float64).reshape(n, 3)
-    for nm, arr in (("heading_rad", heading), ("climb_rad", climb), ("ranges_m", ranges),
-                    ("pos_m", pos), ("goal_m", goal)):  # fmt: skip
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"{nm} contains NaN or inf")
-    if np.any(ranges < spec.range_min_m - 1e-9) or np.any(ranges > spec.range_max_m + 1e-9):
+    if not (np.isfinite(heading).all() and np.isfinite(climb).all() and np.isfinite(ranges).all()
+            and np.isfinite(pos).all() and np.isfinite(goal).all()):  # fmt: skip
+        bad = [nm for nm, arr in (("heading_rad", heading), ("climb_rad", climb),
+               ("ranges_m", ranges), ("pos_m", pos), ("goal_m", goal)) if not np.isfinite(arr).all()]  # fmt: skip
+        raise ValueError(f"{', '.join(bad)} contains NaN or inf")
+    if ranges.min() < spec.range_min_m - 1e-9 or ranges.max() > spec.range_max_m + 1e-9:
         raise ValueError(
             f"ranges_m must lie in [{spec.range_min_m}, {spec.range_max_m}] m, "
             f"got [{ranges.min():.4g}, {ranges.max():.4g}]"

@@ -208,9 +208,7 @@ def generate_obstacles(
             i1 = np.clip(np.ceil(hi / vx).astype(int), 0, [nx, ny, nz])
             if np.any(i1 <= i0):
                 continue
-            gx, gy, gz = (
-                (np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3)
-            )
+            gx, gy, gz = ((np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3))
             pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
             inside = (obstacle_sdf(o, pts.reshape(-1, 3)) < 0.0).reshape(pts.shape[:3])
             sub = occ[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
@@ -297,9 +295,13 @@ class World:
                     )
                 cs = torus_shapes[key]
             else:
-                raise ValueError(f"obstacle shape must be one of box/cylinder/sphere/torus, got {s!r}")
+                raise ValueError(
+                    f"obstacle shape must be one of box/cylinder/sphere/torus, got {s!r}"
+                )
             self.obstacle_ids.append(
-                c.createMultiBody(0, cs, basePosition=o["position"], baseOrientation=o["orientation"])
+                c.createMultiBody(
+                    0, cs, basePosition=o["position"], baseOrientation=o["orientation"]
+                )
             )
         uav_shape = c.createCollisionShape(p.GEOM_SPHERE, radius=self.spec.uav_radius_m)
         self.uav_ids = np.array(
@@ -344,8 +346,9 @@ class World:
             res = self.client.rayTestBatch(
                 start[k : k + MAX_RAYS_PER_BATCH], end[k : k + MAX_RAYS_PER_BATCH], numThreads=1
             )
-            frac[k : k + len(res)] = [r[2] for r in res]
-            hit_ids[k : k + len(res)] = [r[0] for r in res]
+            ids, _links, fr = zip(*((r[0], r[1], r[2]) for r in res)) if res else ((), (), ())
+            frac[k : k + len(res)] = fr
+            hit_ids[k : k + len(res)] = ids
         ranges = r0 + frac * (rmax - r0)
         own = hit_ids == self.uav_ids[owner]
         ranges[own | (hit_ids < 0)] = rmax

@@ -1,0 +1,186 @@
+"""World generation, density, rays against independent analytic intersections."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mardpg_sim.core import MultiUAVSim, SimConfig
+from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_sim.world import SCENES, World
+
+
+def _quat_matrix(q):
+    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def _ray_hit(o, d, ob):
+    """Independent ray–primitive intersection: smallest t >= 0 or inf (origin outside)."""
+    R = _quat_matrix(ob["orientation"])
+    lo_ = R.T @ (o - np.asarray(ob["position"]))
+    ld = R.T @ d
+    s = ob["shape"]
+    if s == "sphere":
+        b = lo_ @ ld
+        c = lo_ @ lo_ - ob["radius"] ** 2
+        disc = b * b - c
+        if disc < 0:
+            return np.inf
+        t = -b - np.sqrt(disc)
+        return t if t >= 0 else np.inf
+    if s == "box":
+        h = np.asarray(ob["half_extents"])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (-h - lo_) / ld, (h - lo_) / ld
+        tmin = np.nanmax(np.minimum(t1, t2))
+        tmax = np.nanmin(np.maximum(t1, t2))
+        return tmin if (tmax >= tmin and tmin >= 0) else np.inf
+    if s == "cylinder":
+        r, hh = ob["radius"], ob["height"] / 2
+        best = np.inf
+        a = ld[0] ** 2 + ld[1] ** 2
+        if a > 1e-12:
+            b = lo_[0] * ld[0] + lo_[1] * ld[1]
+            c = lo_[0] ** 2 + lo_[1] ** 2 - r * r
+            disc = b * b - a * c
+            if disc >= 0:
+                t = (-b - np.sqrt(disc)) / a
+                if t >= 0 and abs(lo_[2] + t * ld[2]) <= hh:
+                    best = t
+        if abs(ld[2]) > 1e-12:
+            for zc in (-hh, hh):
+                t = (zc - lo_[2]) / ld[2]
+                p = lo_ + t * ld
+                if t >= 0 and p[0] ** 2 + p[1] ** 2 <= r * r:
+                    best = min(best, t)
+        return best
+    raise AssertionError(s)
+
+
+def _analytic_ranges(origins, dirs, obstacles, height, rmax):
+    out = np.full(len(origins), rmax)
+    for k, (o, d) in enumerate(zip(origins, dirs)):
+        t = np.inf
+        for ob in obstacles:
+            t = min(t, _ray_hit(o, d, ob))
+        if d[2] < 0:
+            t = min(t, -o[2] / d[2])
+        if d[2] > 0:
+            t = min(t, (height - o[2]) / d[2])
+        out[k] = min(t, rmax)
+    return out
+
+
+def test_rays_match_analytic_primitives_within_1cm():
+    rng = np.random.default_rng(7)
+    obstacles = []
+    for i in range(40):
+        x, y, z = rng.uniform([5, 5, 5], [35, 35, 25])
+        kind = ("box", "cylinder", "sphere")[i % 3]
+        q = rng.normal(size=4)
+        q = (q / np.linalg.norm(q)).tolist()
+        if kind == "box":
+            obstacles.append({"shape": "box", "position": [x, y, z], "orientation": q,
+                              "half_extents": rng.uniform(0.5, 3, 3).tolist()})  # fmt: skip
+        elif kind == "cylinder":
+            obstacles.append({"shape": "cylinder", "position": [x, y, z], "orientation": q,
+                              "radius": float(rng.uniform(0.5, 4)), "height": float(rng.uniform(2, 20))})  # fmt: skip
+        else:
+            obstacles.append({"shape": "sphere", "position": [x, y, z], "orientation": [0, 0, 0, 1],
+                              "radius": float(rng.uniform(0.5, 4))})  # fmt: skip
+    w = World(obstacles, np.zeros((1, 3)), np.ones((1, 3)))
+    # origins in free space (>= 1 m from everything) so the hit is never inside the start offset
+    pts = rng.uniform([0, 0, 1], [40, 40, 30], (4000, 3))
+    pts = pts[w.clearance_m(pts) > 1.0][:600]
+    dirs = rng.normal(size=(len(pts), 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    got = w.cast_rays(pts, dirs, np.zeros(len(pts), dtype=int))
+    want = _analytic_ranges(pts, dirs, obstacles, w.cfg.height_m, DEFAULT_SPEC.range_max_m)
+    hits = want < DEFAULT_SPEC.range_max_m
+    assert hits.sum() > 100  # the test exercises many real hits
+    err = np.abs(got - want)
+    assert err.max() < 0.01, f"max ray error {err.max():.4f} m"
+    w.close()
+
+
+def test_other_uavs_visible_own_body_masked():
+    starts = np.array([[10.0, 10.0, 20.0], [15.0, 10.0, 20.0]])
+    w = World([], starts, starts + 30)
+    w.set_uav_positions(starts, np.array([True, True]))
+    fwd = np.array([[1.0, 0.0, 0.0]])
+    r = w.cast_rays(starts[:1], fwd, np.array([0]))
+    assert abs(r[0] - (5.0 - DEFAULT_SPEC.uav_radius_m)) < 0.01  # sees the other UAV's sphere
+    back = w.cast_rays(starts[1:], -fwd, np.array([1]))
+    assert abs(back[0] - 4.5) < 0.01
+    w.set_uav_positions(starts, np.array([True, False]))  # a finished UAV disappears
+    assert w.cast_rays(starts[:1], fwd, np.array([0]))[0] == DEFAULT_SPEC.range_max_m
+    w.close()
+
+
+def _mc_inside(obstacles, pts):
+    inside = np.zeros(len(pts), dtype=bool)
+    for ob in obstacles:
+        R = _quat_matrix(ob["orientation"])
+        loc = (pts - np.asarray(ob["position"])) @ R
+        s = ob["shape"]
+        if s == "box":
+            inside |= np.all(np.abs(loc) <= np.asarray(ob["half_extents"]), axis=1)
+        elif s == "cylinder":
+            inside |= (np.hypot(loc[:, 0], loc[:, 1]) <= ob["radius"]) & (
+                np.abs(loc[:, 2]) <= ob["height"] / 2
+            )
+        elif s == "sphere":
+            inside |= np.linalg.norm(loc, axis=1) <= ob["radius"]
+        else:
+            a = np.hypot(loc[:, 0], loc[:, 1]) - ob["major_radius"]
+            inside |= np.hypot(a, loc[:, 2]) <= ob["minor_radius"]
+    return inside
+
+
+@pytest.mark.parametrize("scene", SCENES)
+@pytest.mark.parametrize("density", [0.1, 0.3, 0.5])
+def test_density_within_15_percent(scene, density):
+    rng = np.random.default_rng(3)
+    w = World.generate(scene, density, 5, rng)
+    pts = np.random.default_rng(11).uniform([0, 0, 0], [80, 80, 60], (60_000, 3))
+    measured = _mc_inside(w.obstacles, pts).mean()
+    assert abs(measured - density) <= 0.15 * density, (scene, density, measured)
+    # starts and goals keep their clearance
+    assert (w.clearance_m(np.concatenate([w.starts, w.goals])) >= 2.99).all()
+    json.dumps(w.obstacles)  # JSON-serialisable primitives
+    w.close()
+
+
+def test_starts_goals_far_apart_and_crossing():
+    w = World.generate("pillars", 0.1, 5, np.random.default_rng(0))
+    d = np.linalg.norm(w.goals - w.starts, axis=1)
+    assert (d > 40).all()
+    centre = np.array([40.0, 40.0])
+    # every straight path passes within 15 m of the centre, so paths cross
+    for s, g in zip(w.starts[:, :2], w.goals[:, :2]):
+        t = np.clip(np.dot(centre - s, g - s) / np.dot(g - s, g - s), 0, 1)
+        assert np.linalg.norm(s + t * (g - s) - centre) < 15
+    w.close()
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_world_deterministic_per_seed(scene):
+    a = MultiUAVSim(SimConfig(scene=scene, density=0.2, n_uavs=3))
+    b = MultiUAVSim(SimConfig(scene=scene, density=0.2, n_uavs=3))
+    oa, ob = a.reset(5), b.reset(5)
+    assert a.world.obstacles == b.world.obstacles
+    np.testing.assert_array_equal(oa, ob)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        act = rng.uniform(-1, 1, (3, 2))
+        ra, rb = a.step(act), b.step(act)
+        for x, y in zip(ra, rb):
+            np.testing.assert_array_equal(x, y)
+    assert a.reset(6) is not None and a.world.obstacles != b.world.obstacles
+    a.close()
+    b.close()
