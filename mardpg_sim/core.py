@@ -173,8 +173,8 @@ class MultiUAVSim:
             return
         dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
         k, r = dirs.shape[:2]
-        origins = np.repeat(self.pos[idx], r, axis=0)
-        owner = np.repeat(idx, r)
+        origins = np.broadcast_to(self.pos[idx][:, None, :], dirs.shape).reshape(-1, 3)
+        owner = np.broadcast_to(idx[:, None], (k, r)).reshape(-1)
         ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(k, r)
         self.ranges_m[idx] = ranges
         self.ray_dirs[idx] = dirs
@@ -190,9 +190,10 @@ class MultiUAVSim:
         act = np.flatnonzero(self.active)
         if act.size > 1:
             pa = self.pos[act]
-            dd = np.linalg.norm(pa[:, None, :] - pa[None, :, :], axis=-1)
-            np.fill_diagonal(dd, np.inf)
-            d[act] = np.minimum(d[act], dd.min(axis=1) - 2 * R)
+            diff = pa[:, None, :] - pa[None, :, :]
+            d2 = np.einsum("ijk,ijk->ij", diff, diff)
+            d2.flat[:: act.size + 1] = np.inf
+            d[act] = np.minimum(d[act], np.sqrt(d2.min(axis=1)) - 2 * R)
         return d
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

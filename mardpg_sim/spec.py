@@ -32,6 +32,7 @@ valid on the aircraft. With the default ±45° vertical fan and the climb limit 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -151,15 +152,23 @@ def ray_directions_body(spec: Spec = DEFAULT_SPEC) -> np.ndarray:
     return d.reshape(-1, 3)
 
 
+@functools.lru_cache(maxsize=8)
+def _body_dirs_cached(spec: Spec) -> np.ndarray:
+    d = ray_directions_body(spec)
+    d.setflags(write=False)
+    return d
+
+
 def ray_directions_world(heading_rad: np.ndarray, spec: Spec = DEFAULT_SPEC) -> np.ndarray:
     """(n, n_rays, 3) world-frame ray directions for UAVs with headings ``(n,)``."""
-    body = ray_directions_body(spec)
+    body = _body_dirs_cached(spec)
     h = np.asarray(heading_rad, dtype=np.float64).reshape(-1, 1)
     c, s = np.cos(h), np.sin(h)
-    x = c * body[None, :, 0] - s * body[None, :, 1]
-    y = s * body[None, :, 0] + c * body[None, :, 1]
-    z = np.broadcast_to(body[None, :, 2], x.shape)
-    return np.stack([x, y, z], axis=-1)
+    out = np.empty((h.shape[0], body.shape[0], 3))
+    out[..., 0] = c * body[:, 0] - s * body[:, 1]
+    out[..., 1] = s * body[:, 0] + c * body[:, 1]
+    out[..., 2] = body[:, 2]
+    return out
 
 
 def validate_action(action: np.ndarray, name: str = "action") -> np.ndarray:

@@ -340,18 +340,19 @@ class World:
         start = origins + dirs * r0
         end = origins + dirs * rmax
         m = len(origins)
-        frac = np.empty(m)
-        hit_ids = np.empty(m, dtype=np.int64)
-        for k in range(0, m, MAX_RAYS_PER_BATCH):
-            res = self.client.rayTestBatch(
-                start[k : k + MAX_RAYS_PER_BATCH], end[k : k + MAX_RAYS_PER_BATCH], numThreads=1
-            )
-            ids, _links, fr = zip(*((r[0], r[1], r[2]) for r in res)) if res else ((), (), ())
-            frac[k : k + len(res)] = fr
-            hit_ids[k : k + len(res)] = ids
+        if m <= MAX_RAYS_PER_BATCH:
+            res = self.client.rayTestBatch(start, end, numThreads=1)
+        else:
+            res = []
+            for k in range(0, m, MAX_RAYS_PER_BATCH):
+                sl = slice(k, k + MAX_RAYS_PER_BATCH)
+                res += self.client.rayTestBatch(start[sl], end[sl], numThreads=1)
+        hit_ids = np.fromiter((r[0] for r in res), dtype=np.int64, count=m)
+        frac = np.fromiter((r[2] for r in res), dtype=np.float64, count=m)
         ranges = r0 + frac * (rmax - r0)
-        own = hit_ids == self.uav_ids[owner]
-        ranges[own | (hit_ids < 0)] = rmax
+        masked = hit_ids == self.uav_ids[owner]
+        masked |= hit_ids < 0
+        ranges[masked] = rmax
         return ranges
 
     def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
