@@ -125,7 +125,20 @@ class ObstacleSet:
 
 def obstacle_sdf(obstacle: dict, points: np.ndarray) -> np.ndarray:
     """Signed distance from (m, 3) points to one obstacle."""
-    return ObstacleSet([obstacle]).sdf(points)
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = p - np.asarray(obstacle["position"], dtype=np.float64)
+    shape = obstacle["shape"]
+    if shape == "sphere":
+        return np.linalg.norm(d, axis=-1) - obstacle["radius"]
+    q = obstacle["orientation"]
+    local = d if q[3] == 1.0 else d @ quat_xyzw_to_matrix(np.asarray(q))
+    if shape == "box":
+        return _box(local, np.asarray(obstacle["half_extents"]))
+    if shape == "cylinder":
+        return _cylinder(local, obstacle["radius"], obstacle["height"] / 2)
+    if shape == "torus":
+        return _torus(local, obstacle["major_radius"], obstacle["minor_radius"])
+    raise ValueError(f"obstacle shape must be one of {SHAPES}, got {shape!r}")
 
 
 def obstacle_aabb(obstacle: dict) -> tuple[np.ndarray, np.ndarray]:
