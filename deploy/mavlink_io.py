@@ -1,0 +1,150 @@
+"""MAVLink 2 plumbing shared by the runtime and the mock autopilot: connections, signing, draining.
+
+``MAVLINK20`` is set before pymavlink is imported so that extension fields (the
+DISTANCE_SENSOR quaternion) and signing are available.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import select  # noqa: E402
+from collections.abc import Callable, Iterator  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
+
+# MAVLink constants used across deploy/ and hil/ (values from common.xml)
+MAV_FRAME_LOCAL_NED = 1
+TYPE_MASK_VEL_YAW = 2503  # velocity + yaw; ignore position, acceleration, yaw rate
+TYPE_MASK_POS_YAW = 2552  # position + yaw; ignore velocity, acceleration, yaw rate
+MASK_POS_IGNORE = 0b111
+MASK_VEL_IGNORE = 0b111 << 3
+MASK_YAW_IGNORE = 1 << 10
+MASK_YAW_RATE_IGNORE = 1 << 11
+MAV_SENSOR_ROTATION_CUSTOM = 100
+MAV_AUTOPILOT_PX4 = 12
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_TYPE_QUADROTOR = 2
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+
+# PX4 custom_mode = (main << 16) | (sub << 24)
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_OFFBOARD = 6
+PX4_SUB_TAKEOFF = 2
+PX4_SUB_LOITER = 3
+PX4_SUB_LAND = 6
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+PX4_OFFBOARD = px4_custom_mode(PX4_MAIN_OFFBOARD)  # 393216
+PX4_HOLD = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LOITER)
+PX4_LAND = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_LAND)
+PX4_TAKEOFF = px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB_TAKEOFF)
+AP_COPTER_STABILIZE = 0
+AP_COPTER_GUIDED = 4
+AP_COPTER_LOITER = 5
+AP_COPTER_LAND = 9
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """A 32-byte MAVLink 2 signing key from ``path``: 32 raw bytes or 64 hex digits (text)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"signing key file {p} does not exist")
+    data = p.read_bytes()
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(data) == 32:
+        return data
+    raise ValueError(
+        f"signing key file {p} must hold 32 raw bytes or 64 hex digits, got {len(data)} bytes"
+    )
+
+
+def connect(
+    url: str,
+    *,
+    source_system: int,
+    source_component: int,
+    signing_key: bytes | None = None,
+) -> mavutil.mavfile:
+    """Open a MAVLink 2 link from a pymavlink URL (``udpin:0.0.0.0:14540``, ``udpout:host:port``, serial…).
+
+    With ``signing_key`` outgoing messages are signed and unsigned incoming ones are
+    rejected (pymavlink turns them into BAD_DATA, which every reader here ignores).
+    """
+    if ":" not in url and not url.startswith("/dev/"):
+        raise ValueError(f"connection {url!r} is not a pymavlink URL such as udpin:0.0.0.0:14540")
+    try:
+        conn = mavutil.mavlink_connection(
+            url, source_system=source_system, source_component=source_component, dialect="common"
+        )
+    except OSError as e:
+        raise ValueError(f"cannot open connection {url!r}: {e}") from None
+    conn.mav.robust_parsing = True
+    if signing_key is not None:
+        conn.setup_signing(
+            signing_key, sign_outgoing=True, allow_unsigned_callback=lambda *_: False
+        )
+    return conn
+
+
+def drain(conn: mavutil.mavfile, limit: int = 10000) -> Iterator[mavlink.MAVLink_message]:
+    """Yield every message already received on ``conn`` without blocking (BAD_DATA skipped)."""
+    for _ in range(limit):
+        try:
+            msg = conn.recv_msg()
+        except (OSError, mavlink.MAVError):
+            continue
+        if msg is None:
+            return
+        if msg.get_type() == "BAD_DATA":
+            continue
+        yield msg
+
+
+def wait_readable(conns: list, timeout_s: float) -> None:
+    """Block until one of the links has data or ``timeout_s`` passes (UDP/TCP sockets only)."""
+    socks = [getattr(c, "port", None) for c in conns]
+    socks = [s for s in socks if hasattr(s, "fileno")]
+    if timeout_s <= 0:
+        return
+    if not socks:
+        import time
+
+        time.sleep(timeout_s)
+        return
+    try:
+        select.select(socks, [], [], timeout_s)
+    except (OSError, ValueError):
+        pass
+
+
+Handler = Callable[[mavlink.MAVLink_message], None]

@@ -1,0 +1,564 @@
+"""A PX4-like (or ArduPilot-like) mock autopilot over MAVLink 2.
+
+It behaves like PX4 SITL where a companion runtime or a ground station can tell:
+HEARTBEAT at 1 Hz from component 1 (autopilot 12, quadrotor, base_mode with the
+armed bit, PX4 custom_mode), COMMAND_LONG arm/disarm, DO_SET_MODE, takeoff/land,
+REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION) and SET_MESSAGE_INTERVAL with
+COMMAND_ACKs that echo the command and the requester's ids; SYS_STATUS,
+EXTENDED_SYS_STATE, ATTITUDE, LOCAL_POSITION_NED and 25 DISTANCE_SENSOR streams
+(ids 0–24, orientation 100 with the spec's ray quaternions, cm). OFFBOARD is
+accepted only while setpoints stream; when they stop for 1 s it falls back to
+hold. ``personality="ardupilot"``: autopilot 3, GUIDED = 4, setpoints time out
+after 3 s (the vehicle stops and stays in GUIDED).
+
+The seam for a HIL bridge is :class:`MockVehicle`: it owns no socket. Give it the
+``mav`` object of a pymavlink connection (``conn.mav``), feed it inbound messages
+with :meth:`MockVehicle.handle`, and call :meth:`MockVehicle.tick` (free-running) or
+:meth:`MockVehicle.step_physics` + :meth:`MockVehicle.publish` (lock-step). Range
+readings come from ``ranges_provider(vehicle) -> (25,) m`` (default: free space,
+max range). :func:`serve` runs any number of vehicles on their links in one thread.
+
+Motion: the velocity follows the setpoint with a first-order lag ``tau_s``, its
+norm limited to ``spec.speed_m_s``; yaw follows the yaw setpoint with the same lag;
+the ground is at D = 0 (home). Roll and pitch are reported level.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from deploy import mavlink_io as mio
+from mardpg_sim.frames import ray_quaternions_frd
+from mardpg_sim.spec import DEFAULT_SPEC, Spec, wrap_angle
+
+log = logging.getLogger("mardpg.mock")
+
+RangesProvider = Callable[["MockVehicle"], np.ndarray]
+OutgoingHook = Callable[[object], object]
+
+_SENSORS_OK = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 32768 | (1 << 21)
+_CAPABILITIES = (
+    2 | 4 | 8 | 128 | 256 | 8192
+)  # PARAM_FLOAT, MISSION_INT, COMMAND_INT, SET_POS_LOCAL, SET_POS_GLOBAL, MAVLINK2
+
+
+class MockVehicle:
+    """One simulated multicopter behind a MAVLink autopilot personality."""
+
+    def __init__(
+        self,
+        mav,
+        *,
+        sysid: int = 1,
+        personality: str = "px4",
+        spec: Spec = DEFAULT_SPEC,
+        stream_hz: float = 20.0,
+        ranges_provider: RangesProvider | None = None,
+        start_ned: Sequence[float] = (0.0, 0.0, 0.0),
+        yaw_rad: float = 0.0,
+        tau_s: float = 0.05,
+        offboard_timeout_s: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        if personality not in ("px4", "ardupilot"):
+            raise ValueError(f"personality must be 'px4' or 'ardupilot', got {personality!r}")
+        self.mav = mav
+        self.sysid = sysid
+        self.compid = mio.MAV_COMP_ID_AUTOPILOT1
+        self.personality = personality
+        self.px4 = personality == "px4"
+        self.spec = spec
+        self.stream_period_s = 1.0 / stream_hz
+        self.ranges_provider = ranges_provider or (
+            lambda v: np.full(v.spec.n_rays, v.spec.range_max_m)
+        )
+        self.outgoing_hook: OutgoingHook | None = None
+        self.tau_s = tau_s
+        self.offboard_timeout_s = offboard_timeout_s or (1.0 if self.px4 else 3.0)
+        self.clock = clock
+        self.t0 = clock()
+        self.quats = ray_quaternions_frd(spec)
+        # state
+        self.pos_ned = np.asarray(start_ned, dtype=np.float64).copy()
+        self.home_ned = self.pos_ned.copy()
+        self.vel_ned = np.zeros(3)
+        self.yaw_rad = float(yaw_rad)
+        self.yaw_rate = 0.0
+        self.armed = False
+        self.custom_mode = mio.PX4_HOLD if self.px4 else mio.AP_COPTER_STABILIZE
+        self.sp_vel_ned: np.ndarray | None = None
+        self.sp_pos_ned: np.ndarray | None = None
+        self.sp_yaw: float | None = None
+        self.sp_yaw_rate: float | None = None
+        self.last_setpoint_t = -math.inf
+        self.setpoints_received = 0
+        self.last_setpoint = None
+        self.hold_pos_ned = self.pos_ned.copy()
+        self.takeoff_alt_m: float | None = None
+        self.events: list[tuple[float, str]] = []
+        self._last_phys = None
+        self._next_stream = 0.0
+        self._next_hb = 0.0
+        self._next_status = 0.0
+
+    # ------------------------------------------------------------------ helpers
+    def now_s(self) -> float:
+        return self.clock() - self.t0
+
+    def _boot_ms(self) -> int:
+        return int(self.now_s() * 1000) & 0xFFFFFFFF
+
+    def _event(self, text: str) -> None:
+        self.events.append((self.now_s(), text))
+        log.info("sys %d: %s", self.sysid, text)
+
+    def _send(self, msg) -> None:
+        if self.outgoing_hook is not None:
+            msg = self.outgoing_hook(msg)
+            if msg is None:
+                return
+        self.mav.send(msg)
+
+    @property
+    def in_offboard(self) -> bool:
+        return self.custom_mode == (mio.PX4_OFFBOARD if self.px4 else mio.AP_COPTER_GUIDED)
+
+    @property
+    def land_mode(self) -> int:
+        return mio.PX4_LAND if self.px4 else mio.AP_COPTER_LAND
+
+    @property
+    def mode_name(self) -> str:
+        if self.px4:
+            return {mio.PX4_OFFBOARD: "OFFBOARD", mio.PX4_HOLD: "HOLD", mio.PX4_LAND: "LAND",
+                    mio.PX4_TAKEOFF: "TAKEOFF"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
+        return {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND"}.get(
+            self.custom_mode, f"AP:{self.custom_mode}"
+        )
+
+    @property
+    def on_ground(self) -> bool:
+        return self.pos_ned[2] >= self.home_ned[2] - 0.05
+
+    def _setpoints_streaming(self) -> bool:
+        return self.now_s() - self.last_setpoint_t < 0.5
+
+    def _enter_hold(self, why: str) -> None:
+        self.hold_pos_ned = self.pos_ned.copy()
+        if self.px4:
+            self.custom_mode = mio.PX4_HOLD
+        else:
+            self.custom_mode = mio.AP_COPTER_LOITER
+        self._event(f"HOLD ({why})")
+
+    # ------------------------------------------------------------------ inbound
+    def handle(self, msg) -> None:
+        """Process one inbound MAVLink message (from any ground station or companion)."""
+        t = msg.get_type()
+        tgt = getattr(msg, "target_system", None)
+        if tgt is not None and tgt not in (0, self.sysid):
+            return
+        if t == "COMMAND_LONG":
+            self._command(msg, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
+                                             msg.param5, msg.param6, msg.param7])  # fmt: skip
+        elif t == "COMMAND_INT":
+            self._command(msg, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
+                                             msg.x, msg.y, msg.z])  # fmt: skip
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(msg)
+        elif t == "SET_MODE":
+            ok = self._set_mode(msg.custom_mode, 0)
+            if not ok:
+                self._event(f"SET_MODE {msg.custom_mode} refused")
+        elif t in ("PARAM_REQUEST_LIST",):
+            self.mav.param_value_send(b"SYSID_THISMAV" if not self.px4 else b"MAV_SYS_ID",
+                                      float(self.sysid), 6, 1, 0)  # fmt: skip
+
+    def _ack(self, req, command: int, result: int) -> None:
+        self._send(
+            self.mav.command_ack_encode(
+                command, result, 0, 0, req.get_srcSystem(), req.get_srcComponent()
+            )
+        )
+
+    def _command(self, req, cmd: int, p: list[float]) -> None:
+        tc = getattr(req, "target_component", 0)
+        if tc not in (0, self.compid):
+            return
+        r = mio.MAV_RESULT_UNSUPPORTED
+        if cmd == mio.MAV_CMD_COMPONENT_ARM_DISARM:
+            r = self._arm(p[0] > 0.5, force=abs(p[1] - 21196) < 0.5)
+        elif cmd == mio.MAV_CMD_DO_SET_MODE:
+            if not (int(p[0]) & mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+                r = mio.MAV_RESULT_DENIED
+            else:
+                cm = mio.px4_custom_mode(int(p[1]), int(p[2])) if self.px4 else int(p[1])
+                if self.px4 and int(p[1]) == mio.PX4_MAIN_AUTO and int(p[2]) == 0:
+                    cm = mio.PX4_HOLD
+                r = (
+                    mio.MAV_RESULT_ACCEPTED
+                    if self._set_mode(cm, 0)
+                    else mio.MAV_RESULT_TEMPORARILY_REJECTED
+                )
+        elif cmd == mio.MAV_CMD_NAV_TAKEOFF:
+            r = self._takeoff(p[6])
+        elif cmd == mio.MAV_CMD_NAV_LAND:
+            r = (
+                mio.MAV_RESULT_ACCEPTED
+                if self._set_mode(self.land_mode, 0)
+                else mio.MAV_RESULT_DENIED
+            )
+        elif cmd == mio.MAV_CMD_REQUEST_MESSAGE:
+            r = self._request_message(int(p[0]))
+        elif cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
+            r = mio.MAV_RESULT_ACCEPTED
+        elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (legacy)
+            r = self._request_message(148)
+        self._ack(req, cmd, r)
+
+    def _request_message(self, msg_id: int) -> int:
+        if msg_id == 148:
+            self._send_autopilot_version()
+        elif msg_id == 242:
+            self._send_home()
+        elif msg_id in (0, 1, 30, 32, 245):
+            self.publish(self.clock(), force=True)
+        else:
+            return mio.MAV_RESULT_UNSUPPORTED
+        return mio.MAV_RESULT_ACCEPTED
+
+    def _arm(self, arm: bool, force: bool) -> int:
+        if arm:
+            if not self.armed:
+                self.armed = True
+                self.hold_pos_ned = self.pos_ned.copy()
+                self._event("ARMED")
+            return mio.MAV_RESULT_ACCEPTED
+        if self.armed and not self.on_ground and not force:
+            return mio.MAV_RESULT_DENIED  # PX4 refuses to disarm in the air
+        if self.armed:
+            self.armed = False
+            self._event("DISARMED")
+        return mio.MAV_RESULT_ACCEPTED
+
+    def _set_mode(self, custom_mode: int, _base: int) -> bool:
+        if self.px4:
+            if custom_mode == mio.PX4_OFFBOARD:
+                if not self._setpoints_streaming():
+                    self._event("OFFBOARD refused: no setpoint stream")
+                    return False
+            elif custom_mode == mio.PX4_HOLD:
+                self.hold_pos_ned = self.pos_ned.copy()
+            elif custom_mode not in (
+                mio.PX4_LAND,
+                mio.PX4_TAKEOFF,
+                mio.px4_custom_mode(mio.PX4_MAIN_POSCTL),
+            ):
+                return False
+        else:
+            if custom_mode == mio.AP_COPTER_LOITER:
+                self.hold_pos_ned = self.pos_ned.copy()
+            elif custom_mode not in (
+                mio.AP_COPTER_GUIDED,
+                mio.AP_COPTER_LAND,
+                mio.AP_COPTER_STABILIZE,
+            ):
+                return False
+            if custom_mode == mio.AP_COPTER_GUIDED:
+                self.hold_pos_ned = self.pos_ned.copy()
+                self.sp_vel_ned = None
+        if custom_mode != self.custom_mode:
+            self.custom_mode = custom_mode
+            self._event(f"mode {self.mode_name}")
+        return True
+
+    def _takeoff(self, alt_m: float) -> int:
+        if not self.armed:
+            return mio.MAV_RESULT_DENIED
+        alt = float(alt_m) if math.isfinite(alt_m) and alt_m > 0 else 2.5
+        self.takeoff_alt_m = alt
+        if self.px4:
+            self.custom_mode = mio.PX4_TAKEOFF
+        elif self.custom_mode != mio.AP_COPTER_GUIDED:
+            return mio.MAV_RESULT_DENIED
+        self.hold_pos_ned = np.array([self.pos_ned[0], self.pos_ned[1], self.home_ned[2] - alt])
+        self._event(f"TAKEOFF to {alt:.1f} m")
+        return mio.MAV_RESULT_ACCEPTED
+
+    def _setpoint(self, m) -> None:
+        if m.coordinate_frame != mio.MAV_FRAME_LOCAL_NED:
+            return
+        vals = [m.x, m.y, m.z, m.vx, m.vy, m.vz, m.yaw, m.yaw_rate]
+        mask = m.type_mask
+        vel = None if mask & mio.MASK_VEL_IGNORE else np.array([m.vx, m.vy, m.vz])
+        pos = None if mask & mio.MASK_POS_IGNORE else np.array([m.x, m.y, m.z])
+        used = [v for v in (vel, pos) if v is not None]
+        if (
+            not used
+            or not all(np.all(np.isfinite(v)) for v in used)
+            or not all(math.isfinite(v) for v in vals[6:7])
+        ):
+            return  # PX4 ignores non-finite setpoints
+        self.sp_vel_ned, self.sp_pos_ned = vel, pos
+        self.sp_yaw = None if mask & mio.MASK_YAW_IGNORE else float(m.yaw)
+        self.sp_yaw_rate = None if mask & mio.MASK_YAW_RATE_IGNORE else float(m.yaw_rate)
+        self.last_setpoint_t = self.now_s()
+        self.last_setpoint = m
+        self.setpoints_received += 1
+
+    # ------------------------------------------------------------------ physics
+    def _targets(self) -> tuple[np.ndarray, float | None, float | None]:
+        """(velocity target NED m/s, yaw target rad | None, yaw rate target rad/s | None)."""
+        zero = np.zeros(3)
+        if not self.armed:
+            return zero, None, None
+        holding_pos = None
+        if self.in_offboard and self.now_s() - self.last_setpoint_t <= self.offboard_timeout_s:
+            if self.sp_vel_ned is not None:
+                return self.sp_vel_ned, self.sp_yaw, self.sp_yaw_rate
+            if self.sp_pos_ned is not None:
+                holding_pos = self.sp_pos_ned
+        if holding_pos is None:
+            holding_pos = self.hold_pos_ned
+        if self.custom_mode == self.land_mode:
+            return np.array([0.0, 0.0, 1.0]), None, None
+        err = holding_pos - self.pos_ned
+        v = 1.5 * err  # P position hold
+        return v, (self.sp_yaw if self.in_offboard else None), None
+
+    def step_physics(self, dt: float) -> None:
+        """Advance the vehicle by ``dt`` s and apply the mode logic (timeouts, landing)."""
+        if dt <= 0:
+            return
+        now = self.now_s()
+        if self.in_offboard and now - self.last_setpoint_t > self.offboard_timeout_s:
+            if self.px4:
+                self._enter_hold(f"offboard setpoints lost for {self.offboard_timeout_s:.1f} s")
+            elif self.sp_vel_ned is not None:
+                self.sp_vel_ned = None
+                self.hold_pos_ned = self.pos_ned.copy()
+                self._event(f"GUIDED setpoint timeout {self.offboard_timeout_s:.1f} s: stopping")
+        if self.takeoff_alt_m is not None:
+            if abs(self.pos_ned[2] - self.hold_pos_ned[2]) < 0.1:
+                self.takeoff_alt_m = None
+                if self.px4 and self.custom_mode == mio.PX4_TAKEOFF:
+                    self.custom_mode = mio.PX4_HOLD
+                    self._event("takeoff complete: HOLD")
+        v_t, yaw_t, yaw_rate_t = self._targets()
+        v_t = np.asarray(v_t, dtype=np.float64)
+        speed = float(np.linalg.norm(v_t))
+        if speed > self.spec.speed_m_s:
+            v_t = v_t * (self.spec.speed_m_s / speed)
+        a = 1.0 - math.exp(-dt / self.tau_s) if self.tau_s > 0 else 1.0
+        self.vel_ned = self.vel_ned + a * (v_t - self.vel_ned)
+        if not self.armed:
+            self.vel_ned[:] = 0.0
+        self.pos_ned = self.pos_ned + self.vel_ned * dt
+        ground = self.home_ned[2]
+        if self.pos_ned[2] > ground:
+            self.pos_ned[2] = ground
+            self.vel_ned[2] = min(self.vel_ned[2], 0.0)
+            self.vel_ned[:2] = 0.0 if not self.armed else self.vel_ned[:2]
+        if self.armed and self.on_ground and self.custom_mode == self.land_mode:
+            self.armed = False
+            self._event("landed: DISARMED")
+        old = self.yaw_rad
+        if yaw_t is not None:
+            self.yaw_rad = float(wrap_angle(old + a * float(wrap_angle(yaw_t - old))))
+        elif yaw_rate_t is not None:
+            self.yaw_rad = float(wrap_angle(old + yaw_rate_t * dt))
+        self.yaw_rate = float(wrap_angle(self.yaw_rad - old)) / dt
+
+    # ------------------------------------------------------------------ outbound
+    def tick(self, now: float | None = None) -> None:
+        """Free-running mode: physics up to ``now`` (monotonic s) and the telemetry that is due."""
+        now = self.clock() if now is None else now
+        if self._last_phys is None:
+            self._last_phys = now
+        self.step_physics(now - self._last_phys)
+        self._last_phys = now
+        self.publish(now)
+
+    def publish(self, now: float, force: bool = False) -> None:
+        """Send the telemetry streams that are due at ``now`` (all of them with ``force``)."""
+        if force or now >= self._next_hb:
+            if not force:
+                self._next_hb = self._next_hb + 1.0 if self._next_hb + 1.0 > now else now + 1.0
+            self._send_heartbeat()
+        if force or now >= self._next_status:
+            self._next_status = now + 1.0 if not force else self._next_status
+            self._send(self.mav.sys_status_encode(_SENSORS_OK, _SENSORS_OK, _SENSORS_OK, 200,
+                                                  12600, 500, 90, 0, 0, 0, 0, 0, 0))  # fmt: skip
+            self._send(self.mav.extended_sys_state_encode(0, 1 if self.on_ground else 2))
+        if force or now >= self._next_stream:
+            if not force:
+                self._next_stream = self._next_stream + self.stream_period_s
+                if self._next_stream < now:
+                    self._next_stream = now + self.stream_period_s
+            self.send_state()
+
+    def send_state(self) -> None:
+        """ATTITUDE, LOCAL_POSITION_NED and the 25 DISTANCE_SENSOR messages (one sensor frame)."""
+        tb = self._boot_ms()
+        self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
+        p, v = self.pos_ned, self.vel_ned
+        self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
+        ranges = np.asarray(self.ranges_provider(self), dtype=np.float64).reshape(-1)
+        dmin = int(round(self.spec.range_min_m * 100))
+        dmax = int(round(self.spec.range_max_m * 100))
+        for i in range(self.spec.n_rays):
+            r = ranges[i]
+            cm = int(np.clip(round(r * 100), 0, 65535)) if math.isfinite(r) else 65535
+            self._send(self.mav.distance_sensor_encode(
+                tb, dmin, dmax, cm, 0, i, mio.MAV_SENSOR_ROTATION_CUSTOM, 255,
+                0.0, 0.0, [float(x) for x in self.quats[i]], 100))  # fmt: skip
+
+    def _send_heartbeat(self) -> None:
+        base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 8 | 16
+        if self.armed:
+            base |= mio.MAV_MODE_FLAG_SAFETY_ARMED
+        autopilot = mio.MAV_AUTOPILOT_PX4 if self.px4 else mio.MAV_AUTOPILOT_ARDUPILOTMEGA
+        status = 4 if self.armed else 3  # MAV_STATE_ACTIVE / STANDBY
+        self._send(self.mav.heartbeat_encode(mio.MAV_TYPE_QUADROTOR, autopilot, base,
+                                             self.custom_mode, status, 3))  # fmt: skip
+
+    def _send_autopilot_version(self) -> None:
+        ver = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (5 << 16) | 255
+        self._send(self.mav.autopilot_version_encode(
+            _CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
+
+    def _send_home(self) -> None:
+        h = self.home_ned
+        self._send(self.mav.home_position_encode(
+            473977420, 85455940, 0, h[0], h[1], h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0))  # fmt: skip
+
+
+def serve(
+    links: Sequence[tuple[object, MockVehicle]],
+    stop: threading.Event | None = None,
+    duration_s: float | None = None,
+    tick_s: float = 0.005,
+) -> None:
+    """Run vehicles on their links in this thread until ``stop`` is set or ``duration_s`` passes.
+
+    ``links`` pairs each pymavlink connection with the vehicle whose ``mav`` it is.
+    """
+    stop = stop or threading.Event()
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    conns = [c for c, _ in links]
+    next_tick = time.monotonic()
+    while not stop.is_set():
+        now = time.monotonic()
+        if t_end is not None and now >= t_end:
+            break
+        for conn, veh in links:
+            for msg in mio.drain(conn):
+                if msg.get_srcSystem() == veh.sysid and msg.get_srcComponent() == veh.compid:
+                    continue  # our own echo
+                veh.handle(msg)
+        if now >= next_tick:
+            for _, veh in links:
+                veh.tick(now)
+            next_tick += tick_s
+            if next_tick < now:
+                next_tick = now + tick_s
+        mio.wait_readable(conns, min(tick_s, max(0.0, next_tick - time.monotonic())))
+
+
+def open_vehicle(
+    link: str,
+    *,
+    sysid: int = 1,
+    ardupilot: bool = False,
+    signing_key: bytes | None = None,
+    **kwargs,
+) -> tuple[object, MockVehicle]:
+    """Connect ``link`` (e.g. ``udpout:127.0.0.1:14540``) and build a vehicle on it."""
+    conn = mio.connect(link, source_system=sysid, source_component=mio.MAV_COMP_ID_AUTOPILOT1,
+                       signing_key=signing_key)  # fmt: skip
+    veh = MockVehicle(
+        conn.mav, sysid=sysid, personality="ardupilot" if ardupilot else "px4", **kwargs
+    )
+    return conn, veh
+
+
+def main(
+    link: str,
+    sysid: int = 1,
+    ardupilot: bool = False,
+    signing_key: bytes | None = None,
+    stream_hz: float = 20.0,
+    duration_s: float | None = None,
+    start_ned: Sequence[float] = (0.0, 0.0, 0.0),
+    yaw_rad: float = 0.0,
+    spec: Spec = DEFAULT_SPEC,
+) -> int:
+    """The ``mardpg mock-autopilot`` process: one vehicle on one link until interrupted."""
+    conn, veh = open_vehicle(link, sysid=sysid, ardupilot=ardupilot, signing_key=signing_key,
+                             stream_hz=stream_hz, start_ned=start_ned, yaw_rad=yaw_rad, spec=spec)  # fmt: skip
+    log.info(
+        "mock %s autopilot sysid %d on %s (streams %.0f Hz, offboard timeout %.1f s)",
+        veh.personality, sysid, link, stream_hz, veh.offboard_timeout_s,
+    )  # fmt: skip
+    try:
+        serve([(conn, veh)], duration_s=duration_s)
+    finally:
+        conn.close()
+    return 0
+
+
+class MockThread:
+    """A mock autopilot served from a background thread (tests, benchmarks, notebooks).
+
+    Records every SET_POSITION_TARGET_LOCAL_NED it accepts in ``setpoints`` as
+    ``(monotonic_s, type_mask, (vx, vy, vz), yaw)``. Use as a context manager.
+    """
+
+    def __init__(self, link: str, *, sysid: int = 1, ardupilot: bool = False,
+                 signing_key: bytes | None = None, **vehicle_kwargs):  # fmt: skip
+        self.conn, self.vehicle = open_vehicle(link, sysid=sysid, ardupilot=ardupilot,
+                                               signing_key=signing_key, **vehicle_kwargs)  # fmt: skip
+        self.setpoints: list[tuple[float, int, tuple[float, float, float], float]] = []
+        self.received: list[tuple[float, str, int]] = []  # (t, type, source sysid) of accepted msgs
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"mock-{sysid}", daemon=True)
+        veh = self.vehicle
+        inner = veh.handle
+
+        def handle(msg) -> None:
+            now = time.monotonic()
+            self.received.append((now, msg.get_type(), msg.get_srcSystem()))
+            before = veh.setpoints_received
+            inner(msg)
+            if veh.setpoints_received != before:
+                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw))
+
+        veh.handle = handle  # type: ignore[method-assign]
+
+    @property
+    def local_port(self) -> int:
+        return self.conn.port.getsockname()[1]
+
+    def _run(self) -> None:
+        serve([(self.conn, self.vehicle)], stop=self._stop)
+
+    def start(self) -> MockThread:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.conn.close()
+
+    def __enter__(self) -> MockThread:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

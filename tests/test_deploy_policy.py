@@ -1,0 +1,102 @@
+"""deploy/ without torch or pybullet; sensor-state checks; CLI input errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from deploy import mavlink_io as mio  # noqa: E402
+from deploy.sensors import SensorState  # noqa: E402
+from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
+from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_deploy_imports_neither_torch_nor_pybullet():
+    code = (
+        "import pkgutil, importlib, sys, deploy\n"
+        "mods = [m.name for m in pkgutil.walk_packages(deploy.__path__, 'deploy.')]\n"
+        "assert len(mods) >= 5, mods\n"
+        "for m in mods: importlib.import_module(m)\n"
+        "import mardpg_nav.commands.fly, mardpg_nav.commands.mock_autopilot\n"
+        "bad = [m for m in ('torch', 'pybullet', 'mardpg_train', 'onnx') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+        "import mardpg_nav.cli; mardpg_nav.cli.build_parser()  # what `mardpg fly` loads first\n"
+        "bad = [m for m in ('torch', 'pybullet', 'onnx') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+        "print('ok', len(mods))\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0 and r.stdout.startswith("ok"), r.stderr
+
+
+class _Msg:
+    def __init__(self, **kw):
+        self.__dict__.update(kw)
+
+
+def _ds(i, cm=1000, q=None, orientation=100, mn=0, mx=1000, quality=0):
+    q = ray_quaternions_frd(DEFAULT_SPEC)[i] if q is None else q
+    return _Msg(id=i, current_distance=cm, min_distance=mn, max_distance=mx, orientation=orientation,
+                quaternion=list(q), signal_quality=quality)  # fmt: skip
+
+
+def _full(s: SensorState, now: float):
+    s.on_heartbeat(_Msg(autopilot=12, base_mode=129, custom_mode=mio.PX4_OFFBOARD), now)
+    s.on_attitude(_Msg(yaw=0.3), now)
+    s.on_local_position(_Msg(x=1.0, y=2.0, z=-3.0, vx=0, vy=0, vz=0), now)
+    for i in range(25):
+        s.on_distance_sensor(_ds(i), now)
+
+
+def test_sensor_state_faults():
+    s = SensorState(DEFAULT_SPEC)
+    _full(s, 10.0)
+    assert s.layout_complete and s.armed and s.fault(10.05, 0.3, 3.0) is None
+    assert "stale" in s.fault(10.31, 0.3, 3.0)
+    assert "link lost" in s.fault(13.1, 100.0, 3.0)
+    s.on_distance_sensor(_ds(5, cm=1001), 10.1)
+    assert "id 5 reading 1001 cm is outside" in s.fault(10.1, 0.3, 3.0)
+    s.on_distance_sensor(_ds(5, cm=400, quality=1), 10.1)
+    assert "invalid" in s.fault(10.1, 0.3, 3.0)
+    s.on_distance_sensor(_ds(5, cm=400), 10.1)
+    assert s.fault(10.1, 0.3, 3.0) is None and s.range_m[5] == 4.0
+    s.on_attitude(_Msg(yaw=float("nan")), 10.1)
+    assert "not finite" in s.fault(10.1, 0.3, 3.0)
+
+
+def test_sensor_layout_checked():
+    s = SensorState(DEFAULT_SPEC)
+    s.on_distance_sensor(_ds(3, orientation=25), 0.0)
+    assert "orientation 25" in s.layout_error
+    s = SensorState(DEFAULT_SPEC)
+    s.on_distance_sensor(_ds(3, q=ray_quaternions_frd(DEFAULT_SPEC)[4]), 0.0)
+    assert "sensor layout mismatch" in s.layout_error
+    s = SensorState(DEFAULT_SPEC)
+    s.on_distance_sensor(_ds(3, mx=1200), 0.0)
+    assert "does not match" in s.layout_error
+    s = SensorState(DEFAULT_SPEC)
+    s.on_distance_sensor(
+        _ds(3, q=-np.asarray(ray_quaternions_frd(DEFAULT_SPEC)[3])), 0.0
+    )  # same rotation
+    s.on_distance_sensor(_ds(30, q=[1.0, 0.0, 0.0, 0.0]), 0.0)  # not one of ours: ignored
+    assert s.layout_error is None and s.ignored_ids == {30}
+
+
+def test_fly_bad_input_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
+                        "--goal", "1,2"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "--goal must be three finite numbers" in r.stderr
+    assert r.stderr.strip().count("\n") == 0
+    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
+                        "--goal", "1,2,-3"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "does not exist" in r.stderr and r.stderr.strip().count("\n") == 0

@@ -1,0 +1,398 @@
+"""The onboard runtime (``mardpg fly`` subprocess) against the mock autopilot over real UDP sockets.
+
+The mock runs in this process (``hil.mock_autopilot.MockThread``) so faults can be
+injected into its outgoing telemetry; the runtime is a separate process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from deploy import mavlink_io as mio  # noqa: E402
+from hil.mock_autopilot import MockThread  # noqa: E402
+from mardpg_sim.spec import DEFAULT_SPEC, Spec  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SPEED = DEFAULT_SPEC.speed_m_s
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until(pred, timeout_s: float, poll_s: float = 0.01):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(poll_s)
+    return pred()
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    torch = pytest.importorskip("torch")  # noqa: F841 - export needs torch; the runtime does not
+    from mardpg_train.export import GoalSeekingActor, export_actor
+
+    d = tmp_path_factory.mktemp("models")
+    kw = dict(
+        algo="crafted",
+        agent_index=0,
+        sharing="all",
+        train_config={},
+        metrics=None,
+        spec=DEFAULT_SPEC,
+    )
+    return {
+        "greedy": export_actor(GoalSeekingActor(DEFAULT_SPEC), d / "greedy.onnx", **kw),
+        "nan": export_actor(GoalSeekingActor(DEFAULT_SPEC, nan_below_m=3.0), d / "nan.onnx", **kw),
+    }
+
+
+class Fly:
+    """A ``mardpg fly`` subprocess and its log files."""
+
+    def __init__(self, tmp: Path, port: int, model: Path, goal: str, *extra: str):
+        self.log_dir = tmp / "flight"
+        self.stderr_path = tmp / f"fly_{port}.stderr"
+        cmd = [
+            sys.executable, "-m", "mardpg_nav.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}",
+            "--model", str(model), "--goal", goal, "--start-alt", "2", "--climb-speed", "3",
+            "--log-dir", str(self.log_dir), "--log-name", "f", "--duration", "90", "--setup-timeout", "15",
+            *extra,
+        ]  # fmt: skip
+        self._err = open(self.stderr_path, "w")  # noqa: SIM115
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=self._err, stderr=subprocess.STDOUT, env=env
+        )
+
+    @property
+    def output(self) -> str:
+        return self.stderr_path.read_text()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self._err.close()
+
+    def summary(self) -> dict:
+        return json.loads((self.log_dir / "f.json").read_text())
+
+
+def _speed(sp) -> float:
+    return float(np.linalg.norm(sp[2]))
+
+
+def flying(mock: MockThread, n: int = 3) -> bool:
+    sps = mock.setpoints[-n:]
+    return len(sps) == n and all(
+        sp[1] == mio.TYPE_MASK_VEL_YAW and abs(_speed(sp) - SPEED) < 1e-3 for sp in sps
+    )
+
+
+def first_hold_after(mock: MockThread, t0: float):
+    for sp in list(mock.setpoints):
+        if sp[0] >= t0 and sp[1] == mio.TYPE_MASK_VEL_YAW and _speed(sp) < 1e-6:
+            return sp
+    return None
+
+
+def first_flying_after(mock: MockThread, t0: float):
+    for sp in list(mock.setpoints):
+        if sp[0] >= t0 and sp[1] == mio.TYPE_MASK_VEL_YAW and abs(_speed(sp) - SPEED) < 1e-3:
+            return sp
+    return None
+
+
+# --------------------------------------------------------------------------- straight flight
+def test_flies_straight_to_goal_and_holds(models, tmp_path):
+    port = free_udp_port()
+    goal = np.array([14.0, 5.0, -3.0])
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "14,5,-3")
+        try:
+            veh = mock.vehicle
+            assert wait_until(lambda: np.linalg.norm(veh.pos_ned - goal) < 2.3, 25.0), fly.output
+            t_arr = time.monotonic()
+            time.sleep(1.5)
+            assert fly.proc.poll() is None, fly.output
+            # holding at arrival: position setpoints, vehicle still, close to the goal
+            late = [sp for sp in mock.setpoints if sp[0] > t_arr + 0.5]
+            assert late and all(sp[1] == mio.TYPE_MASK_POS_YAW for sp in late)
+            assert np.linalg.norm(veh.vel_ned) < 0.2
+            assert np.linalg.norm(veh.pos_ned - goal) < 2.3
+            assert veh.armed and veh.mode_name == "OFFBOARD"
+            events = [e for _, e in veh.events]
+            # PX4 order: setpoints stream first, then OFFBOARD, then arm
+            assert events.index("mode OFFBOARD") < events.index("ARMED")
+            first_sp = mock.setpoints[0][0]
+            t_offboard = next(t for t, e in veh.events if e == "mode OFFBOARD") + veh.t0
+            assert t_offboard - first_sp >= 1.0
+            # no gap in the setpoint stream while offboard (10 Hz)
+            ts = np.array([sp[0] for sp in mock.setpoints])
+            assert np.diff(ts).max() < 0.3
+            # policy setpoints: full speed, pointing at the goal from where the climb ended
+            pol = [sp for sp in mock.setpoints if abs(_speed(sp) - SPEED) < 1e-3]
+            assert len(pol) >= 10
+            v = np.array([sp[2] for sp in pol[3:-1]])
+            want = (goal - np.array([0.0, 0.0, -2.0])) / np.linalg.norm(
+                goal - np.array([0.0, 0.0, -2.0])
+            )
+            cosang = (v / SPEED) @ want
+            assert cosang.min() > 0.95
+            yaw = np.array([sp[3] for sp in pol[3:-1]])
+            assert np.allclose(np.cos(yaw), v[:, 0] / np.hypot(v[:, 0], v[:, 1]), atol=1e-3)
+        finally:
+            fly.stop()
+    s = fly.summary()
+    states = [tr["to"] for tr in s["transitions"]]
+    assert states[:6] == ["PREFLIGHT", "SET_MODE", "ARMING", "CLIMB", "POLICY", "ARRIVED"], states
+    assert s["counts"]["missed_periods"] == 0
+    rows = (fly.log_dir / "f.csv").read_text().splitlines()
+    assert rows[0].startswith("t_s,state,reason") and len(rows) > 30
+    assert "state CLIMB -> POLICY" in fly.output and "state POLICY -> ARRIVED" in fly.output
+
+
+# --------------------------------------------------------------------------- faults
+class Faults:
+    def __init__(self):
+        self.clear()
+
+    def clear(self):
+        self.drop_ids: set[int] = set()
+        self.range_cm: dict[int, int] = {}
+        self.yaw = None
+        self.pos_x = None
+        self.drop_heartbeat = False
+
+    def hook(self, msg):
+        t = msg.get_type()
+        if t == "DISTANCE_SENSOR":
+            if msg.id in self.drop_ids:
+                return None
+            if msg.id in self.range_cm:
+                msg.current_distance = self.range_cm[msg.id]
+        elif t == "ATTITUDE" and self.yaw is not None:
+            msg.yaw = self.yaw
+        elif t == "LOCAL_POSITION_NED" and self.pos_x is not None:
+            msg.x = self.pos_x
+        elif t == "HEARTBEAT" and self.drop_heartbeat:
+            return None
+        return msg
+
+
+@pytest.fixture(scope="module")
+def flight(models, tmp_path_factory):
+    """A runtime flying the NaN-trigger goal seeker towards a far goal, with fault injection."""
+    tmp = tmp_path_factory.mktemp("faults")
+    port = free_udp_port()
+    faults = Faults()
+    mock = MockThread(f"udpout:127.0.0.1:{port}")
+    mock.vehicle.outgoing_hook = faults.hook
+    mock.start()
+    fly = Fly(tmp, port, models["nan"], "2000,0,-2")
+    try:
+        assert wait_until(lambda: flying(mock), 20.0), fly.output
+        yield mock, fly, faults, port
+    finally:
+        fly.stop()
+        mock.stop()
+
+
+def assert_no_hold_since(mock, fly, t0: float, out0: int) -> None:
+    """No hold since ``t0`` except for sensor staleness (a CPU-starved CI box may really delay data)."""
+    holds = [ln for ln in fly.output[out0:].splitlines() if "-> HOLD" in ln or "-> LINK_LOST" in ln]
+    assert all("stale" in ln for ln in holds), holds
+    if not holds:
+        assert first_hold_after(mock, t0) is None
+    assert wait_until(lambda: flying(mock), 3.0) and fly.proc.poll() is None
+
+
+def _cycle(flight, inject, reason: str, hold_within_s: float, min_hold_s: float = 0.0):
+    mock, fly, faults, _ = flight
+    assert wait_until(lambda: flying(mock), 5.0), "runtime not flying before the fault"
+    t0 = time.monotonic()
+    inject(faults)
+    hold = wait_until(lambda: first_hold_after(mock, t0), hold_within_s + 2.0)
+    assert hold is not None, fly.output[-2000:]
+    assert min_hold_s <= hold[0] - t0 <= hold_within_s, hold[0] - t0
+    time.sleep(0.5)  # fault persists: nothing but hold
+    during = [sp for sp in mock.setpoints if hold[0] <= sp[0]]
+    assert during and all(_speed(sp) < 1e-6 for sp in during)
+    t1 = time.monotonic()
+    faults.clear()
+    back = wait_until(lambda: first_flying_after(mock, t1), 3.0)
+    assert back is not None, fly.output[-2000:]
+    assert fly.proc.poll() is None
+    assert reason in fly.output, fly.output[-2000:]
+    return hold[0] - t0
+
+
+PERIOD = DEFAULT_SPEC.step_dt_s
+SLACK = 0.2  # mock stream phase (50 ms) + scheduling on a loaded CI machine
+
+
+def test_stale_sensor_holds(flight):
+    dt = _cycle(
+        flight,
+        lambda f: f.drop_ids.add(7),
+        "DISTANCE_SENSOR id 7 stale",
+        3 * PERIOD + PERIOD + SLACK,
+    )
+    assert dt >= 3 * PERIOD - 0.06
+
+
+def test_nan_attitude_holds(flight):
+    _cycle(
+        flight, lambda f: setattr(f, "yaw", math.nan), "ATTITUDE yaw is not finite", PERIOD + SLACK
+    )
+
+
+def test_inf_position_holds(flight):
+    _cycle(
+        flight,
+        lambda f: setattr(f, "pos_x", math.inf),
+        "LOCAL_POSITION_NED position is not finite",
+        PERIOD + SLACK,
+    )
+
+
+def test_out_of_range_reading_holds(flight):
+    _cycle(
+        flight,
+        lambda f: f.range_cm.update({4: 1500}),
+        "DISTANCE_SENSOR id 4 reading 1500 cm is outside",
+        PERIOD + SLACK,
+    )
+
+
+def test_nan_policy_output_holds(flight):
+    # a valid 2 m reading on the centre ray makes the crafted model output NaN
+    _cycle(flight, lambda f: f.range_cm.update({12: 200}), "is not a finite action", PERIOD + SLACK)
+
+
+def test_heartbeat_loss_holds(flight):
+    dt = _cycle(
+        flight, lambda f: setattr(f, "drop_heartbeat", True), "link lost", 3.0 + PERIOD + SLACK, 1.9
+    )
+    assert dt >= 1.9
+
+
+def test_foreign_sysid_ignored(flight):
+    mock, fly, _, port = flight
+    assert wait_until(lambda: flying(mock), 5.0)
+    other = mio.connect(f"udpout:127.0.0.1:{port}", source_system=42, source_component=1)
+    t0, out0 = time.monotonic(), len(fly.output)
+    try:
+        q = [1.0, 0.0, 0.0, 0.0]
+        while time.monotonic() - t0 < 1.0:
+            other.mav.heartbeat_send(2, 12, 0, 0, 3)
+            other.mav.attitude_send(0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)
+            other.mav.local_position_ned_send(0, math.inf, 0.0, 0.0, 0.0, 0.0, 0.0)
+            other.mav.distance_sensor_send(0, 0, 1000, 2000, 0, 3, 100, 255, 0.0, 0.0, q, 0)
+            time.sleep(0.02)
+        time.sleep(0.2)
+    finally:
+        other.close()
+    assert_no_hold_since(mock, fly, t0, out0)
+
+
+def test_random_bytes_ignored(flight):
+    mock, fly, _, port = flight
+    assert wait_until(lambda: flying(mock), 5.0)
+    rng = np.random.default_rng(0)
+    t0, out0 = time.monotonic(), len(fly.output)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for i in range(300):
+            n = int(rng.integers(1, 280))
+            data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+            if i % 3 == 0:
+                data = b"\xfd" + data  # looks like the start of a MAVLink 2 frame
+            s.sendto(data, ("127.0.0.1", port))
+            time.sleep(0.004)
+    time.sleep(0.3)
+    assert_no_hold_since(mock, fly, t0, out0)
+
+
+# --------------------------------------------------------------------------- layout, signing
+def test_mismatching_sensor_layout_refused(models, tmp_path):
+    port = free_udp_port()
+    other = Spec(ray_yaw_deg=(-80.0, -40.0, 0.0, 40.0, 80.0))
+    with MockThread(f"udpout:127.0.0.1:{port}", spec=other):
+        fly = Fly(tmp_path, port, models["greedy"], "10,0,-2")
+        try:
+            code = fly.proc.wait(timeout=20)
+        finally:
+            fly.stop()
+    assert code == 2
+    out = fly.output
+    assert "sensor layout mismatch" in out and "DISTANCE_SENSOR id" in out
+    assert "ARMING" not in out
+
+
+def test_signing_rejects_unsigned(models, tmp_path):
+    key = bytes(range(32))
+    key_file = tmp_path / "key.hex"
+    key_file.write_text(key.hex())
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}", signing_key=key) as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-2", "--signing-key", str(key_file))
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output  # signed traffic both ways
+            veh = mock.vehicle
+            # an unsigned setpoint straight to the mock is rejected
+            gcs_unsigned = mio.connect(
+                f"udpout:127.0.0.1:{mock.local_port}", source_system=1, source_component=191
+            )
+            gcs_signed = mio.connect(f"udpout:127.0.0.1:{mock.local_port}", source_system=1, source_component=190,
+                                     signing_key=key)  # fmt: skip
+            try:
+                n0 = veh.setpoints_received
+                for _ in range(5):
+                    gcs_unsigned.mav.set_position_target_local_ned_send(
+                        0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 1.234, 0.0, 0, 0, 0, 0.0, 0
+                    )
+                    time.sleep(0.02)  # fmt: skip
+                time.sleep(0.2)
+                assert all(abs(sp[2][1] - 1.234) > 1e-3 for sp in mock.setpoints)
+                gcs_signed.mav.set_position_target_local_ned_send(
+                    0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 1.234, 0.0, 0, 0, 0, 0.0, 0)  # fmt: skip
+                assert wait_until(
+                    lambda: any(abs(sp[2][1] - 1.234) < 1e-3 for sp in mock.setpoints), 2.0
+                )
+                assert veh.setpoints_received > n0
+                # unsigned NaN attitude straight to the runtime is rejected too: it keeps flying
+                t0 = time.monotonic()
+                rogue = mio.connect(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
+                for _ in range(20):
+                    rogue.mav.attitude_send(0, 0.0, 0.0, math.nan, 0.0, 0.0, 0.0)
+                    time.sleep(0.02)
+                rogue.close()
+                time.sleep(0.2)
+                assert first_hold_after(mock, t0) is None and flying(mock)
+            finally:
+                gcs_unsigned.close()
+                gcs_signed.close()
+        finally:
+            fly.stop()
