@@ -1,0 +1,475 @@
+"""PyBullet <-> MAVLink bridge: one world, N mock autopilots on N UDP links, fault injection.
+
+One bridge process owns the world (a :class:`HilSim`, i.e. :class:`MultiUAVSim` whose
+state is driven by the vehicles' motion) and one :class:`hil.mock_autopilot.MockVehicle`
+per UAV on its own link ``udpout:127.0.0.1:{base_port + i}`` (sysid ``i + 1``), as PX4
+SITL does. Per bridge tick: deliver what the (faulty) links let through, move every
+vehicle by its autopilot's response to the runtime's setpoints, evaluate collisions,
+arrivals and the time limit exactly as ``MultiUAVSim.step`` does, cast every flying
+UAV's 25 rays in one ``rayTestBatch``, and publish HEARTBEAT, ATTITUDE,
+LOCAL_POSITION_NED and 25 DISTANCE_SENSOR (orientation 100 + ray quaternion, cm).
+
+Two clocks:
+
+* lock-step (:meth:`Bridge.run_lockstep`): virtual time ``k · spec.step_dt_s``; after the
+  sensor frame of tick ``k`` the bridge sends the clock beacon SYSTEM_TIME and waits for
+  every runtime's answer (see :mod:`hil.lockstep_runtime`) before it advances the world.
+  The mock vehicles follow velocity setpoints with no lag (``tau_s = 0``), so one tick
+  moves a UAV by ``v · dt`` along the commanded heading/climb: equation (1) exactly.
+* real time (:meth:`Bridge.run_realtime`): ``time.monotonic()``, sensors at ``sensor_hz``,
+  first-order velocity lag; the runtimes are plain ``mardpg fly`` processes on their own
+  10 Hz deadlines.
+
+Local frame: the mock's local origin is the world origin, so LOCAL_POSITION_NED =
+``sim_to_ned(pos)`` and home (the ground, D = 0) lies under the start.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deploy import mavlink_io as mio
+from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
+from hil.mock_autopilot import MockVehicle
+from mardpg_sim.core import (
+    EVENT_ARRIVED,
+    EVENT_COLLIDED,
+    EVENT_NONE,
+    EVENT_TRAPPED,
+    MultiUAVSim,
+    SimConfig,
+)
+from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ned_to_heading
+
+
+class HilSim(MultiUAVSim):
+    """MultiUAVSim whose UAVs are moved from outside (by the vehicles), not by actions."""
+
+    def advance(
+        self, new_pos: np.ndarray, new_heading: np.ndarray, new_climb: np.ndarray,
+        time_up: bool | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Put the flying UAVs at ``new_pos`` (n, 3) with ``new_heading``/``new_climb`` (n,), then
+        evaluate events, rays and reward as :meth:`MultiUAVSim.step` does after its kinematics.
+
+        ``time_up``: the time limit is reached (default: ``t >= max_steps``). Returns (reward, event).
+        Kept line-for-line with ``MultiUAVSim.step``; ``tests/test_hil_bridge.py`` checks that
+        ``advance(step_kinematics(...))`` reproduces ``step(action)``.
+        """
+        cfg, rc = self.config, self.config.reward
+        was = self.active.copy()
+        m = was[:, None]
+        new_pos = np.asarray(new_pos, dtype=np.float64)
+        moved = np.linalg.norm(new_pos - self.pos, axis=1)
+        self.pos = np.where(m, new_pos, self.pos)
+        self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
+        self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
+        self.path_length_m += np.where(was, moved, 0.0)
+        self.t += 1
+
+        dmin = self.clearance()
+        new_dist = np.linalg.norm(self.goal - self.pos, axis=1)
+        event = np.zeros(self.n_uavs, dtype=np.int8)
+        collided = was & ((dmin < 0.0) | ~self.world.in_bounds(self.pos))
+        arrived = was & ~collided & (new_dist <= cfg.arrival_radius_m)
+        event[collided] = EVENT_COLLIDED
+        event[arrived] = EVENT_ARRIVED
+        if (self.t >= cfg.max_steps) if time_up is None else time_up:
+            event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
+
+        self.world.set_uav_positions(self.pos, was)
+        self._sense(was)
+        d1, d2, d3, d4 = rc.delta
+        r_trans = rc.alpha * (self.dist_goal - new_dist)
+        r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
+        r_free = rc.r_free * (self.ranges_m[:, self._fwd_ray] >= self.spec.range_max_m)
+        reward = d1 * r_trans + d2 * r_col + d3 * r_free + d4 * rc.r_step
+        reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
+        reward = np.where(was, reward, 0.0)
+        self.dist_goal = new_dist
+
+        finished = event != EVENT_NONE
+        self.outcome[finished] = event[finished]
+        self.active = was & ~finished
+        self.last_dmin = dmin
+        return reward, event
+
+
+@dataclass
+class BridgeConfig:
+    sim: SimConfig
+    lockstep: bool = True
+    base_port: int = 14540
+    sensor_hz: float = 20.0
+    """Real-time mode: ATTITUDE/LOCAL_POSITION_NED/DISTANCE_SENSOR rate, Hz (lock-step: 1/step_dt)."""
+    autopilot: str = "px4"
+    offboard_timeout_s: float = 0.5
+    """Setpoint-loss timeout of the mock autopilots (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)."""
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    fault_seed: int = 0
+    tick_timeout_s: float = 5.0
+    """Lock-step: wall-clock s to wait for one runtime's answer before counting it as missed."""
+    startup_timeout_s: float = 90.0
+    """Wall-clock s to wait for every runtime to answer the first frame (lock-step)."""
+    setup_timeout_s: float = 30.0
+    """Episode-clock s allowed for take-off/mode/arming before the episode starts anyway."""
+    tau_s: float = 0.05
+    """Real-time mode: velocity lag of the mock vehicles, s."""
+
+
+class Endpoint:
+    """One UAV's link: pymavlink connection, mock vehicle, faulty link, counters."""
+
+    def __init__(self, bridge: Bridge, i: int):
+        cfg = bridge.cfg
+        self.i = i
+        self.sysid = i + 1
+        self.port = cfg.base_port + i
+        self.conn = mio.connect(f"udpout:127.0.0.1:{self.port}", source_system=self.sysid,
+                                source_component=mio.MAV_COMP_ID_AUTOPILOT1)  # fmt: skip
+        sim = bridge.sim
+        start_ned = sim_to_ned(sim.start[i])
+        self.veh = MockVehicle(
+            self.conn.mav, sysid=self.sysid, personality=cfg.autopilot, spec=sim.spec,
+            stream_hz=1e-3 if cfg.lockstep else cfg.sensor_hz,  # lock-step: frames sent per tick by the bridge
+            ranges_provider=lambda _v, i=i: bridge.sim.ranges_m[i], start_ned=start_ned,
+            yaw_rad=float(heading_to_yaw_ned(sim.heading[i])), tau_s=0.0 if cfg.lockstep else cfg.tau_s,
+            offboard_timeout_s=cfg.offboard_timeout_s, clock=bridge.clock,
+        )  # fmt: skip
+        self.veh.home_ned = np.array(
+            [start_ned[0], start_ned[1], 0.0]
+        )  # the ground under the start
+        self.faults = (
+            LinkFaults(cfg.faults, np.random.default_rng([cfg.fault_seed, i]))
+            if cfg.faults.any
+            else None
+        )
+        self.now = 0.0
+        self.veh.outgoing_hook = self._outgoing
+        self.acked_ms = -1
+        self.alive = True
+        self.missed_ticks = 0
+        self.climb = 0.0
+
+    def _outgoing(self, msg):
+        if self.faults is None:
+            return msg
+        self.faults.submit(DOWNLINK, msg, self.now)
+        return None
+
+    def receive(self, msg, bridge: Bridge) -> None:
+        if msg.get_srcSystem() != self.sysid:
+            return
+        if msg.get_type() == "SYSTEM_TIME":
+            self.acked_ms = max(self.acked_ms, int(msg.time_boot_ms))
+            return
+        if self.faults is None:
+            self.veh.handle(msg)
+        else:
+            self.faults.submit(UPLINK, msg, self.now)
+
+    def flush(self, now: float) -> None:
+        """Deliver the faulty link's due messages in both directions."""
+        if self.faults is None:
+            return
+        for d, m in self.faults.due(now):
+            if d == DOWNLINK:
+                self.veh.mav.send(m)
+            else:
+                self.veh.handle(m)
+
+    def beacon(self, t_ms: int) -> None:
+        self.conn.mav.system_time_send(0, t_ms)
+
+    def counts(self) -> dict:
+        mav = self.conn.mav
+        out = {"packets_sent": int(mav.total_packets_sent), "bytes_sent": int(mav.total_bytes_sent),
+               "packets_received": int(mav.total_packets_received),
+               "bytes_received": int(mav.total_bytes_received),
+               "setpoints_received": int(self.veh.setpoints_received), "missed_ticks": self.missed_ticks}  # fmt: skip
+        if self.faults is not None:
+            out["faults"] = dict(self.faults.counts)
+        return out
+
+    def close(self) -> None:
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    scene: str
+    outcome: np.ndarray
+    start_m: np.ndarray
+    goal_m: np.ndarray
+    path_length_m: np.ndarray
+    steps: np.ndarray
+    episode_return: np.ndarray
+    setup_s: float
+    wall_s: float
+    links: list[dict]
+    trajectory_m: np.ndarray  # (T + 1, n, 3) world frame, from the episode start
+    vehicle_t_s: np.ndarray  # (K,) bridge-clock times of every tick (setup included)
+    vehicle_ned_m: np.ndarray  # (K, n, 3) vehicle positions at those ticks
+    episode_t0_s: float
+    obstacles: list = field(default_factory=list)
+    bounds_m: tuple = ()
+
+
+class Bridge:
+    """See the module docstring. ``open(seed)`` builds the world and the links, then a ``run_*``."""
+
+    def __init__(self, cfg: BridgeConfig):
+        self.cfg = cfg
+        self.spec = cfg.sim.spec
+        self.sim = HilSim(cfg.sim)
+        self.vclock = 0.0
+        self.endpoints: list[Endpoint] = []
+        self.alive_check = None  # callable(i) -> bool: is runtime i's process still running
+
+    def clock(self) -> float:
+        return self.vclock if self.cfg.lockstep else time.monotonic()
+
+    def open(self, seed: int) -> None:
+        self.close_links()
+        self.seed = int(seed)
+        self.sim.reset(self.seed)
+        self.vclock = 0.0
+        self.endpoints = [Endpoint(self, i) for i in range(self.sim.n_uavs)]
+
+    def goals_ned(self) -> np.ndarray:
+        return sim_to_ned(self.sim.goal)
+
+    # ------------------------------------------------------------------ shared steps
+    def _set_now(self, now: float) -> None:
+        for ep in self.endpoints:
+            ep.now = now
+
+    def _drain(self) -> None:
+        for ep in self.endpoints:
+            for msg in mio.drain(ep.conn):
+                ep.receive(msg, self)
+
+    def _flush(self, now: float) -> None:
+        for ep in self.endpoints:
+            ep.flush(now)
+
+    def _vehicle_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pos = np.stack([ned_to_sim(ep.veh.pos_ned) for ep in self.endpoints])
+        heading = np.array([float(yaw_ned_to_heading(ep.veh.yaw_rad)) for ep in self.endpoints])
+        climb = np.empty(len(self.endpoints))
+        for k, ep in enumerate(self.endpoints):
+            v = ep.veh.vel_ned
+            sp = float(np.linalg.norm(v))
+            if sp > 1e-6:
+                ep.climb = math.asin(float(np.clip(-v[2] / sp, -1.0, 1.0)))
+            climb[k] = ep.climb
+        return pos, heading, climb
+
+    def _ready(self, every: bool = True) -> bool:
+        """Every (``every``) or any runtime flies a policy setpoint: armed, offboard, non-zero velocity."""
+        flying = [
+            v.armed
+            and v.in_offboard
+            and v.sp_vel_ned is not None
+            and float(np.linalg.norm(v.sp_vel_ned)) > 0.1
+            for v in (ep.veh for ep in self.endpoints)
+        ]
+        return all(flying) if every else any(flying)
+
+    def _on_events(self, event: np.ndarray) -> None:
+        for i in np.flatnonzero(event == EVENT_COLLIDED):
+            v = self.endpoints[i].veh  # the airframe is down: motors off
+            v.armed = False
+            v.vel_ned[:] = 0.0
+
+    # ------------------------------------------------------------------ lock-step
+    def run_lockstep(self) -> EpisodeResult:
+        cfg, sim, spec = self.cfg, self.sim, self.spec
+        dt_ms = int(round(spec.step_dt_s * 1000))
+        dt = dt_ms / 1000.0
+        wall0 = time.monotonic()
+        self._handshake()
+        k = 0
+        started, t_start = False, math.nan
+        ticks_active = np.zeros(sim.n_uavs, dtype=np.int64)
+        ret = np.zeros(sim.n_uavs)
+        traj = [sim.pos.copy()]
+        times, vpos = [], []
+        tail = -1  # ticks left after the last UAV finished: runtimes see the end (logs say ARRIVED)
+        while tail != 0:
+            t_ms = k * dt_ms
+            now = t_ms / 1000.0
+            self.vclock = now
+            self._set_now(now)
+            self._flush(now)
+            if k > 0:
+                for ep in self.endpoints:
+                    ep.veh.publish(now + 1e-6)  # HEARTBEAT, SYS_STATUS when due (1 Hz)
+                    ep.veh.send_state()  # one sensor frame per tick
+            self._flush(now)
+            for ep in self.endpoints:
+                ep.beacon(t_ms)
+            self._await_acks(t_ms)
+            self._flush(now)
+            times.append(now)
+            vpos.append(np.stack([ep.veh.pos_ned.copy() for ep in self.endpoints]))
+            # first vehicle flying starts the clock; fault-free, all runtimes start on the same tick
+            if not started and (self._ready(every=False) or now >= cfg.setup_timeout_s):
+                started, t_start = True, now
+                for ep in self.endpoints:
+                    if ep.faults is not None:
+                        ep.faults.episode_t0 = now
+            for ep in self.endpoints:
+                ep.veh.step_physics(dt)
+            if tail > 0:
+                tail -= 1
+            elif started:
+                was = sim.active.copy()
+                pos, heading, climb = self._vehicle_state()
+                reward, event = sim.advance(pos, heading, climb)
+                ret += reward
+                ticks_active += was
+                traj.append(sim.pos.copy())
+                self._on_events(event)
+                if sim.all_done:
+                    tail = 3
+            k += 1
+        return self._result(ticks_active, dt, ret, t_start, wall0, traj, times, vpos)
+
+    def _handshake(self) -> None:
+        """Frame 0 + beacon, resent until every runtime answered (its process is up and bound)."""
+        t_end = time.monotonic() + self.cfg.startup_timeout_s
+        resend = False
+        while True:
+            for ep in self.endpoints:
+                if ep.acked_ms < 0:
+                    ep.veh.publish(0.0, force=resend)
+                    ep.flush(0.0)
+                    ep.beacon(0)
+            resend = True
+            t_next = time.monotonic() + 0.3
+            while time.monotonic() < t_next:
+                mio.wait_readable([ep.conn for ep in self.endpoints], 0.05)
+                self._drain()
+                if all(ep.acked_ms >= 0 for ep in self.endpoints):
+                    return
+            for ep in self.endpoints:
+                if ep.acked_ms < 0 and self.alive_check is not None and not self.alive_check(ep.i):
+                    raise RuntimeError(
+                        f"runtime of UAV {ep.i} (port {ep.port}) exited before it answered"
+                    )
+            if time.monotonic() > t_end:
+                missing = [ep.i for ep in self.endpoints if ep.acked_ms < 0]
+                raise RuntimeError(
+                    f"runtimes of UAVs {missing} did not answer within {self.cfg.startup_timeout_s:.0f} s"
+                )
+
+    def _await_acks(self, t_ms: int) -> None:
+        t_end = time.monotonic() + self.cfg.tick_timeout_s
+        conns = [ep.conn for ep in self.endpoints]
+        while True:
+            self._drain()
+            waiting = [ep for ep in self.endpoints if ep.alive and ep.acked_ms < t_ms]
+            if not waiting:
+                return
+            now = time.monotonic()
+            if now > t_end:
+                for ep in waiting:
+                    ep.missed_ticks += 1
+                    if self.alive_check is not None and not self.alive_check(ep.i):
+                        ep.alive = False
+                return
+            mio.wait_readable(conns, min(0.05, t_end - now))
+
+    # ------------------------------------------------------------------ real time
+    def run_realtime(self, stop_after_s: float | None = None) -> EpisodeResult:
+        cfg, sim, spec = self.cfg, self.sim, self.spec
+        period = 1.0 / cfg.sensor_hz
+        limit_s = sim.config.max_steps * spec.step_dt_s
+        wall0 = time.monotonic()
+        conns = [ep.conn for ep in self.endpoints]
+        started, t_start = False, math.nan
+        t_active = np.zeros(sim.n_uavs)
+        ret = np.zeros(sim.n_uavs)
+        traj = [sim.pos.copy()]
+        times, vpos = [], []
+        last = time.monotonic()
+        deadline = last
+        self.missed_bridge_ticks = 0
+        t_done = math.inf  # runtimes get 0.5 s after the last UAV finished to see the end
+        while time.monotonic() - t_done < 0.5:
+            now = time.monotonic()
+            self._set_now(now)
+            self._drain()
+            self._flush(now)
+            dt = now - last
+            last = now
+            for ep in self.endpoints:
+                ep.veh.step_physics(dt)
+            times.append(now - wall0)
+            vpos.append(np.stack([ep.veh.pos_ned.copy() for ep in self.endpoints]))
+            if not started and (self._ready(every=False) or now - wall0 >= cfg.setup_timeout_s):
+                started, t_start = True, now
+                for ep in self.endpoints:
+                    if ep.faults is not None:
+                        ep.faults.episode_t0 = now
+            if started and not sim.all_done:
+                was = sim.active.copy()
+                pos, heading, climb = self._vehicle_state()
+                reward, event = sim.advance(pos, heading, climb, time_up=(now - t_start) >= limit_s)
+                ret += reward
+                t_active += was * dt
+                traj.append(sim.pos.copy())
+                self._on_events(event)
+                if sim.all_done:
+                    t_done = now
+            if stop_after_s is not None and now - wall0 >= stop_after_s:
+                break
+            for ep in self.endpoints:
+                ep.veh.publish(now)
+            self._flush(now)
+            deadline += period
+            if time.monotonic() > deadline:
+                self.missed_bridge_ticks += 1
+                deadline = time.monotonic()
+            while True:  # wait for the next tick, delivering uplink traffic as it comes
+                rem = deadline - time.monotonic()
+                if rem <= 0:
+                    break
+                mio.wait_readable(conns, min(rem, 0.01))
+                self._drain()
+                self._flush(time.monotonic())
+        steps = np.rint(t_active / spec.step_dt_s).astype(np.int64)
+        return self._result(steps, spec.step_dt_s, ret, t_start - wall0, wall0, traj, times, vpos)
+
+    # ------------------------------------------------------------------ results
+    def _result(self, ticks, dt, ret, t_start, wall0, traj, times, vpos) -> EpisodeResult:
+        sim = self.sim
+        outcome = sim.outcome.copy()
+        outcome[outcome == EVENT_NONE] = EVENT_TRAPPED  # stopped early: still flying = trapped
+        steps = np.rint(np.asarray(ticks) * dt / sim.spec.step_dt_s).astype(np.int64)
+        return EpisodeResult(
+            seed=self.seed, scene=str(sim.scene), outcome=outcome, start_m=sim.start.copy(),
+            goal_m=sim.goal.copy(), path_length_m=sim.path_length_m.copy(), steps=steps,
+            episode_return=ret, setup_s=float(t_start), wall_s=time.monotonic() - wall0,
+            links=[ep.counts() for ep in self.endpoints], trajectory_m=np.stack(traj),
+            vehicle_t_s=np.asarray(times), vehicle_ned_m=np.stack(vpos), episode_t0_s=float(t_start),
+            obstacles=list(sim.world.obstacles), bounds_m=sim.world.bounds_m,
+        )  # fmt: skip
+
+    def close_links(self) -> None:
+        for ep in self.endpoints:
+            ep.close()
+        self.endpoints = []
+
+    def close(self) -> None:
+        self.close_links()
+        self.sim.close()

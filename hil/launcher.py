@@ -1,0 +1,407 @@
+"""``mardpg hil``: the world, N mock autopilots and N runtime processes, episode after episode.
+
+Per episode: the bridge builds world ``seed`` and N links (``udpout:127.0.0.1:{base_port+i}``,
+sysid ``i+1``); N runtime processes start, each in its own process group, listening on
+``udpin:0.0.0.0:{base_port+i}`` with ``--goal`` = that UAV's goal in NED (the mock's local
+origin is the world origin) and ``--start-alt`` = the start's z. Lock-step runs
+:mod:`hil.lockstep_runtime` (the runtime on the simulator's clock); ``--realtime`` runs the
+unmodified ``mardpg fly``. After the episode the runtimes get SIGTERM (they write their
+flight logs) and, if they do not exit within a few seconds, SIGKILL. The same happens on
+exit, on an exception, on Ctrl-C (SIGINT) and on SIGTERM: no child outlives the launcher.
+
+The metrics JSON has the shape of ``mardpg eval`` (``conditions``, ``overall``, ``meta``,
+computed with :mod:`mardpg_sim.metrics`) plus a ``hil`` block: per episode the link
+counters (packets/bytes each way, setpoints, fault counters) and per runtime its final
+state, missed control periods, tick latency and lateness; CPU use of bridge and runtimes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hil.faults import FaultConfig
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass
+class HilConfig:
+    model: str
+    uavs: int = 5
+    scene: str = "pillars"
+    density: float = 0.2
+    episodes: int = 1
+    seed: int = 0
+    realtime: bool = False
+    sensor_hz: float = 20.0
+    autopilot: str = "px4"
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    fault_seed: int = 0
+    base_port: int = 14540
+    max_steps: int = 400
+    arrival_radius_m: float = 2.0
+    noise: float = 0.0
+    offboard_timeout_s: float = 0.5
+    log_dir: str = "hil_logs"
+    obstacles: tuple | None = None
+    """Custom world (tests): obstacle dicts with ``starts`` and ``goals``."""
+    starts: tuple | None = None
+    goals: tuple | None = None
+    world_seeds: tuple | None = None
+    """Explicit world seeds instead of ``eval_seeds(seed, episodes)``."""
+    runtime_log_level: str = "WARNING"
+
+    def validate(self) -> None:
+        if not isinstance(self.uavs, int) or not 1 <= self.uavs <= 200:
+            raise ValueError(f"--uavs must be an integer in 1..200, got {self.uavs!r}")
+        if not 1 <= self.base_port <= 65535 - self.uavs:
+            raise ValueError(
+                f"--base-port must leave room for {self.uavs} ports below 65536, got {self.base_port}"
+            )
+        if self.autopilot not in ("px4", "ardupilot"):
+            raise ValueError(f"--autopilot must be px4 or ardupilot, got {self.autopilot!r}")
+        if not (math.isfinite(self.sensor_hz) and 1.0 <= self.sensor_hz <= 200.0):
+            raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
+        if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
+            raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
+        if not Path(self.model).exists():
+            raise FileNotFoundError(f"--model {self.model} does not exist")
+
+
+class RuntimeGroup:
+    """Child processes, each in its own process group (session); :meth:`stop` ends them all."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+        self._logs: list = []
+
+    def start(self, argv: list[str], log_path: Path) -> subprocess.Popen:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(log_path, "wb")  # noqa: SIM115 - closed in stop()
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), env.get("PYTHONPATH", "")]).rstrip(
+            os.pathsep
+        )
+        env.setdefault("OMP_NUM_THREADS", "1")
+        p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             cwd=str(REPO_ROOT), env=env, start_new_session=True)  # fmt: skip
+        self.procs.append(p)
+        self._logs.append(f)
+        return p
+
+    def alive(self, i: int) -> bool:
+        return self.procs[i].poll() is None
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self.procs]
+
+    def stop(self, grace_s: float = 5.0) -> list[int | None]:
+        """SIGTERM every group (flight logs get written), then SIGKILL whatever is left; reap all."""
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        t_end = time.monotonic() + grace_s
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.0, t_end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait()
+        for f in self._logs:
+            f.close()
+        codes = [p.returncode for p in self.procs]
+        self.procs, self._logs = [], []
+        return codes
+
+
+def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, stem: str,
+                  log_dir: Path) -> list[str]:  # fmt: skip
+    port = cfg.base_port + i
+    common = [
+        "--connect", f"udpin:0.0.0.0:{port}", "--model", str(cfg.model),
+        "--goal=" + ",".join(repr(float(x)) for x in goal_ned), "--sysid", str(i + 1),
+        "--uav-index", str(i), "--start-alt", repr(float(start_z)),
+        "--arrival-radius", repr(float(cfg.arrival_radius_m)), "--autopilot", cfg.autopilot,
+        "--log-dir", str(log_dir), "--log-name", stem, "--setup-timeout", "120",
+        "--log-level", cfg.runtime_log_level,
+    ]  # fmt: skip
+    if cfg.realtime:
+        return [sys.executable, "-m", "mardpg_nav.cli", "fly", *common]
+    return [sys.executable, "-m", "hil.lockstep_runtime", *common]
+
+
+def _flight_summary(log_dir: Path, stem: str) -> dict:
+    """Final state, counters and timing of one runtime from its flight log (JSON + CSV)."""
+    out: dict = {"log": str(log_dir / f"{stem}.json")}
+    j = log_dir / f"{stem}.json"
+    if not j.is_file():
+        out["error"] = "flight log JSON missing"
+        return out
+    s = json.loads(j.read_text())
+    out.update(final_state=s.get("final_state"), final_reason=s.get("final_reason"),
+               counts=s.get("counts"), latency_us=s.get("latency_us"), late_us=s.get("late_us"),
+               states=sorted({t["to"] for t in s.get("transitions", [])}))  # fmt: skip
+    calc, late = [], []
+    c = log_dir / f"{stem}.csv"
+    if c.is_file():
+        with open(c, newline="") as f:
+            for row in csv.DictReader(f):
+                if row.get("state") == "POLICY" and row.get("latency_us"):
+                    calc.append(float(row["latency_us"]) / 1e3)
+                    late.append(float(row.get("late_us") or 0.0))
+    out["_calc_ms"] = calc
+    # lateness of the control ticks while the policy flew (start-up of other processes excluded)
+    la = np.asarray(late)
+    out["policy_ticks"] = int(la.size)
+    out["policy_late_p99_us"] = float(np.percentile(la, 99)) if la.size else None
+    out["policy_late_over_50ms"] = int((la > 50e3).sum())
+    return out
+
+
+def _install_signal_handlers():
+    """SIGTERM -> SystemExit so that ``finally`` blocks stop the children (main thread only)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    old = signal.getsignal(signal.SIGTERM)
+
+    def _term(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _term)
+    return old
+
+
+def run_hil(cfg: HilConfig, progress=None) -> dict:
+    """Fly ``cfg.episodes`` HIL episodes; returns the metrics report (see the module docstring)."""
+    from hil.bridge import Bridge, BridgeConfig
+    from mardpg_sim.core import SimConfig
+    from mardpg_sim.evaluation import Condition, eval_seeds, sweep_meta
+    from mardpg_sim.metrics import EpisodeRecord, compute_metrics, condition_result
+
+    cfg.validate()
+    seeds = (
+        list(cfg.world_seeds) if cfg.world_seeds is not None else eval_seeds(cfg.seed, cfg.episodes)
+    )
+    try:
+        from deploy.policy import OnnxPolicy
+
+        spec = OnnxPolicy(cfg.model).spec
+    except ImportError:  # pragma: no cover - onnxruntime is part of the deploy layer
+        from mardpg_sim.spec import DEFAULT_SPEC as spec
+    sim_cfg = SimConfig(
+        scene="custom" if cfg.obstacles is not None else cfg.scene, density=float(cfg.density),
+        n_uavs=cfg.uavs, noise_sigma=float(cfg.noise), max_steps=cfg.max_steps,
+        arrival_radius_m=float(cfg.arrival_radius_m), spec=spec, obstacles=cfg.obstacles,
+        starts=cfg.starts, goals=cfg.goals,
+    )  # fmt: skip
+    bcfg = BridgeConfig(sim=sim_cfg, lockstep=not cfg.realtime, base_port=cfg.base_port,
+                        sensor_hz=cfg.sensor_hz, autopilot=cfg.autopilot,
+                        offboard_timeout_s=cfg.offboard_timeout_s, faults=cfg.faults,
+                        fault_seed=cfg.fault_seed)  # fmt: skip
+    log_root = Path(cfg.log_dir)
+    flight_dir = log_root / "flight_logs"
+    old_term = _install_signal_handlers()
+    group = RuntimeGroup()
+    bridge = Bridge(bcfg)
+    records, episodes = [], []
+    ru0_self = resource.getrusage(resource.RUSAGE_SELF)
+    ru0_child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall0 = time.monotonic()
+    flight_s = 0.0
+    try:
+        for e, seed in enumerate(seeds):
+            bridge.open(seed)
+            goals = bridge.goals_ned()
+            stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]
+            for i in range(cfg.uavs):
+                argv = _runtime_argv(
+                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir
+                )
+                group.start(argv, flight_dir / f"{stems[i]}.stderr")
+            bridge.alive_check = group.alive
+            t_fly = time.monotonic()
+            res = bridge.run_realtime() if cfg.realtime else bridge.run_lockstep()
+            flight_s += time.monotonic() - t_fly
+            codes = group.stop()
+            fl = [_flight_summary(flight_dir, s) for s in stems]
+            calc = np.asarray([x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64)
+            rec = EpisodeRecord(seed=int(seed), scene=res.scene, outcome=res.outcome, start_m=res.start_m,
+                                goal_m=res.goal_m, path_length_m=res.path_length_m, steps=res.steps,
+                                episode_return=res.episode_return, calc_ms=calc,
+                                step_dt_s=float(spec.step_dt_s))  # fmt: skip
+            rec.trajectory_m = res.trajectory_m.astype(np.float32)
+            rec.obstacles = res.obstacles
+            rec.bounds_m = res.bounds_m
+            rec.extra = {"vehicle_t_s": res.vehicle_t_s, "vehicle_ned_m": res.vehicle_ned_m,
+                         "episode_t0_s": res.episode_t0_s}  # fmt: skip
+            records.append(rec)
+            episodes.append({
+                "seed": int(seed), "outcome": res.outcome.tolist(), "setup_s": res.setup_s,
+                "wall_s": res.wall_s, "links": res.links, "runtimes": fl, "exit_codes": codes,
+                "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
+            })  # fmt: skip
+            if progress is not None:
+                m = compute_metrics([rec])
+                progress(f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
+                         f"collision {m['collision_rate']:.2f} ({res.wall_s:.1f} s wall)")  # fmt: skip
+    finally:
+        group.stop()
+        bridge.close()
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    wall = time.monotonic() - wall0
+    ru1_self = resource.getrusage(resource.RUSAGE_SELF)
+    ru1_child = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_self = (ru1_self.ru_utime - ru0_self.ru_utime) + (ru1_self.ru_stime - ru0_self.ru_stime)
+    cpu_child = (ru1_child.ru_utime - ru0_child.ru_utime) + (
+        ru1_child.ru_stime - ru0_child.ru_stime
+    )
+    cond = Condition(scene=cfg.scene if cfg.obstacles is None else "custom", density=cfg.density,
+                     uavs=cfg.uavs, noise=cfg.noise, max_steps=cfg.max_steps)  # fmt: skip
+    name = f"hil:{Path(cfg.model).name}"
+    result = condition_result(cond.as_dict(name), records)
+    missed = [
+        f["counts"]["missed_periods"] for ep in episodes for f in ep["runtimes"] if f.get("counts")
+    ]
+    ticks = [f["counts"]["ticks"] for ep in episodes for f in ep["runtimes"] if f.get("counts")]
+    late_p99 = [f["late_us"]["p99"] for ep in episodes for f in ep["runtimes"]
+                if f.get("late_us") and f["late_us"]["p99"] is not None]  # fmt: skip
+    report = {
+        "conditions": [result],
+        "overall": {"policy": name, **compute_metrics(records)},
+        "meta": sweep_meta(
+            command="hil",
+            model=str(cfg.model),
+            seeds=[int(s) for s in seeds],
+            mode="realtime" if cfg.realtime else "lockstep",
+            autopilot=cfg.autopilot,
+            faults=cfg.faults.as_dict(),
+            fault_seed=cfg.fault_seed,
+            sensor_hz=cfg.sensor_hz if cfg.realtime else 1 / spec.step_dt_s,
+            offboard_timeout_s=cfg.offboard_timeout_s,
+            base_port=cfg.base_port,
+        ),  # fmt: skip
+        "hil": {
+            "wall_s": wall,
+            "flight_wall_s": flight_s,
+            "cpu_s": {"bridge": cpu_self, "runtimes": cpu_child},
+            "cpu_util_of_machine": (cpu_self + cpu_child) / max(wall, 1e-9) / (os.cpu_count() or 1),
+            "runtime_missed_periods": int(sum(missed)),
+            "runtime_ticks": int(sum(ticks)),
+            "runtime_late_p99_us_max": max(late_p99) if late_p99 else None,
+            "policy_ticks": int(
+                sum(f.get("policy_ticks", 0) for ep in episodes for f in ep["runtimes"])
+            ),
+            "policy_late_over_50ms": int(
+                sum(f.get("policy_late_over_50ms", 0) for ep in episodes for f in ep["runtimes"])
+            ),
+            "policy_late_p99_us_max": max(
+                (
+                    f["policy_late_p99_us"]
+                    for ep in episodes
+                    for f in ep["runtimes"]
+                    if f.get("policy_late_p99_us") is not None
+                ),
+                default=None,
+            ),  # fmt: skip
+            "episodes": episodes,
+        },
+    }
+    report["_records"] = records
+    return report
+
+
+def write_report(report: dict, path: str | os.PathLike) -> None:
+    out = {k: v for k, v in report.items() if not k.startswith("_")}
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(out, indent=2, default=_json_default))
+    os.replace(tmp, p)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def plot_records(records, out_dir: str | os.PathLike) -> list[Path]:
+    """Top-down trajectory plot per episode (uses mardpg_sim.plots when it exists)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        from mardpg_sim import plots  # the evaluation harness's plots, when present
+
+        fn = getattr(plots, "plot_trajectories", None) or getattr(plots, "trajectory_plot", None)
+    except ImportError:
+        fn = None
+    paths = []
+    for rec in records:
+        p = out / f"hil_seed{rec.seed}.png"
+        if fn is not None:
+            try:
+                fn(rec, p)
+                paths.append(p)
+                continue
+            except TypeError:
+                pass
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(5, 5))
+        for o in rec.obstacles or []:
+            pos = o.get("position", [0, 0, 0])
+            r = (
+                o.get("radius") or max(o.get("half_extents", [0.5, 0.5])[:2])
+                if isinstance(o, dict)
+                else 0.5
+            )
+            ax.add_patch(plt.Circle(pos[:2], float(r or 0.5), color="0.8"))
+        tr = rec.trajectory_m
+        colors = {1: "tab:green", 2: "tab:red", 3: "tab:orange"}
+        for i in range(tr.shape[1]):
+            c = colors.get(int(rec.outcome[i]), "k")
+            ax.plot(tr[:, i, 0], tr[:, i, 1], color=c, lw=1)
+            ax.plot(*rec.start_m[i, :2], "o", color=c, ms=3)
+            ax.plot(*rec.goal_m[i, :2], "*", color=c, ms=6)
+        if rec.bounds_m:
+            (x0, y0, _), (x1, y1, _) = rec.bounds_m
+            ax.set_xlim(x0, x1)
+            ax.set_ylim(y0, y1)
+        ax.set_aspect("equal")
+        ax.set_title(
+            f"HIL seed {rec.seed} (green arrived, red collided, orange trapped)", fontsize=8
+        )
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    return paths

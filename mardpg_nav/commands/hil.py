@@ -1,0 +1,111 @@
+"""``mardpg hil``: PyBullet bridge + N mock autopilots + N runtime processes over UDP MAVLink."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def configure(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        required=True,
+        help="exported ONNX actor (.onnx) or folder (actor.onnx / actor_<i>.onnx)",
+    )
+    p.add_argument(
+        "--uavs",
+        type=int,
+        default=5,
+        help="number of UAVs (one runtime process and one UDP link each)",
+    )
+    p.add_argument("--scene", default="pillars", help="pillars | cylinders | forest | rings | all")
+    p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5]")
+    p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="base seed: world seeds as `mardpg eval` (10**6 + seed*10**4 + k)",
+    )
+    p.add_argument(
+        "--json", default=None, help="write the metrics JSON (same shape as `mardpg eval`) here"
+    )
+    p.add_argument("--plot", default=None, help="folder for top-down trajectory plots")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="sensors and control at real rates with plain `mardpg fly` runtimes (default: lock-step)",
+    )
+    p.add_argument(
+        "--sensor-hz", type=float, default=20.0, help="--realtime: sensor stream rate, Hz"
+    )
+    p.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        default="px4",
+        help="mock autopilot personality",
+    )
+    p.add_argument(
+        "--offboard-timeout",
+        type=float,
+        default=0.5,
+        help="mock autopilot setpoint-loss timeout, s (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)",
+    )
+    p.add_argument(
+        "--base-port", type=int, default=14540, help="UDP port of UAV 0; UAV i uses base + i"
+    )
+    p.add_argument("--max-steps", type=int, default=400, help="time limit, decision steps")
+    p.add_argument(
+        "--log-dir", default="hil_logs", help="folder for flight logs and runtime stderr"
+    )
+    g = p.add_argument_group("faults (on every runtime <-> autopilot link)")
+    g.add_argument(
+        "--drop", type=float, default=0.0, help="packet loss probability, each direction"
+    )
+    g.add_argument(
+        "--delay-ms", type=float, default=0.0, help="one-way latency, ms, each direction"
+    )
+    g.add_argument("--jitter-ms", type=float, default=0.0, help="extra one-way latency U(0, J), ms")
+    g.add_argument("--outage-s", type=float, default=0.0, help="total link outage of this many s")
+    g.add_argument(
+        "--outage-at", type=float, default=3.0, help="episode time at which the outage starts, s"
+    )
+    g.add_argument(
+        "--sensor-dropout",
+        type=float,
+        default=0.0,
+        help="probability a DISTANCE_SENSOR message is lost",
+    )
+    g.add_argument("--fault-seed", type=int, default=0, help="seed of the fault RNG")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from hil.faults import FaultConfig
+    from hil.launcher import HilConfig, plot_records, run_hil, write_report
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    faults = FaultConfig(drop=args.drop, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
+                         outage_s=args.outage_s, outage_at_s=args.outage_at,
+                         sensor_dropout=args.sensor_dropout)  # fmt: skip
+    cfg = HilConfig(model=args.model, uavs=args.uavs, scene=args.scene, density=args.density,
+                    episodes=args.episodes, seed=args.seed, realtime=args.realtime,
+                    sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
+                    fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
+                    offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir)  # fmt: skip
+    rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
+    o, h = rep["overall"], rep["hil"]
+    print(
+        f"hil {rep['meta']['mode']}: {args.uavs} UAVs x {o['episodes']} episodes: success {o['success_rate']:.3f} "
+        f"collision {o['collision_rate']:.3f} trapped {o['trapped_rate']:.3f} | runtime missed periods "
+        f"{h['runtime_missed_periods']}/{h['runtime_ticks']} | CPU {100 * h['cpu_util_of_machine']:.0f}% of "
+        f"machine | wall {h['wall_s']:.1f} s"
+    )
+    if args.json:
+        write_report(rep, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        for p in plot_records(rep["_records"], args.plot):
+            print(f"wrote {p}")
+    return 0

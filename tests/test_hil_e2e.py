@@ -1,0 +1,205 @@
+"""HIL end to end: bridge + mock autopilots + runtime processes over real UDP MAVLink sockets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("onnxruntime")
+pytest.importorskip("torch")
+
+from hil.faults import FaultConfig  # noqa: E402
+from hil.launcher import REPO_ROOT, HilConfig, run_hil  # noqa: E402
+
+
+def _port(offset: int) -> int:
+    """Distinct UDP ports per xdist worker and per test."""
+    w = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    wi = int(w[2:]) if w.startswith("gw") and w[2:].isdigit() else 0
+    return 21000 + 1000 * wi + offset
+
+
+@pytest.fixture(scope="module")
+def goal_seeker(tmp_path_factory) -> str:
+    from hil.models import export_goal_seeker
+
+    return str(export_goal_seeker(tmp_path_factory.mktemp("gs") / "actor.onnx"))
+
+
+@pytest.fixture(scope="module")
+def lstm_actor(tmp_path_factory) -> str:
+    import torch
+
+    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_train.export import export_actors
+    from mardpg_train.networks import Actor
+
+    torch.manual_seed(3)
+    out = tmp_path_factory.mktemp("lstm")
+    export_actors([Actor(DEFAULT_SPEC, hidden_size=32)], out, algo="mardpg", sharing="all",
+                  train_config={"untrained": True}, metrics=None, spec=DEFAULT_SPEC)  # fmt: skip
+    return str(out)
+
+
+def _procs_on_port(port: int) -> list[int]:
+    """PIDs (not zombies) whose command line holds our runtime's udpin port."""
+    pids = []
+    needle = f"udpin:0.0.0.0:{port}".encode()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            if needle in (d / "cmdline").read_bytes() and " Z " not in (d / "stat").read_text():
+                pids.append(int(d.name))
+        except OSError:
+            continue
+    return pids
+
+
+def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
+    n, port = 3, _port(0)
+    rep = run_hil(HilConfig(model=goal_seeker, uavs=n, density=0.0, episodes=1, base_port=port,
+                            log_dir=str(tmp_path)))  # fmt: skip
+    assert rep["overall"]["success_rate"] == 1.0
+    ep = rep["hil"]["episodes"][0]
+    for i, (link, rt) in enumerate(zip(ep["links"], ep["runtimes"], strict=True)):
+        # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR + beacon
+        assert link["packets_sent"] > 28 * 100 and link["bytes_received"] > 0
+        assert link["setpoints_received"] > 100, f"UAV {i} sent too few setpoints"
+        assert rt["final_state"] == "ARRIVED"
+        assert rt["counts"]["received"] > 25 * 100 and rt["counts"]["foreign_sysid"] == 0
+        assert Path(rt["log"]).is_file() and Path(rt["log"]).with_suffix(".csv").is_file()
+    assert all(c == 0 for c in ep["exit_codes"])
+    assert all(not _procs_on_port(port + i) for i in range(n))
+    assert set(rep["overall"]) >= {
+        "success_rate",
+        "collision_rate",
+        "trapped_rate",
+        "path_efficiency",
+    }
+
+
+@pytest.mark.parametrize("model", ["goal_seeker", "lstm_actor"])
+def test_lockstep_parity_with_eval(model, request, tmp_path):
+    """Same policy, same worlds: HIL over MAVLink gives the same per-agent outcomes as MultiUAVSim."""
+    from deploy.policy import OnnxPolicy
+    from mardpg_sim.core import SimConfig
+    from mardpg_sim.evaluation import eval_seeds, evaluate_records
+
+    path = request.getfixturevalue(model)
+    n, eps, dens = (
+        3,
+        (3 if model == "goal_seeker" else 2),
+        (0.05 if model == "goal_seeker" else 0.2),
+    )
+    rep = run_hil(HilConfig(model=path, uavs=n, density=dens, episodes=eps,
+                            base_port=_port(10 if model == "goal_seeker" else 20), log_dir=str(tmp_path)))  # fmt: skip
+    ref = evaluate_records(OnnxPolicy(path), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps))
+    hil_out = np.concatenate([r.outcome for r in rep["_records"]])
+    ref_out = np.concatenate([r.outcome for r in ref])
+    assert abs(np.mean(hil_out == 1) - np.mean(ref_out == 1)) <= 0.03
+    assert (hil_out == ref_out).mean() >= 0.9, (hil_out, ref_out)
+    if model == "goal_seeker":
+        assert 0 < np.mean(ref_out == 1) < 1  # non-trivial worlds
+
+
+@pytest.mark.parametrize(
+    "faults,offset",
+    [
+        (FaultConfig(drop=0.3), 30),
+        (FaultConfig(delay_ms=100, jitter_ms=20), 40),
+        (FaultConfig(sensor_dropout=0.05), 50),
+    ],  # fmt: skip
+    ids=["drop30", "delay100", "sensor_dropout5"],
+)
+def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
+    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(offset),
+                            faults=faults, log_dir=str(tmp_path)))  # fmt: skip
+    ep = rep["hil"]["episodes"][0]
+    fc = [link["faults"] for link in ep["links"]]
+    if faults.drop:
+        assert all(f["up_dropped"] > 0 and f["down_dropped"] > 0 for f in fc)
+    if faults.sensor_dropout:
+        assert all(f["sensor_dropped"] > 0 for f in fc)
+    if faults.delay_ms:
+        assert all(f["down_delivered"] > 0 for f in fc)
+    assert all(Path(rt["log"]).is_file() for rt in ep["runtimes"])  # flight logs survive
+    assert rep["overall"]["success_rate"] == 1.0  # free space: the team still arrives
+
+
+def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path):
+    """2 s outage mid-flight: after the autopilot's setpoint timeout the vehicles hold, then finish."""
+    timeout_s = 0.5
+    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(60),
+                            autopilot="ardupilot", offboard_timeout_s=timeout_s,
+                            faults=FaultConfig(outage_s=2.0, outage_at_s=3.0), log_dir=str(tmp_path)))  # fmt: skip
+    rec = rep["_records"][0]
+    t = rec.extra["vehicle_t_s"] - rec.extra["episode_t0_s"]
+    p = rec.extra["vehicle_ned_m"]
+    held = (t >= 3.0 + timeout_s + 0.15) & (t < 5.0)
+    before = (t >= 2.0) & (t < 3.0)
+    drift = np.linalg.norm(p[held] - p[held][0], axis=-1).max()
+    assert drift < 0.05, f"vehicles moved {drift:.3f} m during the outage"
+    assert np.linalg.norm(p[before][-1] - p[before][0], axis=-1).min() > 3.0  # flying before it
+    blind = np.linalg.norm(p[held][0] - p[t >= 3.0][0], axis=-1).max()
+    assert blind <= 5.0 * (timeout_s + 0.2) + 0.1  # at most v * (timeout + a tick) flown blind
+    ep = rep["hil"]["episodes"][0]
+    assert all("HOLD" in rt["states"] for rt in ep["runtimes"])
+    assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
+    assert rep["overall"]["success_rate"] == 1.0
+
+
+def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
+    """Real rates, unmodified `mardpg fly` runtimes: the team arrives and no period is missed."""
+    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(70),
+                            realtime=True, log_dir=str(tmp_path)))  # fmt: skip
+    assert rep["overall"]["success_rate"] == 1.0
+    ep = rep["hil"]["episodes"][0]
+    assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
+    assert all(link["setpoints_received"] > 50 for link in ep["links"])
+    assert rep["hil"]["runtime_missed_periods"] <= 2
+
+
+@pytest.mark.parametrize(
+    "sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 128 + 15)], ids=["sigint", "sigterm"]
+)
+def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
+    port = _port(80 if sig == signal.SIGINT else 90)
+    cmd = [sys.executable, "-m", "mardpg_nav.cli", "hil", "--model", goal_seeker, "--uavs", "2",
+           "--density", "0", "--realtime", "--base-port", str(port), "--log-dir", str(tmp_path)]  # fmt: skip
+    p = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        t_end = time.monotonic() + 60
+        csvs = []
+        while time.monotonic() < t_end and len(csvs) < 2:
+            time.sleep(0.2)
+            csvs = list((tmp_path / "flight_logs").glob("*.csv"))
+        assert len(csvs) == 2, "runtimes did not start"
+        assert len(_procs_on_port(port)) == 1 and len(_procs_on_port(port + 1)) == 1
+        time.sleep(1.0)
+        p.send_signal(sig)
+        out, _ = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == code, out.decode(errors="replace")[-2000:]
+    assert not _procs_on_port(port) and not _procs_on_port(port + 1)
+    logs = sorted((tmp_path / "flight_logs").glob("*.json"))
+    assert len(logs) == 2 and all(json.loads(f.read_text())["counts"]["ticks"] > 0 for f in logs)
+
+
+def test_cli_bad_input_one_line(goal_seeker, tmp_path):
+    from mardpg_nav.cli import main
+
+    assert main(["hil", "--model", goal_seeker, "--drop", "2", "--log-dir", str(tmp_path)]) == 2
+    assert main(["hil", "--model", str(tmp_path / "nope.onnx")]) == 2
