@@ -1,0 +1,292 @@
+"""``mardpg eval``: any policy on the same seeded worlds, the paper's metrics, tables and plots.
+
+Examples::
+
+    mardpg eval --policy orca3d --scene pillars --density 0.1 --uavs 5 --episodes 250 --json out/orca.json
+    mardpg eval --policy orca3d --policy greedy --sweep table2 --episodes 50 --json out/table2.json
+    mardpg eval --policy onnx_models/mardpg --sweep fig9 --plot out/fig9 --ray local
+    mardpg eval --training-curves runs/mardpg-1 --plot out/fig8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+BASELINE_NAMES = ("orca3d", "greedy")
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("what to evaluate")
+    g.add_argument("--policy", action="append", metavar="POLICY",
+                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy; "
+                        "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
+    g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
+                   help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
+    c = parser.add_argument_group("single condition (defaults: pillars, 0.2, 5 UAVs, σ 0)")
+    c.add_argument("--scene", choices=("pillars", "cylinders", "forest", "rings", "all"), default=None,
+                   help="world family; 'all' draws a family per episode")  # fmt: skip
+    c.add_argument(
+        "--density", type=float, default=None, help="obstacle volume fraction in [0, 0.5]"
+    )
+    c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
+    c.add_argument("--noise", type=float, default=None, help="rangefinder noise σ, m")
+    r = parser.add_argument_group("episodes and execution")
+    r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
+    r.add_argument("--seed", type=int, default=0,
+                   help="base seed S: episode k flies world seed 10**6 + S*10**4 + k")  # fmt: skip
+    r.add_argument("--max-steps", type=int, default=400, help="time limit per episode, steps")
+    r.add_argument(
+        "--workers", type=int, default=None, help="local worker processes (default: all cores)"
+    )
+    r.add_argument("--ray", metavar="ADDRESS", default=None,
+                   help="run the conditions as Ray tasks on this cluster ('local' starts a local Ray)")  # fmt: skip
+    o = parser.add_argument_group("output")
+    o.add_argument(
+        "--json", metavar="FILE", help="write the results JSON here (and FILE's .md table)"
+    )
+    o.add_argument(
+        "--plot", metavar="DIR", help="write PNG plots here (trajectories; fig9 for --sweep fig9)"
+    )
+    o.add_argument(
+        "--plot-episodes", type=int, default=3, help="episodes of trajectories to plot per policy"
+    )
+    o.add_argument(
+        "--from-json", metavar="FILE", help="only plot: re-draw Fig. 9 from a saved sweep JSON"
+    )
+    o.add_argument("--training-curves", nargs="+", metavar="RUN",
+                   help="only plot: training reward curves (Fig. 8) from run folders (CSV or TensorBoard)")  # fmt: skip
+    o.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+# -- policies -----------------------------------------------------------------------------
+
+
+def make_policy(kind: str, path: str | None = None):
+    """Build a policy from its picklable description (runs inside worker processes)."""
+    if kind == "greedy":
+        from mardpg_sim.baselines import GreedyPolicy
+
+        return GreedyPolicy()
+    if kind == "orca3d":
+        from mardpg_sim.baselines.orca import Orca3DPolicy
+
+        return Orca3DPolicy()
+    if kind == "onnx":
+        try:
+            from deploy.policy import OnnxPolicy
+        except ImportError as e:
+            raise ValueError(
+                f"--policy {path}: ONNX policies need deploy.policy.OnnxPolicy ({e})"
+            ) from None
+        return OnnxPolicy(path)
+    if kind == "checkpoint":
+        try:
+            from mardpg_train.checkpoint import load_policy
+        except ImportError as e:
+            raise ValueError(
+                f"--policy {path}: checkpoints need mardpg_train.checkpoint ({e})"
+            ) from None
+        return load_policy(path)
+    raise ValueError(f"unknown policy kind {kind!r}")
+
+
+def describe_policy(arg: str) -> tuple[str, str, str | None]:
+    """``--policy`` value -> (label, kind, path). Raises ValueError naming the input."""
+    if arg in BASELINE_NAMES:
+        return arg, arg, None
+    p = Path(arg)
+    if not p.exists():
+        raise ValueError(
+            f"--policy {arg!r}: no such file or folder, and not one of {', '.join(BASELINE_NAMES)}"
+        )
+    if p.is_dir():
+        if any(p.glob("*.onnx")):
+            return p.name, "onnx", str(p)
+        if any(f.suffix in CHECKPOINT_SUFFIXES for f in p.iterdir()):
+            return p.name, "checkpoint", str(p)
+        raise ValueError(
+            f"--policy {arg!r}: folder holds no actor (*.onnx) and no checkpoint ({', '.join(CHECKPOINT_SUFFIXES)})"
+        )
+    if p.suffix == ".onnx":
+        return p.stem, "onnx", str(p)
+    if p.suffix in CHECKPOINT_SUFFIXES:
+        return p.stem, "checkpoint", str(p)
+    raise ValueError(f"--policy {arg!r}: expected a .onnx file, a model folder, a checkpoint "
+                     f"({', '.join(CHECKPOINT_SUFFIXES)}) or one of {', '.join(BASELINE_NAMES)}")  # fmt: skip
+
+
+def _policy_args(values: list[str] | None) -> list[str]:
+    out: list[str] = []
+    for v in values or []:
+        out += [s.strip() for s in v.split(",") if s.strip()]
+    return out
+
+
+# -- run ----------------------------------------------------------------------------------
+
+
+def _validate(args) -> None:
+    single = {
+        k: getattr(args, k)
+        for k in ("scene", "density", "uavs", "noise")
+        if getattr(args, k) is not None
+    }
+    if args.sweep and single:
+        raise ValueError(
+            f"--sweep {args.sweep} fixes the conditions itself; drop {', '.join('--' + k for k in single)}"
+        )
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.density is not None and not 0.0 <= args.density <= 0.5:
+        raise ValueError(f"--density must be in [0, 0.5], got {args.density}")
+    if args.uavs is not None and args.uavs < 1:
+        raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
+    if args.noise is not None and args.noise < 0:
+        raise ValueError(f"--noise must be >= 0, got {args.noise}")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    if args.ray is not None and args.workers is not None:
+        raise ValueError(
+            "--ray and --workers contradict each other: Ray schedules the tasks itself"
+        )
+    if args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if args.plot_episodes < 0:
+        raise ValueError(f"--plot-episodes must be >= 0, got {args.plot_episodes}")
+    if args.from_json and args.policy:
+        raise ValueError(
+            "--from-json only re-plots a saved sweep; it cannot be combined with --policy"
+        )
+
+
+def run(args) -> int:
+    _validate(args)
+    if args.training_curves or args.from_json:
+        if not args.plot:
+            raise ValueError("--training-curves / --from-json need --plot DIR for the PNG")
+        from mardpg_sim import plots
+
+        if args.training_curves:
+            out = plots.plot_training_curves(
+                args.training_curves, Path(args.plot) / "training_curves.png"
+            )
+            print(f"wrote {out}")
+        if args.from_json:
+            try:
+                report = json.loads(Path(args.from_json).read_text())
+            except (OSError, json.JSONDecodeError) as e:
+                raise ValueError(
+                    f"--from-json {args.from_json}: cannot read a results JSON ({e})"
+                ) from None
+            out = plots.plot_metrics_vs_density(report, Path(args.plot) / "fig9.png")
+            print(f"wrote {out}")
+        if not args.policy:
+            return 0
+    names = _policy_args(args.policy)
+    if not names:
+        raise ValueError(
+            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d or greedy)"
+        )
+    return evaluate_cli(args, names)
+
+
+def evaluate_cli(args, names: list[str]) -> int:
+    import functools
+
+    from mardpg_sim.evaluation import (
+        Condition,
+        check_policy_spec,
+        eval_seeds,
+        evaluate_records,
+        run_sweep,
+        sweep_meta,
+    )
+    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
+
+    factories = {}
+    for arg in names:
+        label, kind, path = describe_policy(arg)
+        if label in factories:
+            raise ValueError(f"--policy {arg!r} given twice (label {label!r})")
+        factory = functools.partial(make_policy, kind, path)
+        probe = factory()  # fail fast in this process: bad file, spec mismatch
+        check_policy_spec(probe, DEFAULT_SPEC)
+        del probe
+        factories[label] = factory
+
+    if args.sweep:
+        conditions = [
+            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps)
+            for c in sweep_conditions(args.sweep)
+        ]
+    else:
+        conditions = [
+            Condition(
+                scene=args.scene or "pillars",
+                density=0.2 if args.density is None else args.density,
+                uavs=5 if args.uavs is None else args.uavs,
+                noise=0.0 if args.noise is None else args.noise,
+                max_steps=args.max_steps,
+            )
+        ]
+    seeds = eval_seeds(args.seed, args.episodes)
+
+    def progress(done: int, total: int) -> None:
+        if not args.quiet:
+            print(
+                f"\r  {done}/{total} tasks",
+                end="" if done < total else "\n",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    report = run_sweep(
+        factories, conditions, seeds, workers=args.workers, ray_address=args.ray, progress=progress
+    )
+    report["meta"] = sweep_meta(
+        command="mardpg eval " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "mardpg eval",
+        sweep=args.sweep,
+        episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        spec_hash=DEFAULT_SPEC.hash(),
+        policies={label: {"kind": f.args[0], "path": f.args[1]} for label, f in factories.items()},
+    )
+    cols = SWEEP_COLUMNS.get(args.sweep, ALL_COLUMNS) if args.sweep else ALL_COLUMNS
+    md = markdown_table(report, cols)
+    print(md)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2) + "\n")
+        md_path = out.with_suffix(".md")
+        title = f"# mardpg eval {args.sweep or 'condition'}: {', '.join(factories)}\n\n"
+        md_path.write_text(title + f"`{report['meta']['command']}`\n\n" + md + "\n")
+        print(f"wrote {out} and {md_path}", file=sys.stderr)
+    if args.plot:
+        from mardpg_sim import plots
+
+        pdir = Path(args.plot)
+        if args.sweep == "fig9":
+            print(
+                f"wrote {plots.plot_metrics_vs_density(report, pdir / 'fig9.png')}", file=sys.stderr
+            )
+        k = min(args.plot_episodes, len(seeds))
+        if k:
+            cond = conditions[0]
+            for label, factory in factories.items():
+                pol = factory()
+                cfg = cond.sim_config(spec=getattr(pol, "spec", None))
+                for rec in evaluate_records(pol, cfg, seeds[:k], keep_trajectories=True):
+                    name = f"traj_{label}_{rec.scene}_d{cond.density:g}_n{cond.uavs}_{rec.seed}.png"
+                    title = (f"{label}: {rec.scene}, density {cond.density:g}, {cond.uavs} UAVs, "
+                             f"seed {rec.seed}")  # fmt: skip
+                    print(
+                        f"wrote {plots.plot_trajectories(rec, pdir / name, title)}", file=sys.stderr
+                    )
+    return 0

@@ -1,0 +1,32 @@
+"""Non-learned controllers evaluated next to the learned policies.
+
+``greedy``: steer straight at the goal (ignores obstacles) — a floor for the metrics.
+``orca3d``: ORCA-3D through the real RVO2-3D library (``jt-pyrvo23d``), see :mod:`.orca`.
+"""
+
+from __future__ import annotations
+
+from .greedy import GreedyPolicy
+
+__all__ = ["GreedyPolicy", "Orca3DPolicy", "make_baseline", "BASELINES"]
+
+BASELINES = ("greedy", "orca3d")
+
+
+def make_baseline(name: str, **kwargs):
+    """Construct a baseline by name (picklable entry point for worker processes)."""
+    if name == "greedy":
+        return GreedyPolicy(**kwargs)
+    if name == "orca3d":
+        from .orca import Orca3DPolicy
+
+        return Orca3DPolicy(**kwargs)
+    raise ValueError(f"unknown baseline {name!r} (expected one of {', '.join(BASELINES)})")
+
+
+def __getattr__(name: str):
+    if name == "Orca3DPolicy":
+        from .orca import Orca3DPolicy
+
+        return Orca3DPolicy
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,150 @@
+"""Paper metrics (Section VI.C) from per-episode records. Pure numpy, no pybullet.
+
+Every rate is *per agent*: an episode with ``n`` UAVs contributes ``n`` outcomes, and
+each agent ends in exactly one of arrived / collided / trapped (the time limit turns
+UAVs still flying into "trapped"), so ``success + collision + trapped = 1``.
+
+=================== =========================================================================
+key                 definition
+=================== =========================================================================
+success_rate        agents that arrived / all agents
+collision_rate      agents that hit an obstacle, the floor/ceiling or another UAV / all agents
+trapped_rate        agents that neither arrived nor collided by the time limit / all agents
+path_efficiency     Σ‖goal − start‖ / Σ flown path length, over *all* agents (paper VI.C e)
+mean_reward         mean over agents of the episode return (sum of that agent's step rewards)
+flight_distance_m   mean flown path length of the agents that arrived, m (``None`` if none)
+flight_time_s       mean flight time (steps × dt) of the agents that arrived, s (``None`` if none)
+calc_time_ms        median and p99 of one UAV's decision time (the policy call only; a batched
+                    call over ``k`` active UAVs counts ``call_time / k`` for each of them), ms
+episodes            number of episodes
+=================== =========================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Same values as mardpg_sim.core.EVENT_* (checked by a test); repeated here so this module
+# stays importable without pybullet.
+ARRIVED, COLLIDED, TRAPPED = 1, 2, 3
+
+METRIC_KEYS = (
+    "episodes",
+    "success_rate",
+    "collision_rate",
+    "trapped_rate",
+    "path_efficiency",
+    "mean_reward",
+    "flight_distance_m",
+    "flight_time_s",
+    "calc_time_ms",
+)
+CONDITION_KEYS = ("policy", "scene", "density", "uavs", "noise")
+
+
+@dataclass
+class EpisodeRecord:
+    """What one evaluated episode leaves behind. Shapes use ``n`` = number of UAVs."""
+
+    seed: int
+    scene: str
+    outcome: np.ndarray
+    """(n,) int8 final event per agent: 1 arrived, 2 collided, 3 trapped."""
+    start_m: np.ndarray
+    """(n, 3) start positions, world frame."""
+    goal_m: np.ndarray
+    """(n, 3) goal positions, world frame."""
+    path_length_m: np.ndarray
+    """(n,) flown path length."""
+    steps: np.ndarray
+    """(n,) decision steps each agent flew before it finished."""
+    episode_return: np.ndarray
+    """(n,) sum of each agent's step rewards."""
+    calc_ms: np.ndarray
+    """(k,) per-UAV decision times of this episode, ms (one entry per active UAV per step)."""
+    step_dt_s: float = 0.1
+    trajectory_m: np.ndarray | None = None
+    """(T + 1, n, 3) positions after reset and after every step (only when kept)."""
+    obstacles: list[dict] | None = None
+    bounds_m: tuple | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_uavs(self) -> int:
+        return int(self.outcome.shape[0])
+
+    def light(self) -> EpisodeRecord:
+        """A copy without the trajectory and obstacles (cheap to ship between processes)."""
+        return EpisodeRecord(
+            self.seed, self.scene, self.outcome, self.start_m, self.goal_m, self.path_length_m,
+            self.steps, self.episode_return, self.calc_ms, self.step_dt_s,
+        )  # fmt: skip
+
+
+def _none_if_nan(x: float) -> float | None:
+    return None if (x is None or not math.isfinite(x)) else float(x)
+
+
+def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
+    """Metrics of a set of episodes (one condition, or several pooled) — keys :data:`METRIC_KEYS`.
+
+    Raises ValueError on an empty set or an agent whose outcome is not arrived/collided/trapped.
+    """
+    records = list(records)
+    if not records:
+        raise ValueError("no episodes to compute metrics from")
+    outcome = np.concatenate([np.asarray(r.outcome, dtype=np.int64) for r in records])
+    bad = ~np.isin(outcome, (ARRIVED, COLLIDED, TRAPPED))
+    if bad.any():
+        raise ValueError(
+            f"{int(bad.sum())} agent(s) have no final outcome (values {sorted(set(outcome[bad]))}); "
+            "an evaluated episode must run until every agent has finished"
+        )
+    straight = np.concatenate(
+        [np.linalg.norm(np.asarray(r.goal_m) - np.asarray(r.start_m), axis=-1) for r in records]
+    )
+    path = np.concatenate([np.asarray(r.path_length_m, dtype=np.float64) for r in records])
+    ret = np.concatenate([np.asarray(r.episode_return, dtype=np.float64) for r in records])
+    time_s = np.concatenate([np.asarray(r.steps, dtype=np.float64) * r.step_dt_s for r in records])
+    calc = np.concatenate([np.asarray(r.calc_ms, dtype=np.float64).ravel() for r in records])
+    n = outcome.size
+    arrived = outcome == ARRIVED
+    total_path = float(path.sum())
+    return {
+        "episodes": len(records),
+        "success_rate": float(arrived.sum() / n),
+        "collision_rate": float((outcome == COLLIDED).sum() / n),
+        "trapped_rate": float((outcome == TRAPPED).sum() / n),
+        "path_efficiency": _none_if_nan(
+            float(straight.sum()) / total_path if total_path > 0 else math.nan
+        ),
+        "mean_reward": float(ret.mean()),
+        "flight_distance_m": _none_if_nan(
+            float(path[arrived].mean()) if arrived.any() else math.nan
+        ),
+        "flight_time_s": _none_if_nan(float(time_s[arrived].mean()) if arrived.any() else math.nan),
+        "calc_time_ms": {
+            "median": _none_if_nan(float(np.median(calc)) if calc.size else math.nan),
+            "p99": _none_if_nan(float(np.percentile(calc, 99)) if calc.size else math.nan),
+        },
+    }
+
+
+def condition_result(condition: dict, records: Sequence[EpisodeRecord]) -> dict:
+    """One entry of the JSON ``conditions`` list: the condition's keys, then the metrics."""
+    out = {k: condition[k] for k in CONDITION_KEYS}
+    out.update(compute_metrics(records))
+    return out
+
+
+def without_timing(result: dict) -> dict:
+    """A metrics dict (or a whole report) minus ``calc_time_ms``, the one non-deterministic metric."""
+    if isinstance(result, dict):
+        return {k: without_timing(v) for k, v in result.items() if k != "calc_time_ms"}
+    if isinstance(result, list):
+        return [without_timing(v) for v in result]
+    return result

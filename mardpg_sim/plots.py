@@ -1,0 +1,302 @@
+"""Headless PNG plots: trajectories (Figs. 7/11), metrics vs density (Fig. 9), training curves (Fig. 8).
+
+matplotlib is imported lazily with the Agg backend, so importing this module costs nothing.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import ARRIVED, COLLIDED, TRAPPED, EpisodeRecord
+
+OUTCOME_COLOURS = {ARRIVED: "tab:green", COLLIDED: "tab:red", TRAPPED: "tab:orange", 0: "tab:gray"}
+OUTCOME_LABELS = {ARRIVED: "arrived", COLLIDED: "collided", TRAPPED: "trapped", 0: "flying"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _box_corners(o: dict) -> np.ndarray:
+    from .geometry import quat_xyzw_to_matrix
+
+    h = np.asarray(o["half_extents"], dtype=float)
+    signs = np.array(
+        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float
+    )
+    R = quat_xyzw_to_matrix(np.asarray(o["orientation"], dtype=float))
+    return (signs * h) @ R.T + np.asarray(o["position"], dtype=float)
+
+
+def _draw_obstacles_top(ax, obstacles: list[dict]) -> None:
+    from matplotlib.patches import Circle, Polygon
+
+    from .geometry import quat_xyzw_to_matrix
+
+    style = dict(facecolor="0.75", edgecolor="0.45", lw=0.5, zorder=1)
+    for o in obstacles:
+        c = np.asarray(o["position"], dtype=float)
+        s = o["shape"]
+        if s == "box":
+            pts = _box_corners(o)[:, :2]
+            hull = pts[[0, 2, 6, 4]]  # bottom face corners in order
+            ax.add_patch(Polygon(hull, closed=True, **style))
+        elif s in ("cylinder", "sphere"):
+            ax.add_patch(Circle(c[:2], o["radius"], alpha=0.6 if s == "sphere" else 1.0, **style))
+        elif s == "torus":
+            R = quat_xyzw_to_matrix(np.asarray(o["orientation"], dtype=float))
+            u = np.linspace(0, 2 * np.pi, 48)
+            ring = np.stack([np.cos(u), np.sin(u), 0 * u], -1) * o["major_radius"]
+            w = ring @ R.T + c
+            ax.plot(
+                w[:, 0],
+                w[:, 1],
+                color="0.45",
+                lw=max(0.5, 2 * o["minor_radius"]),
+                alpha=0.7,
+                zorder=1,
+            )
+
+
+def _draw_obstacles_3d(ax, obstacles: list[dict], max_obstacles: int = 400) -> None:
+    from .geometry import quat_xyzw_to_matrix
+
+    for o in obstacles[:max_obstacles]:
+        c = np.asarray(o["position"], dtype=float)
+        R = quat_xyzw_to_matrix(np.asarray(o.get("orientation", (0, 0, 0, 1)), dtype=float))
+        s = o["shape"]
+        if s == "box":
+            k = _box_corners(o)
+            for a, b in (
+                (0, 1),
+                (2, 3),
+                (4, 5),
+                (6, 7),
+                (0, 2),
+                (1, 3),
+                (4, 6),
+                (5, 7),
+                (0, 4),
+                (1, 5),
+                (2, 6),
+                (3, 7),
+            ):
+                ax.plot(*k[[a, b]].T, color="0.55", lw=0.4)
+        elif s == "cylinder":
+            u = np.linspace(0, 2 * np.pi, 16)
+            for z in (-0.5 * o["height"], 0.5 * o["height"]):
+                ring = (
+                    np.stack(
+                        [o["radius"] * np.cos(u), o["radius"] * np.sin(u), np.full_like(u, z)], -1
+                    )
+                    @ R.T
+                    + c
+                )
+                ax.plot(*ring.T, color="0.55", lw=0.4)
+        elif s == "sphere":
+            u = np.linspace(0, 2 * np.pi, 16)
+            for plane in ((0, 1), (0, 2)):
+                ring = np.zeros((u.size, 3))
+                ring[:, plane[0]] = o["radius"] * np.cos(u)
+                ring[:, plane[1]] = o["radius"] * np.sin(u)
+                ax.plot(*(ring + c).T, color="0.55", lw=0.4)
+        elif s == "torus":
+            u = np.linspace(0, 2 * np.pi, 32)
+            ring = np.stack([np.cos(u), np.sin(u), 0 * u], -1) * o["major_radius"] @ R.T + c
+            ax.plot(*ring.T, color="0.45", lw=1.0)
+
+
+def plot_trajectories(
+    record: EpisodeRecord, path: str | os.PathLike, title: str | None = None
+) -> Path:
+    """Top view and 3-D view of one episode: obstacles, paths coloured by outcome, starts/goals."""
+    if record.trajectory_m is None or record.obstacles is None:
+        raise ValueError(
+            "plot_trajectories needs a record with trajectory_m and obstacles (keep_trajectories=True)"
+        )
+    plt = _plt()
+    from matplotlib.lines import Line2D
+
+    traj = np.asarray(record.trajectory_m)
+    fig = plt.figure(figsize=(12, 5.5))
+    ax1 = fig.add_subplot(1, 2, 1)
+    ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+    _draw_obstacles_top(ax1, record.obstacles)
+    _draw_obstacles_3d(ax2, record.obstacles)
+    for i in range(record.n_uavs):
+        end = int(record.steps[i]) + 1
+        p = traj[:end, i]
+        col = OUTCOME_COLOURS.get(int(record.outcome[i]), "k")
+        ax1.plot(p[:, 0], p[:, 1], color=col, lw=1.5, zorder=3)
+        ax2.plot(p[:, 0], p[:, 1], p[:, 2], color=col, lw=1.5)
+        if int(record.outcome[i]) == COLLIDED:
+            ax1.plot(*p[-1, :2], "x", color=col, ms=8, mew=2, zorder=4)
+    st, gl = np.asarray(record.start_m), np.asarray(record.goal_m)
+    for ax, dims in ((ax1, 2), (ax2, 3)):
+        ax.scatter(*st[:, :dims].T, marker="o", s=30, c="tab:blue", zorder=5)
+        ax.scatter(*gl[:, :dims].T, marker="*", s=80, c="gold", edgecolors="k", zorder=5)
+    if record.bounds_m is not None:
+        lo, hi = record.bounds_m
+        ax1.set_xlim(lo[0], hi[0])
+        ax1.set_ylim(lo[1], hi[1])
+        ax2.set_xlim(lo[0], hi[0])
+        ax2.set_ylim(lo[1], hi[1])
+        ax2.set_zlim(lo[2], hi[2])
+    ax1.set_aspect("equal")
+    ax1.set_xlabel("x east (m)")
+    ax1.set_ylabel("y north (m)")
+    ax2.set_xlabel("x (m)")
+    ax2.set_ylabel("y (m)")
+    ax2.set_zlabel("z (m)")
+    handles = [
+        Line2D([], [], color=OUTCOME_COLOURS[k], lw=2, label=OUTCOME_LABELS[k])
+        for k in (ARRIVED, COLLIDED, TRAPPED)
+    ]
+    handles += [Line2D([], [], marker="o", ls="", color="tab:blue", label="start"),
+                Line2D([], [], marker="*", ls="", color="gold", mec="k", ms=10, label="goal")]  # fmt: skip
+    ax1.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.8)
+    fig.suptitle(title or f"{record.scene}, seed {record.seed}")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+FIG9_PANELS = (
+    ("success_rate", "(a) success rate"),
+    ("trapped_rate", "(b) trapped rate"),
+    ("collision_rate", "(c) collision rate"),
+    ("path_efficiency", "(d) path efficiency"),
+)
+
+
+def plot_metrics_vs_density(report: dict, path: str | os.PathLike) -> Path:
+    """Fig. 9 from a sweep report: four panels, one line per (policy, scene), x = density."""
+    plt = _plt()
+    rows = report["conditions"]
+    if not rows:
+        raise ValueError("the report has no conditions to plot")
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
+    keys = sorted({(r["policy"], r["scene"]) for r in rows})
+    styles = ["-", "--", ":", "-."]
+    policies = sorted({k[0] for k in keys})
+    scenes = sorted({k[1] for k in keys})
+    for ax, (metric, title) in zip(axes.ravel(), FIG9_PANELS, strict=True):
+        for pol, scene in keys:
+            pts = sorted(
+                (r["density"], r[metric])
+                for r in rows
+                if r["policy"] == pol and r["scene"] == scene
+            )
+            xs = [p[0] for p in pts]
+            ys = [np.nan if p[1] is None else 100 * p[1] for p in pts]
+            ax.plot(xs, ys, styles[policies.index(pol) % 4], marker="o", ms=4,
+                    color=f"C{scenes.index(scene)}", label=f"{pol} / {scene}")  # fmt: skip
+        ax.set_title(title)
+        ax.set_xlabel("obstacle density")
+        ax.set_ylabel("%")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+_X_NAMES = ("episode", "global_step", "step", "iteration", "update", "env_steps")
+
+
+def read_training_scalars(
+    run_dir: str | os.PathLike, tag_filter: str = "reward"
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Scalar series whose name contains ``tag_filter`` from a training run folder.
+
+    Reads every ``*.csv`` (header row; the x column is the first of episode/global_step/step/
+    iteration present, else the row index) and, when tensorboard is installed, every
+    TensorBoard event file. Returns ``{name: (x, y)}``.
+    """
+    run = Path(run_dir)
+    if not run.exists():
+        raise FileNotFoundError(f"training run folder {str(run)!r} does not exist")
+    series: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for f in sorted(run.rglob("*.csv")):
+        with open(f, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            continue
+        cols = list(rows[0].keys())
+        xname = next((c for c in _X_NAMES if c in cols), None)
+        for c in cols:
+            if c == xname or tag_filter not in c.lower():
+                continue
+            xs, ys = [], []
+            for k, r in enumerate(rows):
+                try:
+                    y = float(r[c])
+                    x = float(r[xname]) if xname else float(k)
+                except (TypeError, ValueError):
+                    continue
+                xs.append(x)
+                ys.append(y)
+            if ys:
+                series[f"{f.stem}/{c}"] = (np.asarray(xs), np.asarray(ys))
+    events = sorted(run.rglob("events.out.tfevents.*"))
+    if events:
+        try:
+            from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+        except ImportError:
+            EventAccumulator = None
+        for ev in events if EventAccumulator else []:
+            acc = EventAccumulator(str(ev), size_guidance={"scalars": 0})
+            acc.Reload()
+            for tag in acc.Tags().get("scalars", []):
+                if tag_filter in tag.lower():
+                    sc = acc.Scalars(tag)
+                    series[tag] = (
+                        np.asarray([s.step for s in sc], float),
+                        np.asarray([s.value for s in sc], float),
+                    )
+    return series
+
+
+def plot_training_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike,
+                         tag_filter: str = "reward", smooth: int = 10) -> Path:  # fmt: skip
+    """Fig. 8: reward vs episode for one or more training runs (moving average of ``smooth``)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    n = 0
+    for run in run_dirs:
+        for name, (x, y) in read_training_scalars(run, tag_filter).items():
+            k = max(1, min(int(smooth), len(y)))
+            ys = np.convolve(y, np.ones(k) / k, mode="valid")
+            ax.plot(x[k - 1 :], ys, label=f"{Path(run).name}: {name}")
+            n += 1
+    if n == 0:
+        plt.close(fig)
+        raise ValueError(
+            f"no scalar containing {tag_filter!r} found in {', '.join(map(str, run_dirs))}"
+        )
+    ax.set_xlabel("episode / step")
+    ax.set_ylabel(tag_filter)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

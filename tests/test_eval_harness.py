@@ -1,0 +1,148 @@
+"""The evaluation harness over the real simulator: baselines, determinism, JSON, CLI, Ray."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import pytest
+
+pytest.importorskip("pybullet")
+
+from mardpg_nav.cli import main  # noqa: E402
+from mardpg_nav.commands.eval import make_policy  # noqa: E402
+from mardpg_sim.baselines import GreedyPolicy  # noqa: E402
+from mardpg_sim.core import SimConfig  # noqa: E402
+from mardpg_sim.evaluation import (  # noqa: E402
+    EVAL_SEED_BASE,
+    Condition,
+    eval_seeds,
+    evaluate,
+    run_sweep,
+)
+from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
+
+CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise"] + list(METRIC_KEYS)
+
+
+def _check_metrics(m: dict) -> None:
+    for k in METRIC_KEYS:
+        assert k in m, k
+    assert set(m["calc_time_ms"]) == {"median", "p99"}
+    assert m["success_rate"] + m["collision_rate"] + m["trapped_rate"] == pytest.approx(1.0)
+
+
+def test_greedy_succeeds_in_an_empty_world():
+    m = evaluate(
+        GreedyPolicy(), SimConfig(scene="pillars", density=0.0, n_uavs=5), eval_seeds(0, 3)
+    )
+    assert m["success_rate"] == 1.0 and m["collision_rate"] == 0.0
+    assert set(CONDITION_KEYS) <= set(m)
+    _check_metrics(m)
+
+
+def test_greedy_collides_in_a_wall_world():
+    wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
+            "half_extents": [0.5, 40.0, 30.0]}  # fmt: skip
+    starts = tuple((20.0, 20.0 + 10 * i, 30.0) for i in range(3))
+    goals = tuple((60.0, 20.0 + 10 * i, 30.0) for i in range(3))
+    cfg = SimConfig(scene="custom", n_uavs=3, obstacles=(wall,), starts=starts, goals=goals)
+    m = evaluate(GreedyPolicy(), cfg, [1])
+    assert m["collision_rate"] == 1.0
+
+
+def test_seed_scheme_is_disjoint_from_training_seeds():
+    s = eval_seeds(3, 5)
+    assert s[0] == EVAL_SEED_BASE + 3 * 10**4 and len(set(s)) == 5
+    assert min(s) >= EVAL_SEED_BASE
+    with pytest.raises(ValueError, match="episodes"):
+        eval_seeds(0, 0)
+
+
+def test_same_seed_same_metrics_however_the_work_is_split():
+    pols = {
+        "greedy": functools.partial(make_policy, "greedy"),
+        "orca3d": functools.partial(make_policy, "orca3d"),
+    }
+    conds = [Condition("pillars", 0.1, 3, 0.0, 60), Condition("rings", 0.1, 2, 0.1, 60)]
+    seeds = eval_seeds(1, 3)
+    a = run_sweep(pols, conds, seeds, workers=1)
+    b = run_sweep(pols, conds, seeds, workers=2, chunk_episodes=1)
+    assert without_timing(a) == without_timing(b)
+    assert [(r["policy"], r["scene"]) for r in a["conditions"]] == [
+        ("greedy", "pillars"), ("orca3d", "pillars"), ("greedy", "rings"), ("orca3d", "rings")]  # fmt: skip
+    assert set(a["overall"]) == {"greedy", "orca3d"}
+    for r in a["conditions"]:
+        assert list(r)[: len(CONDITION_KEYS)] == CONDITION_KEYS
+        _check_metrics(r)
+
+
+def test_local_and_ray_sweeps_agree():
+    pytest.importorskip("ray")
+    pols = {"greedy": functools.partial(make_policy, "greedy")}
+    conds = [Condition("pillars", 0.1, 2, 0.0, 40)]
+    seeds = eval_seeds(2, 2)
+    local = run_sweep(pols, conds, seeds, workers=1)
+    ray = run_sweep(pols, conds, seeds, ray_address="local")
+    assert without_timing(local) == without_timing(ray)
+
+
+def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--policy", "greedy", "--scene", "pillars", "--density", "0.1", "--uavs", "2",
+               "--episodes", "2", "--max-steps", "50", "--workers", "1", "--json", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    assert set(rep) >= {"conditions", "overall", "meta"}
+    (cond,) = rep["conditions"]
+    assert list(cond)[: len(CONDITION_KEYS)] == CONDITION_KEYS
+    assert cond["policy"] == "greedy" and cond["episodes"] == 2 and cond["uavs"] == 2
+    _check_metrics(rep["overall"])
+    assert rep["overall"]["policy"] == "greedy"
+    assert "| greedy |" in capsys.readouterr().out
+    assert out.with_suffix(".md").read_text().count("| pillars |") == 1
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--policy", "nope/missing.onnx"], "nope/missing.onnx"),
+        (["--policy", "magic"], "'magic'"),
+        (["--policy", "greedy", "--episodes", "0"], "--episodes"),
+        (["--policy", "greedy", "--sweep", "table1", "--density", "0.3"], "--density"),
+        (["--policy", "greedy", "--density", "0.9"], "--density"),
+        (["--policy", "greedy", "--ray", "local", "--workers", "2"], "--ray"),
+    ],
+)
+def test_bad_input_is_one_clear_line(argv, needle, capsys):
+    rc = main(["eval", *argv])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and needle in err[0] and err[0].startswith("mardpg eval: error:")
+
+
+def test_policy_with_another_spec_is_rejected(tmp_path, monkeypatch, capsys):
+    from mardpg_nav.commands import eval as ev
+    from mardpg_sim.spec import Spec
+
+    class Other(GreedyPolicy):
+        def __init__(self):
+            super().__init__(Spec(range_max_m=20.0))
+
+    monkeypatch.setattr(ev, "make_policy", lambda kind, path=None: Other())
+    rc = main(["eval", "--policy", "greedy", "--episodes", "1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "spec" in err and len(err.strip().splitlines()) == 1
+
+
+def test_folder_and_file_descriptions(tmp_path):
+    from mardpg_nav.commands.eval import describe_policy
+
+    (tmp_path / "m").mkdir()
+    (tmp_path / "m" / "actor.onnx").write_bytes(b"")
+    assert describe_policy(str(tmp_path / "m")) == ("m", "onnx", str(tmp_path / "m"))
+    (tmp_path / "c.pt").write_bytes(b"")
+    assert describe_policy(str(tmp_path / "c.pt"))[1] == "checkpoint"
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no actor"):
+        describe_policy(str(tmp_path / "empty"))

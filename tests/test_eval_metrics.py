@@ -1,0 +1,103 @@
+"""Metrics on hand-built episodes with known outcomes (no simulator needed)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mardpg_sim.metrics import (
+    ARRIVED,
+    COLLIDED,
+    METRIC_KEYS,
+    TRAPPED,
+    EpisodeRecord,
+    compute_metrics,
+    condition_result,
+    without_timing,
+)
+
+
+def _episode(outcome, start, goal, path, steps, ret, calc=(1.0, 2.0, 3.0)):
+    return EpisodeRecord(
+        seed=0, scene="custom", outcome=np.array(outcome, dtype=np.int8),
+        start_m=np.array(start, dtype=float), goal_m=np.array(goal, dtype=float),
+        path_length_m=np.array(path, dtype=float), steps=np.array(steps), episode_return=np.array(ret, dtype=float),
+        calc_ms=np.array(calc, dtype=float), step_dt_s=0.1,
+    )  # fmt: skip
+
+
+def test_one_arrives_one_collides_one_trapped():
+    # agent 0 flies a 3-4-5 detour (path 14 for a straight 10), 1 collides after 2 m, 2 times out
+    rec = _episode(
+        [ARRIVED, COLLIDED, TRAPPED],
+        start=[[0, 0, 0], [0, 10, 0], [0, 20, 0]],
+        goal=[[10, 0, 0], [10, 10, 0], [10, 20, 0]],
+        path=[14.0, 2.0, 200.0],
+        steps=[28, 4, 400],
+        ret=[30.0, -3.0, -12.0],
+    )
+    m = compute_metrics([rec])
+    assert set(m) == set(METRIC_KEYS)
+    assert m["success_rate"] == pytest.approx(1 / 3)
+    assert m["collision_rate"] == pytest.approx(1 / 3)
+    assert m["trapped_rate"] == pytest.approx(1 / 3)
+    assert m["success_rate"] + m["collision_rate"] + m["trapped_rate"] == pytest.approx(1.0)
+    assert m["path_efficiency"] == pytest.approx(30.0 / 216.0)  # all agents, paper VI.C e)
+    assert m["mean_reward"] == pytest.approx(5.0)
+    assert m["flight_distance_m"] == pytest.approx(14.0)  # arrived agents only
+    assert m["flight_time_s"] == pytest.approx(2.8)
+    assert m["calc_time_ms"]["median"] == pytest.approx(2.0)
+    assert m["episodes"] == 1
+
+
+def test_known_detour_path_efficiency():
+    # straight 10 m, flown around a square obstacle: 5 + 5·√2 + ... = two legs of a right isosceles triangle
+    leg = 5 * math.sqrt(2)
+    rec = _episode([ARRIVED], [[0, 0, 0]], [[10, 0, 0]], [2 * leg], [29], [1.0])
+    assert compute_metrics([rec])["path_efficiency"] == pytest.approx(10 / (2 * leg))
+
+
+def test_pooling_is_per_agent_not_per_episode():
+    a = _episode([ARRIVED], [[0, 0, 0]], [[10, 0, 0]], [10], [20], [1.0])
+    b = _episode([COLLIDED] * 3, [[0, 0, 0]] * 3, [[10, 0, 0]] * 3, [1, 1, 1], [2, 2, 2], [0.0] * 3)
+    m = compute_metrics([a, b])
+    assert m["success_rate"] == pytest.approx(0.25)
+    assert m["collision_rate"] == pytest.approx(0.75)
+    assert m["episodes"] == 2
+
+
+def test_no_arrivals_gives_null_flight_metrics_and_valid_json():
+    import json
+
+    rec = _episode([COLLIDED, TRAPPED], [[0, 0, 0]] * 2, [[5, 0, 0]] * 2, [1, 1], [1, 1], [0, 0])
+    m = compute_metrics([rec])
+    assert m["flight_distance_m"] is None and m["flight_time_s"] is None
+    json.loads(json.dumps(m, allow_nan=False))
+
+
+def test_unfinished_agent_and_empty_input_are_errors():
+    rec = _episode([0, ARRIVED], [[0, 0, 0]] * 2, [[5, 0, 0]] * 2, [1, 5], [1, 10], [0, 0])
+    with pytest.raises(ValueError, match="no final outcome"):
+        compute_metrics([rec])
+    with pytest.raises(ValueError, match="no episodes"):
+        compute_metrics([])
+
+
+def test_condition_result_shape_and_without_timing():
+    rec = _episode([ARRIVED], [[0, 0, 0]], [[10, 0, 0]], [10], [20], [1.0])
+    cond = {"policy": "greedy", "scene": "pillars", "density": 0.1, "uavs": 1, "noise": 0.0}
+    r = condition_result(cond, [rec])
+    assert list(r)[:5] == ["policy", "scene", "density", "uavs", "noise"]
+    assert set(r["calc_time_ms"]) == {"median", "p99"}
+    assert "calc_time_ms" not in without_timing({"conditions": [r], "overall": r})["overall"]
+
+
+def test_event_codes_match_the_simulator():
+    core = pytest.importorskip("mardpg_sim.core")
+    assert (core.EVENT_ARRIVED, core.EVENT_COLLIDED, core.EVENT_TRAPPED) == (
+        ARRIVED,
+        COLLIDED,
+        TRAPPED,
+    )

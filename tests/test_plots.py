@@ -1,0 +1,75 @@
+"""Plots are produced headless and are non-empty PNGs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("matplotlib")
+pytest.importorskip("pybullet")
+
+from mardpg_sim import plots  # noqa: E402
+from mardpg_sim.baselines import GreedyPolicy  # noqa: E402
+from mardpg_sim.core import SimConfig  # noqa: E402
+from mardpg_sim.evaluation import eval_seeds, evaluate_records  # noqa: E402
+
+PNG = b"\x89PNG"
+
+
+def _is_png(path) -> bool:
+    return path.exists() and path.stat().st_size > 5000 and path.read_bytes()[:4] == PNG
+
+
+@pytest.mark.parametrize("scene", ["pillars", "rings", "forest"])
+def test_trajectory_plot(tmp_path, scene):
+    cfg = SimConfig(scene=scene, density=0.1, n_uavs=3, max_steps=40)
+    rec = evaluate_records(GreedyPolicy(), cfg, eval_seeds(0, 1), keep_trajectories=True)[0]
+    assert rec.trajectory_m.shape == (int(rec.steps.max()) + 1, 3, 3)
+    assert _is_png(plots.plot_trajectories(rec, tmp_path / f"{scene}.png"))
+
+
+def test_trajectory_plot_needs_a_trajectory(tmp_path):
+    cfg = SimConfig(scene="pillars", density=0.0, n_uavs=1, max_steps=5)
+    rec = evaluate_records(GreedyPolicy(), cfg, [1])[0]
+    with pytest.raises(ValueError, match="trajectory"):
+        plots.plot_trajectories(rec, tmp_path / "x.png")
+
+
+def test_metrics_vs_density_plot(tmp_path):
+    rows = []
+    for pol in ("greedy", "orca3d"):
+        for d in (0.1, 0.3, 0.5):
+            rows.append({"policy": pol, "scene": "pillars", "density": d, "success_rate": 1 - d,
+                         "trapped_rate": d / 2, "collision_rate": d / 2, "path_efficiency": None if d == 0.5 else 0.8})  # fmt: skip
+    assert _is_png(plots.plot_metrics_vs_density({"conditions": rows}, tmp_path / "fig9.png"))
+
+
+def test_training_curves_from_csv_and_tensorboard(tmp_path):
+    run = tmp_path / "run1"
+    run.mkdir()
+    lines = ["episode,episode_reward,actor_loss"] + [
+        f"{i},{np.sin(i / 10):.4f},{i}" for i in range(100)
+    ]
+    (run / "progress.csv").write_text("\n".join(lines) + "\n")
+    series = plots.read_training_scalars(run)
+    assert (
+        list(series) == ["progress/episode_reward"]
+        and series["progress/episode_reward"][0][-1] == 99
+    )
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except Exception:
+        SummaryWriter = None
+    if SummaryWriter is not None:
+        tb = tmp_path / "run2"
+        w = SummaryWriter(str(tb))
+        for i in range(50):
+            w.add_scalar("train/reward", float(i), i)
+        w.close()
+        assert "train/reward" in plots.read_training_scalars(tb)
+        runs = [run, tb]
+    else:
+        runs = [run]
+    assert _is_png(plots.plot_training_curves(runs, tmp_path / "fig8.png"))
+    with pytest.raises(ValueError, match="no scalar"):
+        plots.plot_training_curves([run], tmp_path / "none.png", tag_filter="nothing")
