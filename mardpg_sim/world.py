@@ -218,6 +218,27 @@ def generate_obstacles(
     return obstacles, filled / total
 
 
+def _quiet_client() -> bullet_client.BulletClient:
+    """A DIRECT BulletClient without the C library's ``argv[0]=`` line on stdout."""
+    import os
+    import sys
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return bullet_client.BulletClient(connection_mode=p.DIRECT)
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        return bullet_client.BulletClient(connection_mode=p.DIRECT)
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
 class World:
     """One PyBullet world: static obstacles + floor/ceiling + one sphere body per UAV."""
 
@@ -244,7 +265,7 @@ class World:
         self.n_uavs = len(self.starts)
         self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
         self.obstacle_set = ObstacleSet(obstacles)
-        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        self.client = _quiet_client()
         self._build()
 
     @classmethod
