@@ -91,3 +91,167 @@ class Actor(nn.Module):
         if state is None:
             return act.squeeze(1), h, c
         return act.squeeze(1), state[0], state[1]
+
+
+class ActorGroup(nn.Module):
+    """The actors of a team: ``k`` :class:`Actor` modules, UAV ``i`` uses actor ``i % k``.
+
+    sharing = ``lower`` (paper V.C): one :class:`ObsEncoder` shared by all actors, a
+    per-agent LSTM core and head (k = n_agents); ``full``: one actor for every UAV
+    (k = 1, any team size); ``none``: k = n_agents independent actors.
+
+    Vectorised over agents: agents that map to the same actor are folded into the batch.
+    """
+
+    def __init__(
+        self,
+        spec: Spec,
+        n_agents: int,
+        sharing: str = "lower",
+        hidden_size: int = 64,
+        recurrent: bool = True,
+        conv_channels: int = 8,
+        enc_dim: int = 8,
+    ):
+        super().__init__()
+        if sharing not in ("lower", "full", "none"):
+            raise ValueError(f"unknown sharing {sharing!r}; expected lower, full or none")
+        self.spec = spec
+        self.n_agents = n_agents
+        self.sharing = sharing
+        self.recurrent = recurrent
+        self.hidden_size = hidden_size
+        k = 1 if sharing == "full" else n_agents
+        shared = ObsEncoder(spec, conv_channels, enc_dim) if sharing == "lower" else None
+        self.actors = nn.ModuleList(
+            Actor(spec, hidden_size, recurrent, shared or ObsEncoder(spec, conv_channels, enc_dim))
+            for _ in range(k)
+        )
+
+    @property
+    def k(self) -> int:
+        return len(self.actors)
+
+    def groups(self, n: int) -> list[tuple[int, list[int]]]:
+        """[(actor index, agent indices)] for a team of ``n`` UAVs."""
+        return [(j, list(range(j, n, self.k))) for j in range(min(self.k, n))]
+
+    def initial_state(self, batch: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        z = torch.zeros(batch, n, self.hidden_size)
+        return z, z.clone()
+
+    def forward(
+        self, obs: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """obs (B, T, n, obs_dim), state (h, c) each (B, n, H) -> action (B, T, n, 2), state."""
+        b, t, n, _ = obs.shape
+        out = obs.new_empty(b, t, n, self.spec.act_dim)
+        if self.recurrent and state is None:
+            state = self.initial_state(b, n)
+        h_new = c_new = None
+        if self.recurrent:
+            h_new, c_new = torch.empty_like(state[0]), torch.empty_like(state[1])
+        for j, idx in self.groups(n):
+            m = len(idx)
+            o = obs[:, :, idx].permute(0, 2, 1, 3).reshape(b * m, t, -1)
+            st = None
+            if self.recurrent:
+                h = state[0][:, idx].reshape(1, b * m, -1)
+                c = state[1][:, idx].reshape(1, b * m, -1)
+                st = (h, c)
+            a, st = self.actors[j](o, st)
+            out[:, :, idx] = a.reshape(b, m, t, -1).permute(0, 2, 1, 3)
+            if self.recurrent:
+                h_new[:, idx] = st[0].reshape(b, m, -1)
+                c_new[:, idx] = st[1].reshape(b, m, -1)
+        return out, ((h_new, c_new) if self.recurrent else None)
+
+    def step(self, obs: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None):
+        """obs (B, n, obs_dim) one step -> action (B, n, 2), state."""
+        a, state = self.forward(obs.unsqueeze(1), state)
+        return a.squeeze(1), state
+
+
+class Critic(nn.Module):
+    """Q network (paper V.B): encoded observations and actions -> FC -> LSTM (or FC) -> Q.
+
+    centralized: one trunk sees all ``n`` agents' observations (and previous actions),
+    the head sees all current actions and gives ``Q_i`` for every agent ``i`` (the
+    paper's shared centralized critic, one output per agent). Local (Ind-RDPG): the
+    same network on one agent's own observation and action, agents folded into the batch.
+
+    The trunk carries the history ``h_t = (o_1, a_1, ..., a_{t-1}, o_t)`` (Algorithm 1):
+    its input at step t is ``[enc(o_t), a_{t-1}]``; the current action joins after the
+    LSTM, so ``Q(h_{t+1}, a'_{t+1})`` of the target (13) comes from the same pass.
+    Shapes: trunk z (B, T, G, H) with G = 1 (centralized) or n (local); Q (B, T, n).
+    """
+
+    def __init__(
+        self,
+        spec: Spec,
+        n_agents: int,
+        centralized: bool = True,
+        recurrent: bool = True,
+        hidden_size: int = 128,
+        conv_channels: int = 8,
+        enc_dim: int = 8,
+    ):
+        super().__init__()
+        self.spec = spec
+        self.n_agents = n_agents
+        self.centralized = centralized
+        self.recurrent = recurrent
+        self.hidden_size = hidden_size
+        self.encoder = ObsEncoder(spec, conv_channels, enc_dim)
+        n_in = n_agents if centralized else 1
+        self.n_in = n_in
+        per_agent = self.encoder.out_dim + (spec.act_dim if recurrent else 0)
+        self.fc = nn.Sequential(nn.Linear(n_in * per_agent, hidden_size), nn.ReLU())
+        if recurrent:
+            self.core = nn.LSTM(hidden_size, hidden_size, batch_first=True)
+        else:
+            self.core = nn.Sequential(nn.Linear(hidden_size, hidden_size), nn.ReLU())
+        n_out = n_agents if centralized else 1
+        self.head = nn.Sequential(
+            nn.Linear(hidden_size + n_in * spec.act_dim, hidden_size),
+            nn.ReLU(),
+            nn.Linear(hidden_size, n_out),
+        )
+
+    def trunk(self, obs: torch.Tensor, prev_act: torch.Tensor | None = None) -> torch.Tensor:
+        """obs (B, T, n, obs_dim), prev_act (B, T, n, 2) -> z (B, T, G, H). Zero initial state."""
+        b, t, n, _ = obs.shape
+        if self.centralized and n != self.n_agents:
+            raise ValueError(f"centralized critic was built for {self.n_agents} agents, got {n}")
+        x = self.encoder(obs)
+        if self.recurrent:
+            x = torch.cat([x, prev_act], dim=-1)
+        if self.centralized:
+            x = x.reshape(b, t, 1, -1)
+        g = x.shape[2]
+        x = self.fc(x.permute(0, 2, 1, 3).reshape(b * g, t, -1))
+        if self.recurrent:
+            x, _ = self.core(x)
+        else:
+            x = self.core(x)
+        return x.reshape(b, g, t, -1).permute(0, 2, 1, 3)
+
+    def q(self, z: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """z (..., G, H), act (..., n, 2) -> Q (..., n): each agent's Q for the given joint action."""
+        if self.centralized:
+            a = act.reshape(*act.shape[:-2], 1, -1)
+            return self.head(torch.cat([z, a], dim=-1)).squeeze(-2)
+        return self.head(torch.cat([z.expand(*act.shape[:-1], z.shape[-1]), act], -1)).squeeze(-1)
+
+    def q_policy(self, z: torch.Tensor, act: torch.Tensor, act_pi: torch.Tensor) -> torch.Tensor:
+        """Q_i with agent i's action replaced by its policy action, others from ``act`` (eq. 11).
+
+        z (B, T, G, H), act/act_pi (B, T, n, 2) -> (B, T, n). Gradients flow into ``act_pi``.
+        """
+        if not self.centralized:
+            return self.q(z, act_pi)
+        n = act.shape[-2]
+        eye = torch.eye(n, dtype=act.dtype, device=act.device).view(n, 1, 1, n, 1)
+        variants = act.unsqueeze(0) * (1 - eye) + act_pi.unsqueeze(0) * eye  # (n, B, T, n, 2)
+        q = self.q(z.unsqueeze(0).expand(n, *z.shape), variants)  # (n, B, T, n)
+        return torch.diagonal(q, dim1=0, dim2=-1)  # (B, T, n)

@@ -1,0 +1,115 @@
+"""Checkpoints: atomic writes, resume state, and the actor loaders other layers use.
+
+A run folder holds ``config.json``, ``checkpoint.pt`` (the latest full state: learner,
+collector, counters; its replay lives beside it in ``replay-<updates>.npz``) and
+``best.pt`` (actors + metadata of the best evaluation). Every file is written to a
+temporary name, fsynced and renamed, so a kill at any moment leaves the previous
+checkpoint intact; the replay file is written before the checkpoint that names it.
+
+:func:`load_actors` reads either file and returns the actors and their metadata (algo,
+sharing, spec JSON, train config, eval metrics) — ``mardpg export`` and ``mardpg eval``
+call it (via :func:`load_policy`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from mardpg_sim.spec import Spec
+
+from .networks import ActorGroup
+
+FORMAT = "mardpg-train-checkpoint/1"
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    try:  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY)
+        os.fsync(fd)
+        os.close(fd)
+    except OSError:
+        pass
+
+
+def actors_meta(cfg, spec: Spec, eval_metrics: dict | None, counters: dict) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "algo": cfg.algo,
+        "sharing": cfg.sharing,
+        "recurrent": cfg.recurrent,
+        "centralized": cfg.centralized,
+        "n_agents": cfg.uavs,
+        "hidden_size": cfg.actor_hidden,
+        "conv_channels": cfg.conv_channels,
+        "enc_dim": cfg.enc_dim,
+        "spec_json": spec.to_json(),
+        "spec_hash": spec.hash(),
+        "train_config": cfg.to_dict(),
+        "eval": eval_metrics,
+        **counters,
+    }
+
+
+def resolve(path: str | os.PathLike) -> Path:
+    """A checkpoint file, or a run folder (its best.pt, else checkpoint.pt)."""
+    p = Path(path)
+    if p.is_dir():
+        for name in ("best.pt", "checkpoint.pt"):
+            if (p / name).is_file():
+                return p / name
+        raise FileNotFoundError(f"run folder {p} has no best.pt or checkpoint.pt")
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {p} does not exist")
+    return p
+
+
+def _load(path: Path) -> dict[str, Any]:
+    try:
+        d = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"checkpoint {path} cannot be read: {type(e).__name__}: {e}") from None
+    if not isinstance(d, dict) or d.get("meta", {}).get("format") != FORMAT:
+        raise ValueError(f"{path} is not a mardpg_train checkpoint ({FORMAT})")
+    return d
+
+
+def build_group(meta: dict[str, Any]) -> ActorGroup:
+    spec = Spec.from_json(meta["spec_json"])
+    return ActorGroup(
+        spec, meta["n_agents"], meta["sharing"], meta["hidden_size"], meta["recurrent"],
+        meta["conv_channels"], meta["enc_dim"],
+    )  # fmt: skip
+
+
+def load_actors(path: str | os.PathLike):
+    """``(actors: list[Actor], meta: dict)`` from a checkpoint file or run folder.
+
+    UAV ``i`` of a team is flown by ``actors[i % len(actors)]``. With ``sharing='lower'``
+    the actors share one encoder module (exporting each actor exports the encoder too).
+    """
+    p = resolve(path)
+    d = _load(p)
+    meta = d["meta"]
+    group = build_group(meta)
+    group.load_state_dict(d["actors"])
+    group.eval()
+    return list(group.actors), dict(meta, path=str(p))
+
+
+def load_policy(path: str | os.PathLike, name: str | None = None):
+    """A :class:`~mardpg_train.policy.TorchPolicy` from a checkpoint file or run folder."""
+    from .policy import TorchPolicy
+
+    actors, meta = load_actors(path)
+    return TorchPolicy(actors, name=name or meta["algo"])

@@ -1,0 +1,292 @@
+"""Experience collection for the learner: K worlds in worker processes, episodes out.
+
+Built on :class:`mardpg_sim.core.MultiUAVSim` rather than ``mardpg_sim.collector`` because
+the learner needs three things a generic collector does not give it:
+
+- **seeds the trainer owns**: episode ``j`` of world ``e`` uses world seed
+  ``(seed * 1_000_003 + j * K + e) % 10**6`` — always below the evaluation seeds (10^6+);
+- **the final observation** of a finished episode (time-limit truncation bootstraps from it);
+- **exact resume**: a world in the middle of an episode is restored by resetting its seed
+  and replaying the actions taken so far (the simulator is deterministic given both).
+
+Each worker process owns some worlds, a copy of the actors (refreshed every round from
+the learner's snapshot), its exploration-noise RNG and the open episodes; it runs the whole
+round (inference, noise, stepping, episode assembly) and ships finished episodes back, so
+the learner's process never competes with collection for the GIL. Workers ignore SIGINT:
+the trainer handles it and checkpoints.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import signal
+from typing import Any
+
+import numpy as np
+
+EVAL_SEED_FLOOR = 1_000_000
+
+
+def episode_seed(seed: int, episode: int, env: int, n_envs: int) -> int:
+    return int((seed * 1_000_003 + episode * n_envs + env) % EVAL_SEED_FLOOR)
+
+
+class CollectorCore:
+    """The worlds of one worker, a copy of the actors, the noise RNG and the open episodes.
+
+    Runs inside a worker process (or in the trainer's process with ``n_workers=0``): the
+    whole round — inference, noise, stepping, episode assembly — happens here, so the
+    learner's process never competes with collection for the GIL.
+    """
+
+    def __init__(self, cfg_dict: dict, sim_config, envs: list[int], n_envs: int, worker: int):
+        import torch
+
+        from mardpg_sim.core import MultiUAVSim
+
+        from .config import TrainConfig
+        from .networks import ActorGroup
+
+        self._torch = torch
+        cfg = TrainConfig.from_dict(cfg_dict)
+        self.cfg = cfg
+        self.envs = list(envs)
+        self.n_envs = n_envs
+        self.k = len(self.envs)
+        self.n = cfg.uavs
+        self.policy = ActorGroup(
+            sim_config.spec, cfg.uavs, cfg.sharing, cfg.actor_hidden, cfg.recurrent,
+            cfg.conv_channels, cfg.enc_dim,
+        ).requires_grad_(False)  # fmt: skip
+        self.recurrent = cfg.recurrent
+        self.hs = cfg.actor_hidden if cfg.recurrent else 0
+        self.rng = np.random.default_rng([cfg.seed, 3, worker])
+        self.sims = [MultiUAVSim(sim_config) for _ in self.envs]
+        self.ep_idx = np.zeros(self.k, np.int64)
+        self.obs = np.stack([s.reset(self.seed_of(i)) for i, s in enumerate(self.sims)])
+        self.h = np.zeros((self.k, self.n, self.hs), np.float32)
+        self.c = np.zeros((self.k, self.n, self.hs), np.float32)
+        self.active = np.ones((self.k, self.n), bool)
+        self.bufs = [self._empty(i) for i in range(self.k)]
+        self.env_steps = 0
+
+    def seed_of(self, i: int, episode: int | None = None) -> int:
+        ep = int(self.ep_idx[i]) if episode is None else episode
+        return episode_seed(self.cfg.seed, ep, self.envs[i], self.n_envs)
+
+    def _empty(self, i: int) -> dict[str, list]:
+        return {"obs": [self.obs[i].copy()], "act": [], "rew": [], "term": [], "active": [],
+                "h": [], "c": [], "event": []}  # fmt: skip
+
+    def collect(self, vec_steps: int, sigma: float, actor_state: dict | None):
+        """Step every world ``vec_steps`` times. Returns (episodes, per-episode stats, env_steps)."""
+        from .replay import Episode
+
+        torch = self._torch
+        if actor_state is not None:
+            self.policy.load_state_dict(actor_state)
+        episodes, stats = [], []
+        for _ in range(vec_steps):
+            with torch.inference_mode():
+                o = torch.from_numpy(self.obs)
+                st = (
+                    (torch.from_numpy(self.h), torch.from_numpy(self.c)) if self.recurrent else None
+                )
+                a, st = self.policy.step(o, st)
+                a = a.numpy().astype(np.float64)
+            if sigma > 0:
+                a = a + self.rng.normal(0.0, sigma, size=a.shape)
+            a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
+            if self.recurrent:
+                h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
+            for i, sim in enumerate(self.sims):
+                o2, r, ev, done = sim.step(a[i])
+                b = self.bufs[i]
+                b["act"].append(a[i])
+                b["rew"].append(r.astype(np.float32))
+                b["term"].append((ev == 1) | (ev == 2))
+                b["active"].append(self.active[i].copy())
+                b["event"].append(ev)
+                if self.recurrent:
+                    b["h"].append(self.h[i].copy())
+                    b["c"].append(self.c[i].copy())
+                    self.h[i], self.c[i] = h2[i], c2[i]
+                b["obs"].append(o2)
+                self.active[i] = ~done
+                self.obs[i] = o2
+                if not sim.all_done:
+                    continue
+                ep = Episode(
+                    np.stack(b["obs"]), np.stack(b["act"]), np.stack(b["rew"]),
+                    np.stack(b["term"]), np.stack(b["active"]),
+                    np.stack(b["h"]) if self.recurrent else None,
+                    np.stack(b["c"]) if self.recurrent else None,
+                )  # fmt: skip
+                episodes.append(ep)
+                stats.append({"seed": self.seed_of(i), "env": self.envs[i], "length": len(b["act"]),
+                              "return": float(ep.rew.sum(0).mean()),
+                              "outcome": np.stack(b["event"]).max(0)})  # fmt: skip
+                self.ep_idx[i] += 1
+                self.obs[i] = sim.reset(self.seed_of(i))
+                self.h[i] = 0.0
+                self.c[i] = 0.0
+                self.active[i] = True
+                self.bufs[i] = self._empty(i)
+            self.env_steps += self.k
+        return episodes, stats, self.env_steps
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "envs": list(self.envs), "ep_idx": self.ep_idx.copy(), "obs": self.obs.copy(),
+            "h": self.h.copy(), "c": self.c.copy(), "active": self.active.copy(),
+            "env_steps": self.env_steps, "rng": self.rng.bit_generator.state,
+            "bufs": [{k: [np.asarray(x) for x in v] for k, v in b.items()} for b in self.bufs],
+        }  # fmt: skip
+
+    def load_state_dict(self, d: dict[str, Any]) -> bool:
+        """Restore: reset each world to its episode seed and replay the actions taken so far."""
+        if list(d["envs"]) != self.envs:
+            raise ValueError("resume: collector worlds are split differently (n_envs/n_workers)")
+        self.ep_idx = np.asarray(d["ep_idx"]).copy()
+        self.h, self.c = d["h"].copy(), d["c"].copy()
+        self.active = d["active"].copy()
+        self.env_steps = int(d["env_steps"])
+        self.rng.bit_generator.state = d["rng"]
+        self.bufs = [{k: list(v) for k, v in b.items()} for b in d["bufs"]]
+        for i, sim in enumerate(self.sims):
+            o = sim.reset(self.seed_of(i))
+            for a in self.bufs[i]["act"]:
+                o, *_ = sim.step(a)
+            self.obs[i] = o
+        return bool(np.array_equal(self.obs, d["obs"]))
+
+    def close(self) -> None:
+        for s in self.sims:
+            s.close()
+        self.sims = []
+
+
+def _worker(conn, args) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # pybullet prints a line per world on the C stdout; keep the trainer's terminal clean
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    import torch
+
+    torch.set_num_threads(1)
+    core = None
+    try:
+        core = CollectorCore(*args)
+        conn.send(("ok", None))
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "close":
+                break
+            try:
+                conn.send(("ok", getattr(core, cmd)(*arg)))
+            except Exception as e:  # noqa: BLE001 - shipped back to the driver
+                conn.send(("error", f"{type(e).__name__}: {e}"))
+    except Exception as e:  # noqa: BLE001
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        if core is not None:
+            core.close()
+        conn.close()
+
+
+class Collector:
+    """K worlds over ``n_workers`` processes (0 = in this process, no overlap with learning).
+
+    ``start(vec_steps, sigma, actors)`` ships a snapshot of the actors and returns at once;
+    ``wait()`` gathers (episodes, stats) in world order. Between the two the trainer learns.
+    """
+
+    def __init__(self, cfg, sim_config):
+        self.n_envs = cfg.n_envs
+        self.n_workers = cfg.n_workers
+        self.env_steps = 0
+        nw = max(1, cfg.n_workers)
+        bounds = np.linspace(0, cfg.n_envs, nw + 1).astype(int)
+        splits = [list(range(int(a), int(b))) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        self._local: CollectorCore | None = None
+        self._conns: list = []
+        self._procs: list = []
+        self._pending: tuple | None = None
+        if cfg.n_workers == 0:
+            self._local = CollectorCore(cfg.to_dict(), sim_config, splits[0], cfg.n_envs, 0)
+            return
+        ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
+        for w, envs in enumerate(splits):
+            parent, child = ctx.Pipe()
+            args = (cfg.to_dict(), sim_config, envs, cfg.n_envs, w)
+            p = ctx.Process(target=_worker, args=(child, args), daemon=True, name=f"collector-{w}")
+            p.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(p)
+        for c in self._conns:
+            self._recv(c)
+
+    @staticmethod
+    def _recv(conn):
+        try:
+            status, res = conn.recv()
+        except EOFError:
+            raise RuntimeError("collector worker died") from None
+        if status != "ok":
+            raise RuntimeError(f"collector worker failed: {res}")
+        return res
+
+    def _call_all(self, cmd: str, args: list[tuple]) -> list:
+        if self._local is not None:
+            return [getattr(self._local, cmd)(*args[0])]
+        for c, a in zip(self._conns, args, strict=True):
+            c.send((cmd, a))
+        return [self._recv(c) for c in self._conns]
+
+    def start(self, vec_steps: int, sigma: float, actors) -> None:
+        state = {k: v.detach().clone() for k, v in actors.state_dict().items()}
+        if self._local is not None:
+            self._pending = ("local", self._local.collect(vec_steps, sigma, state))
+            return
+        for c in self._conns:
+            c.send(("collect", (vec_steps, sigma, state)))
+        self._pending = ("remote", None)
+
+    def wait(self) -> tuple[list, list[dict]]:
+        kind, res = self._pending
+        self._pending = None
+        results = [res] if kind == "local" else [self._recv(c) for c in self._conns]
+        episodes, stats = [], []
+        for eps, st, _ in results:
+            episodes.extend(eps)
+            stats.extend(st)
+        self.env_steps = sum(r[2] for r in results)
+        return episodes, stats
+
+    def state_dict(self) -> list[dict]:
+        return self._call_all("state_dict", [()] * max(1, len(self._conns)))
+
+    def load_state_dict(self, states: list[dict]) -> None:
+        if len(states) != max(1, len(self._conns)):
+            raise ValueError("resume: the checkpoint was made with a different n_workers")
+        ok = self._call_all("load_state_dict", [(s,) for s in states])
+        if not all(ok):
+            raise ValueError("resume: the restored worlds do not reproduce the saved observations")
+        self.env_steps = sum(int(s["env_steps"]) for s in states)
+
+    def close(self) -> None:
+        if self._local is not None:
+            self._local.close()
+            self._local = None
+        for c in self._conns:
+            try:
+                c.send(("close", ()))
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self._procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self._conns, self._procs = [], []

@@ -1,0 +1,193 @@
+"""Training configuration: one dataclass for the three algorithms.
+
+Every field's ``help`` metadata becomes its ``mardpg train --help`` text, and the
+resolved config is saved as ``config.json`` in the run folder. The algorithm is a
+preset over three switches of the one learner (recurrent, centralized critic,
+actor sharing); see :data:`ALGOS`.
+
+Where a value differs from the paper (Section VI.A) the help says why; the
+measurements behind those choices are in ``docs/TRAINING.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+ALGOS: dict[str, dict[str, Any]] = {
+    # recurrent actor+critic, centralized critic on all agents, lower layers shared
+    "mardpg": {"recurrent": True, "centralized": True},
+    # feed-forward actor+critic, centralized critic
+    "maddpg": {"recurrent": False, "centralized": True},
+    # Ind-RDPG: recurrent, critic on own obs/action only, one shared policy
+    "rdpg": {"recurrent": True, "centralized": False},
+}
+SHARING = ("lower", "full", "none")
+SCENES = ("pillars", "cylinders", "forest", "rings", "all")
+
+
+def _f(default: Any, help: str, **kw: Any) -> Any:  # noqa: A002 - mirrors argparse
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    """Resolved configuration of one training run."""
+
+    algo: str = _f("mardpg", "algorithm: mardpg | maddpg | rdpg", choices=tuple(ALGOS))
+    # --- world
+    scene: str = _f("pillars", "scene family (all = random family per episode)", choices=SCENES)
+    uavs: int = _f(5, "UAVs per world (= agents of the centralized critic)")
+    density: float = _f(0.2, "obstacle density (occupied volume fraction)")
+    max_steps: int = _f(400, "episode time limit, steps (remaining agents become trapped)")
+    noise_sigma: float = _f(0.0, "rangefinder noise sigma, m")
+    arrival_bonus: float = _f(
+        10.0, "terminal reward on arrival (RewardConfig extra, paper: none; see TRAINING.md)"
+    )
+    collision_penalty: float = _f(
+        -10.0,
+        "terminal reward on collision, <= 0 (RewardConfig extra, paper: none; see TRAINING.md)",
+    )
+    # --- budget
+    seed: int = _f(0, "seed of worlds, exploration noise, network init and replay sampling")
+    total_steps: int = _f(
+        3_000_000, "budget of collected env steps (one world step = all its UAVs)"
+    )
+    wall_minutes: float = _f(60.0, "wall-clock budget, minutes (0 = none); counts across resumes")
+    # --- collection
+    n_envs: int = _f(8, "worlds stepped in lockstep by the collector")
+    n_workers: int = _f(1, "collector worker processes (0 = in-process, no overlap with learning)")
+    # --- networks
+    actor_hidden: int = _f(64, "actor LSTM / MLP width")
+    critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
+    conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
+    enc_dim: int = _f(8, "width of the [theta, phi] and xi encoders (paper: 8)")
+    sharing: str = _f(
+        "lower",
+        "actor parameter sharing: lower = shared encoder, per-agent LSTM+head (paper); "
+        "full = one actor for any number of UAVs; none = independent actors. rdpg forces full",
+        choices=SHARING,
+    )
+    # --- learner
+    lr_actor: float = _f(1e-3, "actor Adam learning rate (paper 0.01 diverges, see TRAINING.md)")
+    lr_critic: float = _f(1e-3, "critic Adam learning rate (paper 0.01 diverges, see TRAINING.md)")
+    gamma: float = _f(0.99, "discount factor (paper)")
+    tau: float = _f(0.05, "soft target update rate (paper 0.01: Q lags returns, see TRAINING.md)")
+    batch_size: int = _f(
+        64, "minibatch, sequences (paper 128; 64 x 40 is 4.5x faster than 128 x 80)"
+    )
+    window: int = _f(40, "trained steps per sequence, BPTT length (paper LSTM time step: 80)")
+    burn_in: int = _f(10, "steps before the window that only warm up the LSTM state")
+    buffer_capacity: int = _f(100_000, "replay capacity, env steps (paper: 1e5)")
+    learning_starts: int = _f(5_000, "env steps collected before the first update")
+    update_every: int = _f(100, "env steps collected per round (paper: 100)")
+    updates_per_round: int = _f(1, "learner updates per round")
+    grad_clip: float = _f(1.0, "gradient norm clip (0 = none)")
+    # --- exploration
+    noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
+    noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
+    noise_decay_steps: int = _f(500_000, "env steps of linear sigma decay")
+    # --- evaluation, logging, checkpoints
+    eval_every: int = _f(250, "updates between evaluations (0 = never)")
+    eval_episodes: int = _f(8, "held-out worlds per evaluation")
+    eval_seed: int = _f(1, "base seed of the held-out evaluation worlds (10**6 + base*10**4 + k)")
+    checkpoint_every: int = _f(1000, "updates between checkpoints")
+    log_every: int = _f(20, "updates between loss logs")
+    torch_threads: int = _f(
+        1, "torch intra-op threads of the learner (1: the collector has the other core)"
+    )
+    run_dir: str = _f("", "run folder (default runs/<algo>-<scene>-<seed>-<time>)")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def recurrent(self) -> bool:
+        return bool(ALGOS[self.algo]["recurrent"])
+
+    @property
+    def centralized(self) -> bool:
+        return bool(ALGOS[self.algo]["centralized"])
+
+    @property
+    def n_actors(self) -> int:
+        """Actor modules: 1 with full sharing, else one per UAV."""
+        return 1 if self.sharing == "full" else self.uavs
+
+    def validate(self) -> TrainConfig:
+        """Raise ValueError with one sentence on an impossible configuration; return self."""
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algorithm {self.algo!r}; expected one of {sorted(ALGOS)}")
+        if self.scene not in SCENES:
+            raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
+        if self.sharing not in SHARING:
+            raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
+        if self.algo == "rdpg" and self.sharing != "full":
+            raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
+        positive = (
+            "uavs", "max_steps", "n_envs", "actor_hidden", "critic_hidden", "conv_channels",
+            "enc_dim", "batch_size", "window", "buffer_capacity", "update_every",
+            "updates_per_round", "total_steps", "eval_episodes", "checkpoint_every", "log_every",
+            "torch_threads",
+        )  # fmt: skip
+        for name in positive:
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("burn_in", "learning_starts", "noise_decay_steps", "eval_every", "n_workers"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.density < 1.0:
+            raise ValueError(f"density must lie in [0, 1), got {self.density}")
+        if not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"gamma and tau must lie in (0, 1], got {self.gamma}, {self.tau}")
+        if self.lr_actor <= 0 or self.lr_critic <= 0:
+            raise ValueError("learning rates must be > 0")
+        if self.buffer_capacity < self.max_steps:
+            raise ValueError(
+                f"buffer_capacity={self.buffer_capacity} must hold at least one episode "
+                f"of max_steps={self.max_steps}"
+            )
+        if self.n_workers > self.n_envs:
+            raise ValueError(f"n_workers={self.n_workers} exceeds n_envs={self.n_envs}")
+        for name in ("noise_start", "noise_end", "noise_sigma", "wall_minutes", "grad_clip"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.collision_penalty > 0:
+            raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")
+        return self
+
+    # --------------------------------------------------------------- (de)serialise
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"train config has unknown fields {sorted(unknown)}")
+        return cls(**d)
+
+    def sim_config(self, n_uavs: int | None = None):
+        """The simulator's SimConfig for this run (imports pybullet lazily)."""
+        from mardpg_sim.core import RewardConfig, SimConfig
+
+        reward = RewardConfig(
+            arrival_bonus=self.arrival_bonus, collision_penalty=self.collision_penalty
+        )
+        return SimConfig(
+            scene=self.scene,
+            density=self.density,
+            n_uavs=self.uavs if n_uavs is None else n_uavs,
+            noise_sigma=self.noise_sigma,
+            max_steps=self.max_steps,
+            reward=reward,
+        )
+
+
+def help_of(f: dataclasses.Field) -> str:
+    return str(f.metadata.get("help", f.name))

@@ -1,0 +1,147 @@
+"""The one off-policy learner behind MARDPG, MADDPG and RDPG (paper Algorithm 1, eqs (11)-(13)).
+
+Switches (from :class:`~mardpg_train.config.TrainConfig`): ``recurrent`` (LSTM actor
+and critic with BPTT, or feed-forward), ``centralized`` (one critic over all agents'
+observations and actions with a ``Q_i`` per agent, or a local critic on each agent's
+own observation/action), ``sharing`` (how much of the actors is shared).
+
+One update on a batch of windows:
+
+1. target ``y_{i,t} = r_{i,t} + γ (1 - term_{i,t}) Q'_i(h_{t+1}, μ'(h_{1..N,t+1}))`` (13);
+2. critic: masked mean of ``(Q_i(h_t, a_t) - y_{i,t})^2`` over flying agents and trained
+   (non burn-in) steps, BPTT through the window (12);
+3. actor: ``-Q_i(h_t, a_1..μ_i(h_{i,t})..a_N)`` (11), other agents' actions from the replay
+   as in MADDPG; the critic trunk (the expensive LSTM) is reused from step 2, only the
+   cheap head is re-evaluated per agent;
+4. soft target updates with τ.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mardpg_sim.spec import DEFAULT_SPEC, Spec
+
+from .config import TrainConfig
+from .networks import ActorGroup, Critic
+from .replay import Batch
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for pt, ps in zip(target.parameters(), source.parameters(), strict=True):
+            pt.lerp_(ps, tau)
+
+
+class Learner:
+    """Actors, critic, their targets and optimizers; :meth:`update` does one gradient step."""
+
+    def __init__(self, cfg: TrainConfig, spec: Spec = DEFAULT_SPEC, seed: int | None = None):
+        cfg.validate()
+        self.cfg = cfg
+        self.spec = spec
+        seed = cfg.seed if seed is None else seed
+        torch.manual_seed(seed)  # network init only; sampling uses self.rng
+        self.actors = ActorGroup(
+            spec,
+            cfg.uavs,
+            cfg.sharing,
+            cfg.actor_hidden,
+            cfg.recurrent,
+            cfg.conv_channels,
+            cfg.enc_dim,
+        )
+        self.critic = Critic(
+            spec,
+            cfg.uavs,
+            cfg.centralized,
+            cfg.recurrent,
+            cfg.critic_hidden,
+            cfg.conv_channels,
+            cfg.enc_dim,
+        )
+        self.actors_targ = copy.deepcopy(self.actors).requires_grad_(False)
+        self.critic_targ = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.rng = np.random.default_rng([seed, 2])  # replay sampling
+        self.n_updates = 0
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.cfg
+        w = batch.act.shape[1]
+        state = (batch.h0, batch.c0) if cfg.recurrent else None
+        valid = batch.valid * batch.loss_mask.unsqueeze(-1)
+
+        with torch.no_grad():
+            a_next, _ = self.actors_targ(batch.obs, state)  # (B, W+1, n, 2)
+            a_next = a_next[:, 1:] * batch.next_active.unsqueeze(-1)
+            z_targ = self.critic_targ.trunk(batch.obs, batch.prev_act)  # (B, W+1, G, H)
+            q_next = self.critic_targ.q(z_targ[:, 1:], a_next)  # (B, W, n)
+            y = batch.rew + cfg.gamma * (1.0 - batch.term) * q_next
+
+        z = self.critic.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
+        q = self.critic.q(z, batch.act)
+        critic_loss = _masked_mean((q - y) ** 2, valid)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+        self.critic_opt.step()
+
+        a_pi, _ = self.actors(batch.obs[:, :w], state)
+        self.critic.requires_grad_(False)
+        q_pi = self.critic.q_policy(z.detach(), batch.act, a_pi)
+        self.critic.requires_grad_(True)
+        actor_loss = -_masked_mean(q_pi, valid)
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        if cfg.grad_clip > 0:
+            nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
+        self.actor_opt.step()
+
+        soft_update(self.critic_targ, self.critic, cfg.tau)
+        soft_update(self.actors_targ, self.actors, cfg.tau)
+        self.n_updates += 1
+        with torch.no_grad():
+            q_mean = _masked_mean(q, valid)
+        return {
+            "critic_loss": float(critic_loss.detach()),
+            "actor_loss": float(actor_loss.detach()),
+            "q_mean": float(q_mean),
+            "target_mean": float(_masked_mean(y, valid)),
+        }
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actors": self.actors.state_dict(),
+            "critic": self.critic.state_dict(),
+            "actors_targ": self.actors_targ.state_dict(),
+            "critic_targ": self.critic_targ.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        d = copy.deepcopy(d)  # optimizers would otherwise share state tensors with the source
+        self.actors.load_state_dict(d["actors"])
+        self.critic.load_state_dict(d["critic"])
+        self.actors_targ.load_state_dict(d["actors_targ"])
+        self.critic_targ.load_state_dict(d["critic_targ"])
+        self.actor_opt.load_state_dict(d["actor_opt"])
+        self.critic_opt.load_state_dict(d["critic_opt"])
+        self.rng.bit_generator.state = d["rng"]
+        self.n_updates = int(d["n_updates"])

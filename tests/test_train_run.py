@@ -1,0 +1,164 @@
+"""Trainer integration: determinism, exact resume, checkpoints/loaders, CLI errors, learning threshold."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+
+from mardpg_nav.cli import main as cli_main  # noqa: E402
+from mardpg_train.checkpoint import load_actors, load_policy  # noqa: E402
+from mardpg_train.config import TrainConfig  # noqa: E402
+from mardpg_train.trainer import Trainer  # noqa: E402
+
+TINY = dict(uavs=2, density=0.0, max_steps=30, n_envs=2, n_workers=0, total_steps=240,
+            learning_starts=60, batch_size=4, window=6, burn_in=2, actor_hidden=8, critic_hidden=8,
+            update_every=20, eval_every=0, checkpoint_every=1000, log_every=2, wall_minutes=0,
+            buffer_capacity=600)  # fmt: skip
+
+
+def _tiny(algo="mardpg", **kw):
+    d = dict(TINY, algo=algo, sharing="full" if algo == "rdpg" else "lower")
+    d.update(kw)
+    return TrainConfig(**d)
+
+
+def _train(cfg, run_dir, resume=False):
+    with Trainer(cfg, run_dir, resume=resume, progress=False, tensorboard=False) as tr:
+        res = tr.train()
+        params = [p.detach().clone() for p in tr.learner.actors.parameters()]
+        crit = [p.detach().clone() for p in tr.learner.critic.parameters()]
+        return res, tr.history, params + crit
+
+
+def _same(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_same_seed_same_updates_with_and_without_workers(tmp_path):
+    r1, h1, p1 = _train(_tiny(), tmp_path / "a")
+    r2, h2, p2 = _train(_tiny(n_workers=1), tmp_path / "b")
+    assert r1["updates"] == r2["updates"] > 3
+    assert h1 == h2
+    _same(p1, p2)
+    _, h3, _ = _train(_tiny(seed=1), tmp_path / "c")
+    assert h3 != h1
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    full = _tiny(total_steps=320)
+    _, h_full, p_full = _train(full, tmp_path / "full")
+    half = _tiny(total_steps=160)
+    _, h_a, _ = _train(half, tmp_path / "part")
+    _, h_b, p_res = _train(full, tmp_path / "part", resume=True)
+    assert h_a + h_b == h_full
+    _same(p_res, p_full)
+
+
+def test_checkpoint_files_and_loaders(tmp_path):
+    run = tmp_path / "r"
+    res, _, _ = _train(_tiny(eval_every=4, eval_episodes=1), run)
+    for name in ("config.json", "checkpoint.pt", "best.pt", "metrics.csv", "eval.csv"):
+        assert (run / name).is_file(), name
+    assert len(list(run.glob("replay-*.npz"))) == 1 and not list(run.glob("*.tmp"))
+    assert json.loads((run / "config.json").read_text())["algo"] == "mardpg"
+    actors, meta = load_actors(run / "best.pt")
+    assert len(actors) == 2 and meta["algo"] == "mardpg" and meta["sharing"] == "lower"
+    assert meta["train_config"]["uavs"] == 2 and "spec_json" in meta and meta["eval"] is not None
+    actors2, _ = load_actors(run / "checkpoint.pt")
+    assert actors2[0].hidden_size == 8 and actors2[0].recurrent
+    pol = load_policy(run)
+
+    class FakeSim:
+        n_uavs = 5  # more UAVs than trained agents: UAV i uses actor i % 2
+
+    pol.reset(FakeSim())
+    obs = np.random.default_rng(0).random((5, 30), dtype=np.float32)
+    a = pol.act(obs, FakeSim())
+    assert a.shape == (5, 2) and np.abs(a).max() <= 1
+    with torch.inference_mode():
+        a0, _, _ = actors[0].step(
+            torch.from_numpy(obs[[2]]), torch.zeros(1, 1, 8), torch.zeros(1, 1, 8)
+        )
+    np.testing.assert_allclose(a[2], a0[0].numpy(), rtol=1e-6)
+    pol.reset(FakeSim())
+    np.testing.assert_allclose(pol.act(obs, FakeSim()), a)  # reset clears the LSTM state
+    assert not np.allclose(pol.act(obs, FakeSim()), a)  # memory is carried between calls
+
+
+def test_resume_errors(tmp_path):
+    run = tmp_path / "r"
+    _train(_tiny(), run)
+    with pytest.raises(ValueError, match="mardpg run"):
+        cli_args = ["train", "--resume", str(run), "--algo", "maddpg"]
+        from mardpg_nav.cli import build_parser
+        from mardpg_nav.commands.train import build_config
+
+        build_config(build_parser().parse_args(cli_args))
+    with pytest.raises(ValueError, match="settings differ"):
+        Trainer(_tiny(uavs=3), run, resume=True, progress=False, tensorboard=False)
+    with pytest.raises(ValueError, match="already holds a run"):
+        Trainer(_tiny(), run, progress=False, tensorboard=False)
+    with pytest.raises(FileNotFoundError):
+        load_actors(tmp_path / "nope")
+
+
+def test_cli_bad_input_is_one_line(capsys, tmp_path):
+    assert cli_main(["train", "--uavs", "0", "--run-dir", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "uavs" in err[0]
+    assert cli_main(["train", "--resume", str(tmp_path / "missing")]) == 2
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--algo", "ppo"])
+
+
+def test_cli_train_tiny_run_and_sigint_checkpoint(tmp_path):
+    run = tmp_path / "cli"
+    args = [sys.executable, "-m", "mardpg_nav.cli", "train", "--run-dir", str(run), "--no-progress",
+            "--uavs", "1", "--density", "0", "--max-steps", "30", "--n-envs", "2", "--n-workers", "1",
+            "--total-steps", "100000000", "--learning-starts", "60", "--batch-size", "4", "--window", "6",
+            "--burn-in", "2", "--actor-hidden", "8", "--critic-hidden", "8", "--update-every", "20",
+            "--eval-every", "0", "--buffer-capacity", "600", "--wall-minutes", "0"]  # fmt: skip
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (run / "metrics.csv").exists():
+        time.sleep(0.5)
+    time.sleep(4)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err[-2000:]
+    res = json.loads(out)
+    assert res["interrupted"] and res["updates"] > 0
+    _, meta = load_actors(run / "checkpoint.pt")
+    assert meta["updates"] == res["updates"]
+
+
+def _fast_learning_cfg(algo, **kw):
+    d = dict(algo=algo, sharing="full" if algo == "rdpg" else "lower", uavs=1, density=0.0,
+             max_steps=200, n_envs=4, n_workers=1, total_steps=40000, learning_starts=1000,
+             batch_size=32, window=20, burn_in=5, eval_every=50, eval_episodes=4,
+             checkpoint_every=10000, log_every=50, wall_minutes=3, update_every=50,
+             noise_decay_steps=20000, arrival_bonus=10.0, collision_penalty=-10.0, tau=0.05)  # fmt: skip
+    d.update(kw)
+    return TrainConfig(**d)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
+def test_learning_threshold_slow(tmp_path, algo):
+    """1 UAV, empty world: reach >= 50% eval success within 15 min (not met on 2 shared cores yet)."""
+    cfg = _fast_learning_cfg(algo, wall_minutes=15, total_steps=2_000_000)
+    res, _, _ = _train(cfg, tmp_path / algo)
+    assert res["best"]["success_rate"] >= 0.5, res["best"]

@@ -1,0 +1,243 @@
+"""Unit tests of mardpg_train on synthetic data: replay shapes/masks, hidden state, critics, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_train.config import TrainConfig
+from mardpg_train.learner import Learner
+from mardpg_train.networks import Actor, ActorGroup, Critic
+from mardpg_train.replay import Episode, EpisodeReplay
+
+OBS = DEFAULT_SPEC.obs_dim
+
+
+def _episode(rng, length, n, hs, active_until=None):
+    active = np.ones((length, n), bool)
+    term = np.zeros((length, n), bool)
+    if active_until is not None:
+        for i, u in enumerate(active_until):
+            active[u + 1 :, i] = False
+            term[u, i] = True
+    h = rng.normal(size=(length, n, hs)).astype(np.float32) if hs else None
+    c = rng.normal(size=(length, n, hs)).astype(np.float32) if hs else None
+    act = rng.uniform(-1, 1, (length, n, 2)).astype(np.float32) * active[..., None]
+    return Episode(rng.random((length + 1, n, OBS), dtype=np.float32), act,
+                   rng.normal(size=(length, n)).astype(np.float32) * active, term, active, h, c)  # fmt: skip
+
+
+def _cfg(algo="mardpg", **kw):
+    base = dict(algo=algo, uavs=3, sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
+                critic_hidden=16, batch_size=8, window=6, burn_in=3, max_steps=30, buffer_capacity=300)  # fmt: skip
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _replay(cfg, rng, episodes=6):
+    hs = cfg.actor_hidden if cfg.recurrent else 0
+    rp = EpisodeReplay(cfg.buffer_capacity, cfg.max_steps, cfg.uavs, OBS, 2, hs)
+    for _ in range(episodes):
+        ln = int(rng.integers(4, cfg.max_steps + 1))
+        rp.add(_episode(rng, ln, cfg.uavs, hs, active_until=rng.integers(0, ln, cfg.uavs)))
+    return rp
+
+
+# ---------------------------------------------------------------------- replay
+def test_replay_shapes_and_masks():
+    rng = np.random.default_rng(0)
+    rp = EpisodeReplay(100, 20, 2, OBS, 2, 4)
+    assert rp.n_slots == 5 and rp.obs.shape == (5, 21, 2, OBS) and rp.h.shape == (5, 20, 2, 4)
+    ep = _episode(rng, 10, 2, 4, active_until=[3, 9])
+    rp.add(ep)
+    b = rp.sample(16, window=5, burn_in=2, rng=rng)
+    assert b.obs.shape == (16, 8, 2, OBS) and b.act.shape == (16, 7, 2, 2)
+    assert b.prev_act.shape == (16, 8, 2, 2) and b.h0.shape == (16, 2, 4)
+    assert b.valid.shape == b.rew.shape == b.term.shape == (16, 7, 2) and b.loss_mask.shape == (
+        16,
+        7,
+    )
+    # agent 0 stops after step 3: never valid later; its terminal step is flagged
+    v = b.valid.numpy()
+    assert v.sum() > 0 and set(np.unique(v)) <= {0.0, 1.0}
+    # reconstruct absolute steps from the stored obs to check validity exactly
+    for k in range(16):
+        t0 = int(np.flatnonzero((rp.obs[0, :11, 0] == b.obs[k, 0, 0].numpy()).all(-1))[0])
+        for j in range(7):
+            t = t0 + j
+            assert v[k, j, 0] == float(t < 10 and t <= 3)
+            assert v[k, j, 1] == float(t < 10)
+            if t < 10:
+                np.testing.assert_array_equal(b.act[k, j].numpy(), ep.act[t])
+                want_prev = ep.act[t - 1] if t >= 1 else np.zeros((2, 2))
+                np.testing.assert_array_equal(b.prev_act[k, j].numpy(), want_prev)
+            else:
+                assert not b.act[k, j].any() and not b.rew[k, j].any()
+        # window at the episode start trains every step; later windows skip the burn-in
+        lm = b.loss_mask[k].numpy()
+        assert lm.all() if t0 == 0 else (not lm[:2].any() and lm[2:].all())  # burn-in = 2
+        np.testing.assert_array_equal(
+            b.h0[k].numpy(), ep.h[t0].astype(np.float16).astype(np.float32)
+        )
+
+
+def test_replay_ring_and_capacity(tmp_path):
+    rng = np.random.default_rng(1)
+    rp = EpisodeReplay(60, 20, 1, OBS, 2, 0)
+    for ln in (5, 6, 7, 8):
+        rp.add(_episode(rng, ln, 1, 0))
+    assert len(rp) == 3 and rp.ptr == 1 and sorted(rp.length.tolist()) == [6, 7, 8]
+    assert rp.n_transitions == 21 <= 60
+    rp.save(str(tmp_path / "r.npz"))
+    rp2 = EpisodeReplay(60, 20, 1, OBS, 2, 0)
+    rp2.load(str(tmp_path / "r.npz"))
+    np.testing.assert_array_equal(rp2.obs, rp.obs)
+    assert (rp2.ptr, rp2.size) == (rp.ptr, rp.size)
+    with pytest.raises(ValueError):
+        rp.add(_episode(rng, 21, 1, 0))
+    with pytest.raises(ValueError):
+        EpisodeReplay(10, 20, 1, OBS)
+
+
+# ---------------------------------------------------------------------- networks
+def test_actor_interface_and_hidden_state():
+    torch.manual_seed(0)
+    a = Actor(DEFAULT_SPEC, hidden_size=8, recurrent=True)
+    obs = torch.rand(2, 5, OBS)
+    act, (h, c) = a(obs)
+    assert act.shape == (2, 5, 2) and h.shape == c.shape == (1, 2, 8) and act.abs().max() <= 1
+    # stepping one at a time carries the same state as the sequence
+    hh, cc = a.initial_state(2)
+    for t in range(5):
+        at, hh, cc = a.step(obs[:, t], hh, cc)
+        torch.testing.assert_close(at, act[:, t])
+    # burn-in: continuing from the carried state equals running the whole sequence
+    _, st = a(obs[:, :3])
+    tail, _ = a(obs[:, 3:], st)
+    torch.testing.assert_close(tail, act[:, 3:])
+    # reset at episode start: zero state == no state
+    torch.testing.assert_close(a(obs, a.initial_state(2))[0], act)
+    ff = Actor(DEFAULT_SPEC, hidden_size=8, recurrent=False)
+    x, h2, c2 = ff.step(obs[:, 0], None, None)
+    assert x.shape == (2, 2) and h2 is None and not ff.recurrent
+
+
+@pytest.mark.parametrize("sharing,k", [("lower", 3), ("full", 1), ("none", 3)])
+def test_actor_group_sharing(sharing, k):
+    g = ActorGroup(DEFAULT_SPEC, 3, sharing, hidden_size=8)
+    assert g.k == k
+    enc = {id(a.encoder) for a in g.actors}
+    assert len(enc) == (1 if sharing in ("lower", "full") else 3)
+    obs = torch.rand(2, 4, 3, OBS)
+    act, (h, c) = g(obs)
+    assert act.shape == (2, 4, 3, 2) and h.shape == (2, 3, 8)
+    # agent i is driven by actor i % k from its own observation only
+    for i in range(3):
+        ai, _ = g.actors[i % k](obs[:, :, i])
+        torch.testing.assert_close(act[:, :, i], ai)
+
+
+def test_centralized_critic_sees_all_agents_local_sees_one():
+    torch.manual_seed(0)
+    n = 3
+    obs = torch.rand(2, 5, n, OBS)
+    prev = torch.rand(2, 5, n, 2)
+    act = torch.rand(2, 5, n, 2)
+    cen = Critic(DEFAULT_SPEC, n, centralized=True, recurrent=True, hidden_size=16)
+    loc = Critic(DEFAULT_SPEC, n, centralized=False, recurrent=True, hidden_size=16)
+    q_c = cen.q(cen.trunk(obs, prev), act)
+    q_l = loc.q(loc.trunk(obs, prev), act)
+    assert q_c.shape == q_l.shape == (2, 5, n)
+    obs2, act2 = obs.clone(), act.clone()
+    obs2[:, :, 2] += 1.0
+    act2[:, :, 2] -= 0.5
+    dq_c = (cen.q(cen.trunk(obs2, prev), act2) - q_c).abs()
+    dq_l = (loc.q(loc.trunk(obs2, prev), act2) - q_l).abs()
+    assert dq_c[..., 0].min() > 0  # agent 0's centralized Q depends on agent 2
+    assert torch.all(dq_l[..., :2] == 0) and dq_l[..., 2].min() > 0  # local Q: own agent only
+    # q_policy: agent i's own action replaced, others kept (eq. 11)
+    pi = torch.rand(2, 5, n, 2)
+    qp = cen.q_policy(cen.trunk(obs, prev), act, pi)
+    for i in range(n):
+        mixed = act.clone()
+        mixed[:, :, i] = pi[:, :, i]
+        torch.testing.assert_close(qp[..., i], cen.q(cen.trunk(obs, prev), mixed)[..., i])
+    with pytest.raises(ValueError):
+        cen.trunk(torch.rand(1, 2, n + 1, OBS), torch.rand(1, 2, n + 1, 2))
+
+
+# ---------------------------------------------------------------------- learner
+@pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
+def test_update_runs_and_is_deterministic(algo):
+    cfg = _cfg(algo)
+    outs = []
+    for _ in range(2):
+        rng = np.random.default_rng(3)
+        rp = _replay(cfg, rng)
+        ln = Learner(cfg)
+        hist = [
+            ln.update(rp.sample(cfg.batch_size, cfg.window, cfg.burn_in, ln.rng)) for _ in range(3)
+        ]
+        outs.append((hist, [p.detach().clone() for p in ln.actors.parameters()]))
+    assert outs[0][0] == outs[1][0]
+    for a, b in zip(outs[0][1], outs[1][1], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert all(np.isfinite(list(h.values())).all() for h in outs[0][0])
+
+
+def test_learner_state_roundtrip():
+    cfg = _cfg()
+    rng = np.random.default_rng(0)
+    rp = _replay(cfg, rng)
+    a = Learner(cfg)
+    a.update(rp.sample(8, 6, 3, a.rng))
+    b = Learner(cfg, seed=99)
+    b.load_state_dict(a.state_dict())
+    ra, rb = a.update(rp.sample(8, 6, 3, a.rng)), b.update(rp.sample(8, 6, 3, b.rng))
+    assert ra == rb
+
+
+def test_bad_configs():
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        TrainConfig(algo="ppo").validate()
+    with pytest.raises(ValueError, match="positive"):
+        TrainConfig(uavs=0).validate()
+    with pytest.raises(ValueError, match="sharing"):
+        TrainConfig(algo="rdpg", sharing="lower").validate()
+    with pytest.raises(ValueError, match="buffer_capacity"):
+        TrainConfig(buffer_capacity=10).validate()
+    with pytest.raises(ValueError, match="n_workers"):
+        TrainConfig(n_envs=1, n_workers=2).validate()
+
+
+@pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
+def test_learning_threshold_bandit(algo):
+    """Fast learning test: on a contextual bandit (reward -(a - f(obs))^2, terminal every step)
+    the actor must get within half the error of the zero policy on a small update budget."""
+    cfg = _cfg(algo, uavs=2, actor_hidden=16, critic_hidden=32, batch_size=16, window=4, burn_in=1,
+               max_steps=20, buffer_capacity=4000, tau=0.05, lr_actor=3e-3, lr_critic=3e-3)  # fmt: skip
+    torch.set_num_threads(1)
+    learner = Learner(cfg)
+    rng = np.random.default_rng(0)
+    hs = cfg.actor_hidden if cfg.recurrent else 0
+    rp = EpisodeReplay(cfg.buffer_capacity, 20, 2, OBS, 2, hs)
+
+    def target(o):
+        return np.stack([o[..., 28], -o[..., 29]], -1) * 0.8
+
+    for _ in range(200):
+        obs = rng.uniform(-1, 1, (21, 2, OBS)).astype(np.float32)
+        act = rng.uniform(-1, 1, (20, 2, 2)).astype(np.float32)
+        rew = -((act - target(obs[:20])) ** 2).sum(-1)
+        h = np.zeros((20, 2, hs), np.float32) if hs else None
+        rp.add(Episode(obs, act, rew.astype(np.float32), np.ones((20, 2), bool),
+                       np.ones((20, 2), bool), h, h))  # fmt: skip
+    for _ in range(1000):
+        learner.update(rp.sample(16, 4, 1, learner.rng))
+    obs = rng.uniform(-1, 1, (64, 1, 2, OBS)).astype(np.float32)
+    with torch.no_grad():
+        a, _ = learner.actors(torch.from_numpy(obs))
+    err = float(((a.numpy() - target(obs)) ** 2).mean())
+    assert err < 0.5 * float((target(obs) ** 2).mean()), (err, float((target(obs) ** 2).mean()))
