@@ -36,7 +36,6 @@ from deploy import mavlink_io as mio
 from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
 from hil.mock_autopilot import MockVehicle
 from mardpg_sim.core import (
-    EVENT_ARRIVED,
     EVENT_COLLIDED,
     EVENT_NONE,
     EVENT_TRAPPED,
@@ -47,56 +46,8 @@ from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ne
 
 
 class HilSim(MultiUAVSim):
-    """MultiUAVSim whose UAVs are moved from outside (by the vehicles), not by actions."""
-
-    def advance(
-        self, new_pos: np.ndarray, new_heading: np.ndarray, new_climb: np.ndarray,
-        time_up: bool | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """Put the flying UAVs at ``new_pos`` (n, 3) with ``new_heading``/``new_climb`` (n,), then
-        evaluate events, rays and reward as :meth:`MultiUAVSim.step` does after its kinematics.
-
-        ``time_up``: the time limit is reached (default: ``t >= max_steps``). Returns (reward, event).
-        Kept line-for-line with ``MultiUAVSim.step``; ``tests/test_hil_bridge.py`` checks that
-        ``advance(step_kinematics(...))`` reproduces ``step(action)``.
-        """
-        cfg, rc = self.config, self.config.reward
-        was = self.active.copy()
-        m = was[:, None]
-        new_pos = np.asarray(new_pos, dtype=np.float64)
-        moved = np.linalg.norm(new_pos - self.pos, axis=1)
-        self.pos = np.where(m, new_pos, self.pos)
-        self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
-        self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
-        self.path_length_m += np.where(was, moved, 0.0)
-        self.t += 1
-
-        dmin = self.clearance()
-        new_dist = np.linalg.norm(self.goal - self.pos, axis=1)
-        event = np.zeros(self.n_uavs, dtype=np.int8)
-        collided = was & ((dmin < 0.0) | ~self.world.in_bounds(self.pos))
-        arrived = was & ~collided & (new_dist <= cfg.arrival_radius_m)
-        event[collided] = EVENT_COLLIDED
-        event[arrived] = EVENT_ARRIVED
-        if (self.t >= cfg.max_steps) if time_up is None else time_up:
-            event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
-
-        self.world.set_uav_positions(self.pos, was)
-        self._sense(was)
-        d1, d2, d3, d4 = rc.delta
-        r_trans = rc.alpha * (self.dist_goal - new_dist)
-        r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
-        r_free = rc.r_free * (self.ranges_m[:, self._fwd_ray] >= self.spec.range_max_m)
-        reward = d1 * r_trans + d2 * r_col + d3 * r_free + d4 * rc.r_step
-        reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
-        reward = np.where(was, reward, 0.0)
-        self.dist_goal = new_dist
-
-        finished = event != EVENT_NONE
-        self.outcome[finished] = event[finished]
-        self.active = was & ~finished
-        self.last_dmin = dmin
-        return reward, event
+    """MultiUAVSim whose UAVs are moved from outside (by the vehicles) through
+    :meth:`MultiUAVSim.advance`, not by actions."""
 
 
 @dataclass

@@ -205,13 +205,32 @@ class MultiUAVSim:
         was = self.active.copy()
         a = np.where(was[:, None], a, 0.0)
         validate_action(a)
-        cfg, rc = self.config, self.config.reward
         new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
+        reward, event = self.advance(new_pos, new_h, new_c)
+        return self.obs.copy(), reward, event, ~self.active
+
+    def advance(
+        self,
+        new_pos: np.ndarray,
+        new_heading: np.ndarray,
+        new_climb: np.ndarray,
+        time_up: bool | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Put the flying UAVs at ``new_pos`` (n, 3) / ``new_heading``, ``new_climb`` (n,) and
+        evaluate clearance, events, rays, reward and the next observation (``self.obs``).
+
+        :meth:`step` is equation (1) followed by this; the HIL bridge calls it directly with the
+        vehicles' positions. ``time_up`` overrides the time-limit test (default ``t >= max_steps``).
+        Returns (reward (n,), event (n,)).
+        """
+        cfg, rc = self.config, self.config.reward
+        was = self.active.copy()
         m = was[:, None]
+        new_pos = np.asarray(new_pos, dtype=np.float64)
         moved = np.linalg.norm(new_pos - self.pos, axis=1)
         self.pos = np.where(m, new_pos, self.pos)
-        self.heading = np.where(was, new_h, self.heading)
-        self.climb = np.where(was, new_c, self.climb)
+        self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
+        self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
         self.path_length_m += np.where(was, moved, 0.0)
         self.t += 1
 
@@ -222,10 +241,10 @@ class MultiUAVSim:
         arrived = was & ~collided & (new_dist <= cfg.arrival_radius_m)
         event[collided] = EVENT_COLLIDED
         event[arrived] = EVENT_ARRIVED
-        if self.t >= cfg.max_steps:
+        if (self.t >= cfg.max_steps) if time_up is None else time_up:
             event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
 
-        # rays of everyone who flew this step (their final observation too), then remove the finished
+        # rays of everyone who flew this step (their final observation too)
         self.world.set_uav_positions(self.pos, was)
         self._sense(was)
         d1, d2, d3, d4 = rc.delta
@@ -240,12 +259,12 @@ class MultiUAVSim:
         finished = event != EVENT_NONE
         self.outcome[finished] = event[finished]
         self.active = was & ~finished
-        # finished bodies are parked by the next step's single set_uav_positions call; before
-        # that only clearance() reads positions, and it ignores inactive UAVs.
+        # finished bodies are parked by the next call's set_uav_positions; until then only
+        # clearance() reads positions, and it ignores inactive UAVs.
         obs = self._observe()
         self.obs = np.where(m, obs, self.obs)
         self.last_dmin = dmin
-        return self.obs.copy(), reward, event, ~self.active
+        return reward, event
 
     def close(self) -> None:
         if self.world is not None:
