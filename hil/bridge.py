@@ -43,6 +43,7 @@ from mardpg_sim.core import (
     SimConfig,
 )
 from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ned_to_heading
+from mardpg_sim.metrics import EpisodeRecord
 
 
 class HilSim(MultiUAVSim):
@@ -153,27 +154,6 @@ class Endpoint:
             pass
 
 
-@dataclass
-class EpisodeResult:
-    seed: int
-    scene: str
-    outcome: np.ndarray
-    start_m: np.ndarray
-    goal_m: np.ndarray
-    path_length_m: np.ndarray
-    steps: np.ndarray
-    episode_return: np.ndarray
-    setup_s: float
-    wall_s: float
-    links: list[dict]
-    trajectory_m: np.ndarray  # (T + 1, n, 3) world frame, from the episode start
-    vehicle_t_s: np.ndarray  # (K,) bridge-clock times of every tick (setup included)
-    vehicle_ned_m: np.ndarray  # (K, n, 3) vehicle positions at those ticks
-    episode_t0_s: float
-    obstacles: list = field(default_factory=list)
-    bounds_m: tuple = ()
-
-
 class Bridge:
     """See the module docstring. ``open(seed)`` builds the world and the links, then a ``run_*``."""
 
@@ -242,7 +222,7 @@ class Bridge:
             v.vel_ned[:] = 0.0
 
     # ------------------------------------------------------------------ lock-step
-    def run_lockstep(self) -> EpisodeResult:
+    def run_lockstep(self) -> EpisodeRecord:
         cfg, sim, spec = self.cfg, self.sim, self.spec
         dt_ms = int(round(spec.step_dt_s * 1000))
         dt = dt_ms / 1000.0
@@ -341,7 +321,7 @@ class Bridge:
             mio.wait_readable(conns, min(0.05, t_end - now))
 
     # ------------------------------------------------------------------ real time
-    def run_realtime(self, stop_after_s: float | None = None) -> EpisodeResult:
+    def run_realtime(self, stop_after_s: float | None = None) -> EpisodeRecord:
         cfg, sim, spec = self.cfg, self.sim, self.spec
         period = 1.0 / cfg.sensor_hz
         limit_s = sim.config.max_steps * spec.step_dt_s
@@ -402,18 +382,21 @@ class Bridge:
         return self._result(steps, spec.step_dt_s, ret, t_start - wall0, wall0, traj, times, vpos)
 
     # ------------------------------------------------------------------ results
-    def _result(self, ticks, dt, ret, t_start, wall0, traj, times, vpos) -> EpisodeResult:
+    def _result(self, ticks, dt, ret, t_start, wall0, traj, times, vpos) -> EpisodeRecord:
         sim = self.sim
         outcome = sim.outcome.copy()
         outcome[outcome == EVENT_NONE] = EVENT_TRAPPED  # stopped early: still flying = trapped
         steps = np.rint(np.asarray(ticks) * dt / sim.spec.step_dt_s).astype(np.int64)
-        return EpisodeResult(
+        return EpisodeRecord(
             seed=self.seed, scene=str(sim.scene), outcome=outcome, start_m=sim.start.copy(),
             goal_m=sim.goal.copy(), path_length_m=sim.path_length_m.copy(), steps=steps,
-            episode_return=ret, setup_s=float(t_start), wall_s=time.monotonic() - wall0,
-            links=[ep.counts() for ep in self.endpoints], trajectory_m=np.stack(traj),
-            vehicle_t_s=np.asarray(times), vehicle_ned_m=np.stack(vpos), episode_t0_s=float(t_start),
-            obstacles=list(sim.world.obstacles), bounds_m=sim.world.bounds_m,
+            episode_return=ret, calc_ms=np.zeros(0), step_dt_s=float(sim.spec.step_dt_s),
+            trajectory_m=np.stack(traj).astype(np.float32), obstacles=list(sim.world.obstacles),
+            bounds_m=sim.world.bounds_m,
+            extra={"setup_s": float(t_start), "wall_s": time.monotonic() - wall0,
+                   "links": [ep.counts() for ep in self.endpoints],
+                   "vehicle_t_s": np.asarray(times), "vehicle_ned_m": np.stack(vpos),
+                   "episode_t0_s": float(t_start)},
         )  # fmt: skip
 
     def close_links(self) -> None:

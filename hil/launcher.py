@@ -200,7 +200,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     from hil.bridge import Bridge, BridgeConfig
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import Condition, eval_seeds, sweep_meta
-    from mardpg_sim.metrics import EpisodeRecord, compute_metrics, condition_result
+    from mardpg_sim.metrics import compute_metrics, condition_result
 
     cfg.validate()
     seeds = (
@@ -248,26 +248,19 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
             flight_s += time.monotonic() - t_fly
             codes = group.stop()
             fl = [_flight_summary(flight_dir, s) for s in stems]
-            calc = np.asarray([x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64)
-            rec = EpisodeRecord(seed=int(seed), scene=res.scene, outcome=res.outcome, start_m=res.start_m,
-                                goal_m=res.goal_m, path_length_m=res.path_length_m, steps=res.steps,
-                                episode_return=res.episode_return, calc_ms=calc,
-                                step_dt_s=float(spec.step_dt_s))  # fmt: skip
-            rec.trajectory_m = res.trajectory_m.astype(np.float32)
-            rec.obstacles = res.obstacles
-            rec.bounds_m = res.bounds_m
-            rec.extra = {"vehicle_t_s": res.vehicle_t_s, "vehicle_ned_m": res.vehicle_ned_m,
-                         "episode_t0_s": res.episode_t0_s}  # fmt: skip
-            records.append(rec)
+            res.calc_ms = np.asarray(
+                [x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64
+            )
+            records.append(res)
             episodes.append({
-                "seed": int(seed), "outcome": res.outcome.tolist(), "setup_s": res.setup_s,
-                "wall_s": res.wall_s, "links": res.links, "runtimes": fl, "exit_codes": codes,
+                "seed": int(seed), "outcome": res.outcome.tolist(), "setup_s": res.extra["setup_s"],
+                "wall_s": res.extra["wall_s"], "links": res.extra["links"], "runtimes": fl, "exit_codes": codes,
                 "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
             })  # fmt: skip
             if progress is not None:
-                m = compute_metrics([rec])
+                m = compute_metrics([res])
                 progress(f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
-                         f"collision {m['collision_rate']:.2f} ({res.wall_s:.1f} s wall)")  # fmt: skip
+                         f"collision {m['collision_rate']:.2f} ({res.extra['wall_s']:.1f} s wall)")  # fmt: skip
     finally:
         group.stop()
         bridge.close()
@@ -353,55 +346,14 @@ def _json_default(o):
 
 
 def plot_records(records, out_dir: str | os.PathLike) -> list[Path]:
-    """Top-down trajectory plot per episode (uses mardpg_sim.plots when it exists)."""
+    """Trajectory plot (top and 3-D view) per episode, by the evaluation harness's plotter."""
+    from mardpg_sim.plots import plot_trajectories
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    try:
-        from mardpg_sim import plots  # the evaluation harness's plots, when present
-
-        fn = getattr(plots, "plot_trajectories", None) or getattr(plots, "trajectory_plot", None)
-    except ImportError:
-        fn = None
     paths = []
     for rec in records:
         p = out / f"hil_seed{rec.seed}.png"
-        if fn is not None:
-            try:
-                fn(rec, p)
-                paths.append(p)
-                continue
-            except TypeError:
-                pass
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(5, 5))
-        for o in rec.obstacles or []:
-            pos = o.get("position", [0, 0, 0])
-            r = (
-                o.get("radius") or max(o.get("half_extents", [0.5, 0.5])[:2])
-                if isinstance(o, dict)
-                else 0.5
-            )
-            ax.add_patch(plt.Circle(pos[:2], float(r or 0.5), color="0.8"))
-        tr = rec.trajectory_m
-        colors = {1: "tab:green", 2: "tab:red", 3: "tab:orange"}
-        for i in range(tr.shape[1]):
-            c = colors.get(int(rec.outcome[i]), "k")
-            ax.plot(tr[:, i, 0], tr[:, i, 1], color=c, lw=1)
-            ax.plot(*rec.start_m[i, :2], "o", color=c, ms=3)
-            ax.plot(*rec.goal_m[i, :2], "*", color=c, ms=6)
-        if rec.bounds_m:
-            (x0, y0, _), (x1, y1, _) = rec.bounds_m
-            ax.set_xlim(x0, x1)
-            ax.set_ylim(y0, y1)
-        ax.set_aspect("equal")
-        ax.set_title(
-            f"HIL seed {rec.seed} (green arrived, red collided, orange trapped)", fontsize=8
-        )
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
+        plot_trajectories(rec, p, title=f"HIL seed {rec.seed}")
         paths.append(p)
     return paths
