@@ -84,9 +84,6 @@ class LockstepRuntime(Runtime):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import logging
-    import signal
-
     from mardpg_nav.commands import fly
 
     p = argparse.ArgumentParser(
@@ -96,18 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--idle-timeout", type=float, default=30.0,
                    help="exit when the bridge sends nothing for this many wall-clock s")  # fmt: skip
     args = p.parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
-    signal.signal(
-        signal.SIGTERM, lambda *_: sys.exit(0)
-    )  # run the finally: the flight log is written
-    cfg = FlyConfig(
-        connect=args.connect, model=args.model, goal_ned_m=fly.parse_goal(args.goal),
-        autopilot=args.autopilot, rate_hz=args.rate, target_sysid=args.sysid,
-        uav_index=args.uav_index, start_alt_m=args.start_alt, arrival_radius_m=args.arrival_radius,
-        land=args.land, climb_speed_m_s=args.climb_speed, log_dir=args.log_dir or None,
-        log_stem=args.log_name, setup_timeout_s=args.setup_timeout,
-    )  # fmt: skip
+    cfg = fly.setup_from_args(args)
     rt = LockstepRuntime(cfg, idle_timeout_s=args.idle_timeout)
     try:
         code = rt.run()

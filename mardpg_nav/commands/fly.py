@@ -61,13 +61,17 @@ def parse_goal(text: str) -> tuple[float, float, float]:
     return vals  # type: ignore[return-value]
 
 
-def run(args: argparse.Namespace) -> int:
+def setup_from_args(args: argparse.Namespace):
+    """Validate ``mardpg fly`` arguments, set up logging and SIGTERM, return the FlyConfig.
+
+    Shared by ``mardpg fly`` and the lock-step HIL runtime (``hil.lockstep_runtime``).
+    """
     import logging
     import signal
     import sys
 
     from deploy.mavlink_io import load_signing_key
-    from deploy.runtime import FlyConfig, Runtime
+    from deploy.runtime import FlyConfig
 
     if args.rate is not None and not 0.5 <= args.rate <= 200:
         raise ValueError(f"--rate must be in [0.5, 200] Hz, got {args.rate}")
@@ -84,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(
         signal.SIGTERM, lambda *_: sys.exit(0)
     )  # run the finally: the flight log is written
-    cfg = FlyConfig(
+    return FlyConfig(
         connect=args.connect,
         model=args.model,
         goal_ned_m=parse_goal(args.goal),
@@ -102,6 +106,14 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         setup_timeout_s=args.setup_timeout,
     )
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from deploy.runtime import Runtime
+
+    cfg = setup_from_args(args)
     rt = Runtime(cfg)
     code = rt.run()
     if rt.state == "FAILED":
