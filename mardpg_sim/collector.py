@@ -1,8 +1,9 @@
 """Batched collectors: step K worlds at once, in-process (:class:`VecSim`) or across processes
 (:class:`ProcVecSim`), with the same array API and auto-reset.
 
-Seeds: world k's j-th episode uses ``SeedSequence([seed, k, j])``, so a run is
-reproducible whatever the number of workers.
+Seeds: world k's j-th episode uses a seed drawn from ``SeedSequence([seed, k, j])``,
+reduced below :data:`mardpg_sim.evaluation.EVAL_SEED_BASE` so training worlds never repeat
+the held-out evaluation worlds; a run is reproducible whatever the number of workers.
 """
 
 from __future__ import annotations
@@ -12,10 +13,13 @@ import multiprocessing as mp
 import numpy as np
 
 from .core import MultiUAVSim, SimConfig
+from .evaluation import EVAL_SEED_BASE
 
 
 def episode_seed(seed: int, env_index: int, episode: int) -> int:
-    return int(np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0])
+    """World seed of episode ``episode`` of world ``env_index``; always < EVAL_SEED_BASE."""
+    state = np.random.SeedSequence([seed, env_index, episode]).generate_state(1)[0]
+    return int(state) % EVAL_SEED_BASE
 
 
 class VecSim:
@@ -23,10 +27,11 @@ class VecSim:
 
     reset() -> obs (K, n, obs_dim)
     step(action (K, n, 2)) -> (obs, reward (K, n), event (K, n), done (K, n),
-                               active_before (K, n), episode_done (K,))
+                               active_before (K, n), episode_done (K,), final_obs)
     A world whose agents are all done is reset at once; its ``obs`` row is then
     the first observation of the next episode (``done``/``event`` describe the
-    step that ended the old one).
+    step that ended the old one) and ``final_obs`` (K, n, obs_dim) holds the last
+    observation of every world before any reset (what a time-limit bootstrap needs).
     """
 
     def __init__(self, config: SimConfig, n_envs: int, seed: int, env_offset: int = 0):
@@ -59,10 +64,12 @@ class VecSim:
         for k, sim in enumerate(self.sims):
             act_before[k] = sim.active
             obs[k], rew[k], ev[k], done[k] = sim.step(action[k])
+        final_obs = obs.copy()
+        for k, sim in enumerate(self.sims):
             if sim.all_done:
                 ep_done[k] = True
                 obs[k] = self._reset_one(k)
-        return obs, rew, ev, done, act_before, ep_done
+        return obs, rew, ev, done, act_before, ep_done, final_obs
 
     def close(self) -> None:
         for s in self.sims:
@@ -120,7 +127,7 @@ class ProcVecSim:
 
     def step_wait(self):
         parts = [c.recv() for c in self._conns]
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(6))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
 
     def step(self, action: np.ndarray):
         self.step_async(action)

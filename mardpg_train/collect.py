@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-EVAL_SEED_FLOOR = 1_000_000
+from mardpg_sim.evaluation import EVAL_SEED_BASE as EVAL_SEED_FLOOR
 
 
 def episode_seed(seed: int, episode: int, env: int, n_envs: int) -> int:

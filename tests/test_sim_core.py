@@ -232,8 +232,10 @@ def test_vec_and_process_collectors_agree():
             r1, r2 = v.step(a), pv.step(a)
             for x, y in zip(r1, r2):
                 np.testing.assert_array_equal(x, y)
-            resets += r1[-1].sum()
+            resets += r1[5].sum()  # episode_done
         assert resets >= 3  # auto-reset happened
+        obs, *_, ep_done, final_obs = r1
+        assert final_obs.shape == obs.shape
     finally:
         pv.close()
         v.close()
