@@ -20,7 +20,7 @@ arrived UAV lands, a collided one is down.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -31,9 +31,8 @@ from .spec import (
     build_observation,
     ray_directions_world,
     step_kinematics,
-    validate_action,
 )
-from .world import SCENES, World, WorldConfig, custom_world, resolve_scene
+from .world import SCENES, World, WorldConfig, resolve_scene
 
 EVENT_NONE, EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED = 0, 1, 2, 3
 EVENT_NAMES = (None, "arrived", "collided", "trapped")
@@ -80,7 +79,6 @@ class SimConfig:
     """Custom world: obstacle dicts (with ``starts`` and ``goals``) instead of a generated one."""
     starts: tuple | None = None
     goals: tuple | None = None
-    extra: dict = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
         if self.scene not in SCENES + ("all", "custom"):
@@ -135,8 +133,8 @@ class MultiUAVSim:
             self.world.close()
         if cfg.obstacles is not None:
             self.scene = "custom"
-            self.world = custom_world(list(cfg.obstacles), np.asarray(cfg.starts),
-                                      np.asarray(cfg.goals), self.spec, cfg.world)  # fmt: skip
+            self.world = World(list(cfg.obstacles), np.asarray(cfg.starts), np.asarray(cfg.goals),
+                               scene="custom", spec=self.spec, cfg=cfg.world)  # fmt: skip
         else:
             self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
@@ -202,9 +200,7 @@ class MultiUAVSim:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.n_uavs, 2):
             raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
-        was = self.active.copy()
-        a = np.where(was[:, None], a, 0.0)
-        validate_action(a)
+        a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
         new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
         reward, event = self.advance(new_pos, new_h, new_c)
         return self.obs.copy(), reward, event, ~self.active
@@ -263,7 +259,6 @@ class MultiUAVSim:
         # clearance() reads positions, and it ignores inactive UAVs.
         obs = self._observe()
         self.obs = np.where(m, obs, self.obs)
-        self.last_dmin = dmin
         return reward, event
 
     def close(self) -> None:

@@ -36,7 +36,6 @@ in [15, 45] m; goals differ from starts by at most ±10 m in altitude.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -325,29 +324,22 @@ class World:
                 )
             )
         uav_shape = c.createCollisionShape(p.GEOM_SPHERE, radius=self.spec.uav_radius_m)
+        self._park_pos = np.zeros((self.n_uavs, 3))
+        self._park_pos[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
         self.uav_ids = np.array(
-            [
-                c.createMultiBody(0, uav_shape, basePosition=[0.0, 0.0, PARK_Z - 10.0 * i])
-                for i in range(self.n_uavs)
-            ]
+            [c.createMultiBody(0, uav_shape, basePosition=p.tolist()) for p in self._park_pos]
         )
-        self._uav_pos = np.zeros((self.n_uavs, 3))
-        self._uav_pos[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
+        self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
         """Move the UAV bodies; inactive UAVs are parked out of every ray's reach."""
-        target = np.where(active[:, None], pos_m, self._park())
+        target = np.where(active[:, None], pos_m, self._park_pos)
         reset = self.client.resetBasePositionAndOrientation
         q = (0.0, 0.0, 0.0, 1.0)
         for i in np.flatnonzero(np.any(target != self._uav_pos, axis=1)):
             reset(int(self.uav_ids[i]), target[i].tolist(), q)
         self._uav_pos = target
-
-    def _park(self) -> np.ndarray:
-        park = np.zeros((self.n_uavs, 3))
-        park[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
-        return park
 
     def cast_rays(self, origins: np.ndarray, dirs: np.ndarray, owner: np.ndarray) -> np.ndarray:
         """Ranges (m) of rays from UAV centres: one batched ray test for all rays of the world.
@@ -413,10 +405,3 @@ def resolve_scene(scene: str, rng: np.random.Generator) -> str:
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {scene!r}")
     return scene
-
-
-def custom_world(
-    obstacles: Sequence[dict], starts: np.ndarray, goals: np.ndarray, spec: Spec = DEFAULT_SPEC,
-    cfg: WorldConfig = WorldConfig(),
-) -> World:  # fmt: skip
-    return World(list(obstacles), starts, goals, scene="custom", spec=spec, cfg=cfg)
