@@ -40,7 +40,10 @@ def _load(mod: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mardpg", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="mardpg",
+        description="MARDPG-Nav: train multi-UAV navigation in PyBullet, export ONNX, fly over MAVLink.",
+    )
     p.add_argument("--version", action="version", version=f"mardpg-nav {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     fmt = argparse.ArgumentDefaultsHelpFormatter

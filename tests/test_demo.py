@@ -1,0 +1,59 @@
+"""`mardpg demo` (the README's main job): both of its paths run and leave their outputs."""
+
+import json
+import socket
+
+import pytest
+
+from mardpg_nav.cli import main
+
+
+def _free_port_block(n: int) -> int:
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n < 65000:
+            try:
+                socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+                for i, s in enumerate(socks):
+                    s.bind(("127.0.0.1", base + i))
+                for s in socks:
+                    s.close()
+                return base
+            except OSError:
+                for s in socks:
+                    s.close()
+    raise RuntimeError("no free port block")
+
+
+def test_demo_flies_a_model_through_hil(tmp_path, capsys):
+    from hil.models import export_goal_seeker
+
+    model = export_goal_seeker(tmp_path / "actor.onnx")
+    out = tmp_path / "out"
+    rc = main(["demo", "--model", str(model), "--uavs", "2", "--episodes", "1", "--density", "0.0",
+               "--out", str(out), "--base-port", str(_free_port_block(2))])  # fmt: skip
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "| pillars | 0 | 2 |" in table and "hil:" in table
+    report = json.loads((out / "demo.json").read_text())
+    assert report["overall"]["success_rate"] == pytest.approx(1.0)  # free space: both arrive
+    assert report["hil"]["runtime_ticks"] > 0
+    assert (out / "demo_trajectories.png").stat().st_size > 10_000
+
+
+def test_demo_without_model_runs_the_baselines(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(["demo", "--model", str(tmp_path / "missing"), "--baselines", "--episodes", "1",
+               "--uavs", "2", "--out", str(out), "--workers", "1"])  # fmt: skip
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "greedy" in table and "orca3d" in table
+    assert (out / "demo_trajectories.png").stat().st_size > 10_000
+
+
+def test_demo_rejects_a_bad_model_path(tmp_path, capsys):
+    rc = main(["demo", "--model", str(tmp_path / "nope.txt")])
+    assert rc == 2
+    assert "--model" in capsys.readouterr().err
