@@ -52,63 +52,108 @@ def _torus(local: np.ndarray, major: np.ndarray, minor: np.ndarray) -> np.ndarra
     return np.hypot(a, local[..., 2]) - minor
 
 
+GRID_CELL_M = 4.0
+"""Cell size of the horizontal grid that lists the obstacles near each cell."""
+_FAR = 1e9
+
+
 class ObstacleSet:
-    """Obstacles grouped by shape into arrays, for fast batched signed distances."""
+    """Obstacles grouped by shape into arrays, for fast batched signed distances.
+
+    Each group's arrays carry one extra sentinel row (an obstacle a billion metres away),
+    so padded candidate tables can point at it.
+    """
 
     def __init__(self, obstacles: list[dict]):
         self.groups: dict[str, dict[str, np.ndarray]] = {}
+        self._grids: dict[float, tuple] = {}
         for shape in SHAPES:
             obs = [o for o in obstacles if o["shape"] == shape]
             if not obs:
                 continue
             g = {
-                "c": np.array([o["position"] for o in obs], dtype=np.float64),
-                "R": quat_xyzw_to_matrix(np.array([o["orientation"] for o in obs])),
+                "c": np.array([o["position"] for o in obs] + [[_FAR] * 3], dtype=np.float64),
+                "R": quat_xyzw_to_matrix(
+                    np.array([o["orientation"] for o in obs] + [[0, 0, 0, 1]])
+                ),
             }
             if shape == "box":
-                g["half"] = np.array([o["half_extents"] for o in obs], dtype=np.float64)
-                g["bound"] = np.linalg.norm(g["half"], axis=1)
+                g["half"] = np.array(
+                    [o["half_extents"] for o in obs] + [[1.0] * 3], dtype=np.float64
+                )
             elif shape == "cylinder":
-                g["r"] = np.array([o["radius"] for o in obs], dtype=np.float64)
-                g["hh"] = np.array([o["height"] for o in obs], dtype=np.float64) / 2
-                g["bound"] = np.hypot(g["r"], g["hh"])
+                g["r"] = np.array([o["radius"] for o in obs] + [1.0], dtype=np.float64)
+                g["hh"] = np.array([o["height"] for o in obs] + [2.0], dtype=np.float64) / 2
             elif shape == "sphere":
-                g["r"] = np.array([o["radius"] for o in obs], dtype=np.float64)
-                g["bound"] = g["r"]
+                g["r"] = np.array([o["radius"] for o in obs] + [1.0], dtype=np.float64)
             else:
-                g["R0"] = np.array([o["major_radius"] for o in obs], dtype=np.float64)
-                g["r"] = np.array([o["minor_radius"] for o in obs], dtype=np.float64)
-                g["bound"] = g["R0"] + g["r"]
+                g["R0"] = np.array([o["major_radius"] for o in obs] + [1.0], dtype=np.float64)
+                g["r"] = np.array([o["minor_radius"] for o in obs] + [0.5], dtype=np.float64)
             lo_hi = [obstacle_aabb(o) for o in obs]
             g["lo"] = np.array([a for a, _ in lo_hi])
             g["hi"] = np.array([b for _, b in lo_hi])
+            g["K"] = len(obs)
             self.groups[shape] = g
         self.n = len(obstacles)
+
+    def _grid(self, cutoff: float):
+        """Horizontal grid: per cell, the obstacles whose bounds lie within ``cutoff`` of it."""
+        if cutoff in self._grids:
+            return self._grids[cutoff]
+        lo = np.min([g["lo"][:, :2].min(axis=0) for g in self.groups.values()], axis=0) - cutoff
+        hi = np.max([g["hi"][:, :2].max(axis=0) for g in self.groups.values()], axis=0) + cutoff
+        shape_n = np.maximum(np.ceil((hi - lo) / GRID_CELL_M).astype(int), 1)
+        nx, ny = int(shape_n[0]), int(shape_n[1])
+        tables = {}
+        for shape, g in self.groups.items():
+            i0 = np.clip(
+                ((g["lo"][:, :2] - cutoff - lo) // GRID_CELL_M).astype(int), 0, shape_n - 1
+            )
+            i1 = np.clip(
+                ((g["hi"][:, :2] + cutoff - lo) // GRID_CELL_M).astype(int), 0, shape_n - 1
+            )
+            cells: list[list[int]] = [[] for _ in range(nx * ny)]
+            for k in range(g["K"]):
+                for ix in range(i0[k, 0], i1[k, 0] + 1):
+                    row = ix * ny
+                    for iy in range(i0[k, 1], i1[k, 1] + 1):
+                        cells[row + iy].append(k)
+            width = max(1, max(len(c) for c in cells))
+            table = np.full((nx * ny + 1, width), g["K"], dtype=np.int64)  # last row: no cell
+            for i, c in enumerate(cells):
+                table[i, : len(c)] = c
+            tables[shape] = table
+        self._grids[cutoff] = (lo, nx, ny, tables)
+        return self._grids[cutoff]
 
     def sdf(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """(m, 3) points -> (m,) signed distance to the nearest obstacle.
 
-        With a finite ``cutoff`` only obstacles whose bounding box lies within ``cutoff``
-        of a point are evaluated exactly; a point with none reads ``cutoff`` (a lower
-        bound of its true distance). The result is exact wherever it is < cutoff.
+        With a finite ``cutoff`` only the obstacles listed for the point's cell of a static
+        horizontal grid (those within ``cutoff`` of the cell) are evaluated exactly; a point
+        with none reads ``cutoff`` (a lower bound of its true distance). The result is exact
+        wherever it is < cutoff.
         """
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        best = np.full(p.shape[0], cutoff if np.isfinite(cutoff) else np.inf)
+        if not self.groups:
+            return np.full(p.shape[0], cutoff)
+        if not np.isfinite(cutoff):
+            best = np.full(p.shape[0], np.inf)
+            for shape, g in self.groups.items():
+                k = np.arange(g["K"])
+                d = p[:, None, :] - g["c"][None, : g["K"], :]  # (m, K, 3)
+                np.minimum(best, self._exact(shape, g, d, k[None, :]).min(axis=1), out=best)
+            return best
+        lo, nx, ny, tables = self._grid(cutoff)
+        ij = ((p[:, :2] - lo) // GRID_CELL_M).astype(np.int64)
+        cell = ij[:, 0] * ny + ij[:, 1]
+        outside = (ij[:, 0] < 0) | (ij[:, 0] >= nx) | (ij[:, 1] < 0) | (ij[:, 1] >= ny)
+        cell[outside] = nx * ny  # the empty row
+        best = np.full(p.shape[0], cutoff)
         for shape, g in self.groups.items():
-            if np.isfinite(cutoff):
-                gap = np.maximum(g["lo"][None] - p[:, None], p[:, None] - g["hi"][None])
-                near = np.einsum("mkj,mkj->mk", np.maximum(gap, 0), np.maximum(gap, 0)) < cutoff**2
-                mi, ki = np.nonzero(near)
-                if mi.size == 0:
-                    continue
-                d = p[mi] - g["c"][ki]  # (pairs, 3)
-                s = self._exact(shape, g, d, ki)
-                np.minimum.at(best, mi, s)
-            else:
-                k = np.arange(len(g["c"]))
-                d = p[:, None, :] - g["c"][None, :, :]  # (m, K, 3)
-                s = self._exact(shape, g, d, k[None, :])
-                np.minimum(best, s.min(axis=1), out=best)
+            cand = tables[shape][cell]  # (m, width), padded with the sentinel
+            d = p[:, None, :] - g["c"][cand]
+            np.minimum(best, self._exact(shape, g, d, cand).min(axis=1), out=best)
         return best
 
     @staticmethod
