@@ -9,7 +9,15 @@ deadline (``time.monotonic()``, fixed period) it drains once more and runs
     WAIT_LINK -> PREFLIGHT -> SET_MODE -> ARMING -> CLIMB -> POLICY -> ARRIVED [-> LANDING -> LANDED]
                                         (ArduPilot: ARMING -> TAKEOFF -> POLICY)
     POLICY/CLIMB <-> HOLD (bad inputs or policy output)   any <-> LINK_LOST (no HEARTBEAT 3 s)
-    POLICY/HOLD/ARRIVED -> STANDBY (the autopilot left OFFBOARD/GUIDED or disarmed: a pilot took over)
+    POLICY/HOLD/ARRIVED -> STANDBY (the autopilot left OFFBOARD/GUIDED or disarmed while the link was sound:
+                                    a pilot took over)
+    POLICY/HOLD/ARRIVED -> REENGAGE -> HOLD -> POLICY/ARRIVED (the autopilot left OFFBOARD/GUIDED, still
+                                    armed, after the runtime saw the link fail: its setpoint-loss failsafe,
+                                    e.g. PX4 COM_OF_LOSS_T; stream setpoints >= 1 s, ask for the mode again)
+
+Commands (COMMAND_LONG) are retried on a missing COMMAND_ACK like ground stations do
+(MAVSDK: 3 tries 0.5 s apart, ``confirmation`` 0, 1, 2), then issued afresh while the
+set-up step's state is not confirmed by the HEARTBEAT.
 
 Safety: a sensor older than ``stale_periods`` control periods, a non-finite or
 out-of-range reading, a sensor layout that is not the model's, or a non-finite
@@ -37,6 +45,10 @@ from mardpg_sim.spec import build_observation, wrap_angle
 log = logging.getLogger("mardpg.fly")
 
 _FLYING_STATES = ("POLICY", "HOLD", "ARRIVED")
+# a HEARTBEAT (1 Hz on PX4 and ArduPilot) later than this means HEARTBEATs were lost
+_HB_GAP_S = 1.5
+_RETRY_S = 0.5  # COMMAND_LONG retransmission interval without a COMMAND_ACK (MAVSDK)
+_TRIES = 3
 
 
 @dataclass
@@ -62,6 +74,8 @@ class FlyConfig:
     link_timeout_s: float = 3.0
     stale_periods: float = 3.0
     preflight_stream_s: float = 1.2
+    step_timeout_s: float = 15.0  # SET_MODE / ARMING each, s (commands retried all along)
+    reengage_timeout_s: float = 15.0  # REENGAGE: STANDBY when the mode is not back by then
     extra: dict = field(default_factory=dict)
 
 
@@ -105,7 +119,8 @@ class Runtime:
             "COMMAND_ACK": self._on_ack,
             "STATUSTEXT": self._on_statustext,
         }
-        self.counts = {"foreign_sysid": 0, "received": 0, "missed_periods": 0, "ticks": 0}
+        self.counts = {"foreign_sysid": 0, "received": 0, "missed_periods": 0, "ticks": 0,
+                       "command_retries": 0}  # fmt: skip
         self.t0 = time.monotonic()
         self.state = "WAIT_LINK"
         self.state_t = self.t0
@@ -118,6 +133,13 @@ class Runtime:
         self.hold_pos_ned: np.ndarray | None = None
         self.climb_xy: np.ndarray | None = None
         self.pending: dict[int, tuple[float, int, tuple]] = {}
+        self.next_cmd_t: dict[int, float] = {}
+        # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale inputs,
+        # LINK_LOST, a HEARTBEAT gap) and when a HEARTBEAT last confirmed armed + OFFBOARD/GUIDED
+        self.link_suspect_t = -math.inf
+        self.offboard_hb_t = -math.inf
+        self.reengage_to = "POLICY"
+        self.reengage_stream_t = -math.inf
         self.next_hb_t = self.t0
         self.arrived_at: np.ndarray | None = None
         self.exit_code: int | None = None
@@ -140,7 +162,12 @@ class Runtime:
             or m.type == mio.MAV_TYPE_ONBOARD_CONTROLLER
         ):
             return
+        gap = now - self.sensors.hb_t
+        if math.isfinite(gap) and gap > _HB_GAP_S:
+            self.link_suspect_t = now  # HEARTBEATs (1 Hz) went missing: so may our setpoints have
         self.sensors.on_heartbeat(m, now)
+        if self.sensors.armed and self.in_offboard():
+            self.offboard_hb_t = now
 
     def _on_ack(self, m, now: float) -> None:
         tgt = getattr(m, "target_system", 0)
@@ -156,6 +183,7 @@ class Runtime:
         log.info("autopilot: %s", getattr(m, "text", ""))
 
     def drain(self, now: float) -> None:
+        """Dispatch every message already received."""
         for msg in mio.drain(self.conn):
             self.handle(msg, now)
 
@@ -164,18 +192,30 @@ class Runtime:
         return now - self.t0
 
     def command(self, cmd: int, *params: float, now: float) -> None:
+        """Send COMMAND_LONG ``cmd`` (confirmation 0); retried by :meth:`_retry_commands` until ACKed."""
         p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
         self.pending[cmd] = (now, 1, p)
         self.mav.command_long_send(self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1, cmd, 0, *p)
 
+    def command_every(self, cmd: int, *params: float, now: float, every_s: float = 1.0) -> None:
+        """Issue ``cmd`` unless it is still being retried or was issued less than ``every_s`` ago.
+
+        For set-up steps confirmed by the HEARTBEAT (mode, armed): the command (or its ACK, or
+        the HEARTBEAT that shows its effect) may be lost, so it is issued again until it shows."""
+        if cmd in self.pending or now < self.next_cmd_t.get(cmd, -math.inf):
+            return
+        self.next_cmd_t[cmd] = now + every_s
+        self.command(cmd, *params, now=now)
+
     def _retry_commands(self, now: float) -> None:
         for cmd, (t, tries, p) in list(self.pending.items()):
-            if now - t > 0.5:
-                if tries >= 3:
+            if now - t >= _RETRY_S - 1e-6:
+                if tries >= _TRIES:
                     del self.pending[cmd]
                     log.warning("command %d not acknowledged after %d tries", cmd, tries)
                     continue
                 self.pending[cmd] = (now, tries + 1, p)
+                self.counts["command_retries"] += 1
                 self.mav.command_long_send(
                     self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1, cmd, tries, *p
                 )
@@ -268,16 +308,30 @@ class Runtime:
                     self.set_state(self.resume_state, "HEARTBEAT back", now)
                     self.send_hold(now)
             elif st in _FLYING_STATES and (not s.armed or not self.in_offboard()):
-                mode = "disarmed" if not s.armed else f"custom_mode {s.custom_mode}"
-                self.set_state(
-                    "STANDBY",
-                    f"autopilot left {'OFFBOARD' if self.px4 else 'GUIDED'} ({mode}); runtime stands by",
-                    now,
-                )
-                self.send_hold(now)
+                self._left_offboard(now)
             else:
                 getattr(self, f"_tick_{self.state.lower()}")(now)
+            if self.state == "LINK_LOST" or (self.state == "HOLD" and s.stale(now, self.max_age_s)):
+                # inputs are not arriving: our setpoints may not be arriving either
+                self.link_suspect_t = now
         self._log_row(now, late_s)
+
+    def _left_offboard(self, now: float) -> None:
+        """The autopilot is no longer armed in OFFBOARD/GUIDED: failsafe (re-engage) or pilot (stand by)."""
+        s = self.sensors
+        name = "OFFBOARD" if self.px4 else "GUIDED"
+        mode = "disarmed" if not s.armed else f"custom_mode {s.custom_mode}"
+        if s.armed and self.link_suspect_t >= self.offboard_hb_t:
+            # the link failed since the last HEARTBEAT that showed OFFBOARD: the autopilot's
+            # setpoint-loss failsafe (PX4 COM_OF_LOSS_T), not a pilot; ask for the mode again
+            self.reengage_to = self.resume_state if self.state == "HOLD" else self.state
+            self.reengage_stream_t = now
+            self.set_state("REENGAGE", f"autopilot left {name} ({mode}) after a link fault "
+                           f"(setpoint-loss failsafe): streaming setpoints, then {name} again", now)  # fmt: skip
+            self.send_hold(now)
+            return
+        self.set_state("STANDBY", f"autopilot left {name} ({mode}); runtime stands by", now)
+        self.send_hold(now)
 
     def _tick_wait_link(self, now: float) -> None:
         s = self.sensors
@@ -340,27 +394,25 @@ class Runtime:
             self._request_mode(now)
 
     def _request_mode(self, now: float) -> None:
+        """DO_SET_MODE OFFBOARD (PX4) / GUIDED (ArduPilot), unless one is in flight or was sent < 1 s ago."""
         base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mio.MAV_MODE_FLAG_SAFETY_ARMED if self.sensors.armed else 0
         )
         if self.px4:
-            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_OFFBOARD, 0, now=now)
+            self.command_every(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_OFFBOARD, 0, now=now)
         else:
-            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_GUIDED, now=now)
+            self.command_every(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_GUIDED, now=now)
 
     def _tick_set_mode(self, now: float) -> None:
         self.send_hold(now)
         if self.in_offboard():
             self.set_state("ARMING", "", now)
             if not self.sensors.armed:
-                self.command(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now)
-        elif now - self.state_t > 5.0:
-            self.fail("the autopilot did not enter OFFBOARD/GUIDED within 5 s", now)
-        elif (
-            mio.MAV_CMD_DO_SET_MODE not in self.pending
-            and now - self.state_t > 1.0
-            and int((now - self.state_t) / self.period_s) % 10 == 0
-        ):
+                self.command_every(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now, every_s=1.5)
+        elif now - self.state_t > self.cfg.step_timeout_s:
+            self.fail(f"the autopilot did not enter {'OFFBOARD' if self.px4 else 'GUIDED'} within "
+                      f"{self.cfg.step_timeout_s:.0f} s", now)  # fmt: skip
+        else:
             self._request_mode(now)
 
     def _tick_arming(self, now: float) -> None:
@@ -372,13 +424,13 @@ class Runtime:
                 self._tick_climb(now)
             else:
                 self.set_state("TAKEOFF", f"to {self.start_alt_m:.1f} m", now)
-                self.command(mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.start_alt_m, now=now)
+                self._request_takeoff(now)
             return
         self.send_hold(now)
-        if now - self.state_t > 5.0:
-            self.fail("the autopilot did not arm within 5 s", now)
-        elif mio.MAV_CMD_COMPONENT_ARM_DISARM not in self.pending and now - self.state_t > 1.5:
-            self.command(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now)
+        if now - self.state_t > self.cfg.step_timeout_s:
+            self.fail(f"the autopilot did not arm within {self.cfg.step_timeout_s:.0f} s", now)
+        else:
+            self.command_every(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now, every_s=1.5)
 
     def _altitude_reached(self) -> bool:
         return abs(-self.sensors.pos_ned[2] - self.start_alt_m) < 0.3
@@ -408,12 +460,18 @@ class Runtime:
         )
         self.send_velocity(v, self.hold_yaw, now)
 
+    def _request_takeoff(self, now: float) -> None:
+        self.command_every(mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.start_alt_m, now=now,
+                           every_s=1.5)  # fmt: skip
+
     def _tick_takeoff(self, now: float) -> None:
         # ArduCopter flies NAV_TAKEOFF itself; velocity setpoints now would cancel it
         if self._altitude_reached():
             self._start_policy(now, f"at start altitude {self.start_alt_m:.1f} m")
         elif now - self.state_t > 30.0:
             self.fail("takeoff did not reach the start altitude within 30 s", now)
+        elif self.sensors.acks.get(mio.MAV_CMD_NAV_TAKEOFF) != mio.MAV_RESULT_ACCEPTED:
+            self._request_takeoff(now)  # neither the command nor its ACK got through yet
 
     def _tick_hold(self, now: float) -> None:
         s = self.sensors
@@ -439,6 +497,23 @@ class Runtime:
 
     def _tick_link_lost(self, now: float) -> None:  # pragma: no cover - handled in tick()
         self.send_hold(now)
+
+    def _tick_reengage(self, now: float) -> None:
+        """After the offboard-loss failsafe: stream hold setpoints on a sound link, then ask for the mode."""
+        s = self.sensors
+        self.send_hold(now)
+        if not s.armed:
+            self.set_state("STANDBY", "disarmed while re-engaging; runtime stands by", now)
+        elif self.in_offboard():
+            self.resume_state = self.reengage_to
+            self.set_state("HOLD", f"{'OFFBOARD' if self.px4 else 'GUIDED'} re-engaged", now)
+        elif now - self.state_t > self.cfg.reengage_timeout_s:
+            self.set_state("STANDBY", f"{'OFFBOARD' if self.px4 else 'GUIDED'} not re-engaged within "
+                           f"{self.cfg.reengage_timeout_s:.0f} s; runtime stands by", now)  # fmt: skip
+        elif s.pose_fault(now, self.max_age_s) is not None:
+            self.reengage_stream_t = now  # the link is still bad: the pre-stream starts over
+        elif now - self.reengage_stream_t >= (self.cfg.preflight_stream_s if self.px4 else 0.0):
+            self._request_mode(now)
 
     def _tick_standby(self, now: float) -> None:
         s = self.sensors

@@ -77,38 +77,36 @@ class SensorState:
         self.pos_ned = np.array([m.x, m.y, m.z], dtype=np.float64)
 
     def on_distance_sensor(self, m, now: float) -> None:
-        i = int(m.id)
+        self._on_distance(int(m.id), int(m.current_distance), m.min_distance, m.max_distance,
+                          m.orientation, m.quaternion, getattr(m, "signal_quality", 0), now)  # fmt: skip
+
+    def _on_distance(self, i, cm, dmin, dmax, orientation, quat, quality, now: float) -> None:
         if i >= self.spec.n_rays:
             self.ignored_ids.add(i)
             return
         if not self.layout_checked[i] or self.layout_error is not None:
-            err = self._layout(m)
+            err = self._layout(i, orientation, quat, dmin, dmax)
             if err is not None:
                 self.layout_error = err
                 return
             self.layout_checked[i] = True
-        cm = int(m.current_distance)
         bad = None
-        if getattr(m, "signal_quality", 0) == 1:
+        if quality == 1:
             bad = f"DISTANCE_SENSOR id {i} reports an invalid reading (signal_quality 1)"
-        elif cm < m.min_distance or cm > m.max_distance:
-            bad = (
-                f"DISTANCE_SENSOR id {i} reading {cm} cm is outside "
-                f"[{m.min_distance}, {m.max_distance}] cm"
-            )
+        elif cm < dmin or cm > dmax:
+            bad = f"DISTANCE_SENSOR id {i} reading {cm} cm is outside [{dmin}, {dmax}] cm"
         self.range_bad[i] = bad
         self.range_m[i] = cm / 100.0
         self.range_t[i] = now
         self.last_range_t = now
 
-    def _layout(self, m) -> str | None:
-        i = int(m.id)
-        if m.orientation != mio.MAV_SENSOR_ROTATION_CUSTOM:
+    def _layout(self, i, orientation, quat, dmin, dmax) -> str | None:
+        if orientation != mio.MAV_SENSOR_ROTATION_CUSTOM:
             return (
-                f"DISTANCE_SENSOR id {i} has orientation {m.orientation}; the model needs "
+                f"DISTANCE_SENSOR id {i} has orientation {orientation}; the model needs "
                 f"{mio.MAV_SENSOR_ROTATION_CUSTOM} (custom) with the ray quaternion"
             )
-        q = np.asarray(m.quaternion, dtype=np.float64)
+        q = np.asarray(quat, dtype=np.float64)
         nq = float(np.linalg.norm(q))
         if not np.all(np.isfinite(q)) or nq < 1e-6:
             return f"DISTANCE_SENSOR id {i} has no valid quaternion (got {q.tolist()})"
@@ -119,9 +117,9 @@ class SensorState:
                 f"DISTANCE_SENSOR id {i} points {math.degrees(ang):.1f} deg away from ray {i} of the "
                 f"model's spec {self.spec.hash()} (sensor layout mismatch)"
             )
-        if m.max_distance != self.max_cm or m.min_distance < self.min_cm:
+        if dmax != self.max_cm or dmin < self.min_cm:
             return (
-                f"DISTANCE_SENSOR id {i} range [{m.min_distance}, {m.max_distance}] cm does not match "
+                f"DISTANCE_SENSOR id {i} range [{dmin}, {dmax}] cm does not match "
                 f"the model's spec [{self.min_cm}, {self.max_cm}] cm"
             )
         return None
@@ -147,6 +145,11 @@ class SensorState:
         if not np.all(np.isfinite(self.pos_ned)):
             return "LOCAL_POSITION_NED position is not finite"
         return None
+
+    def stale(self, now: float, max_age_s: float) -> bool:
+        """Some input (ATTITUDE, LOCAL_POSITION_NED, a DISTANCE_SENSOR) is older than ``max_age_s``."""
+        oldest = min(self.att_t, self.lpos_t, float(self.range_t.min()))
+        return now - oldest > max_age_s
 
     def range_fault(self, now: float, max_age_s: float) -> str | None:
         if self.layout_error is not None:

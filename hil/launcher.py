@@ -152,6 +152,25 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
     return [sys.executable, "-m", "hil.lockstep_runtime", *common]
 
 
+def check_ports_free(base_port: int, n: int) -> None:
+    """ValueError unless UDP ports ``base_port .. base_port + n - 1`` can be bound exclusively.
+
+    pymavlink's ``udpin`` sets SO_REUSEADDR, so a second ``mardpg hil`` (or a SITL, or a
+    runtime) on the same ports would bind silently and the two would exchange each other's
+    traffic; binding without SO_REUSEADDR fails while anyone holds the port."""
+    import socket
+
+    for i in range(n):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            try:
+                sock.bind(("0.0.0.0", base_port + i))
+            except OSError:
+                raise ValueError(
+                    f"UDP port {base_port + i} (UAV {i}) is in use (another `mardpg hil`, a SITL or "
+                    f"a runtime listens there); pick free ports with --base-port"
+                ) from None
+
+
 def _flight_summary(log_dir: Path, stem: str) -> dict:
     """Final state, counters and timing of one runtime from its flight log (JSON + CSV)."""
     out: dict = {"log": str(log_dir / f"{stem}.json")}
@@ -234,6 +253,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     flight_s = 0.0
     try:
         for e, seed in enumerate(seeds):
+            check_ports_free(cfg.base_port, cfg.uavs)
             bridge.open(seed)
             goals = bridge.goals_ned()
             stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]

@@ -46,6 +46,7 @@ _SENSORS_OK = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 32768 | (1 << 21)
 _CAPABILITIES = (
     2 | 4 | 8 | 128 | 256 | 8192
 )  # PARAM_FLOAT, MISSION_INT, COMMAND_INT, SET_POS_LOCAL, SET_POS_GLOBAL, MAVLINK2
+_REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, 520)  # a repeated request sends the message again
 
 
 class MockVehicle:
@@ -102,6 +103,9 @@ class MockVehicle:
         self.hold_pos_ned = self.pos_ned.copy()
         self.takeoff_alt_m: float | None = None
         self.events: list[tuple[float, str]] = []
+        self.commands_executed = 0
+        self.command_retransmissions = 0
+        self._last_cmd: dict[tuple[int, int, int], tuple[tuple, float]] = {}
         self._last_phys = None
         self._next_stream = 0.0
         self._next_hb = 0.0
@@ -191,6 +195,18 @@ class MockVehicle:
         tc = getattr(req, "target_component", 0)
         if tc not in (0, self.compid):
             return
+        # A retransmission (confirmation > 0, same command and parameters from the same requester,
+        # within 3 s) of a command already ACCEPTED is answered again but not executed twice: the
+        # requester's copy of the first ACK was lost. Rejected commands are evaluated afresh.
+        key = (req.get_srcSystem(), req.get_srcComponent(), cmd)
+        params = tuple(float(x) for x in p)
+        last = self._last_cmd.get(key)
+        if (getattr(req, "confirmation", 0) > 0 and last is not None and last[0] == params
+                and self.now_s() - last[1] < 3.0 and cmd not in _REQUESTS):  # fmt: skip
+            self.command_retransmissions += 1
+            self._ack(req, cmd, mio.MAV_RESULT_ACCEPTED)
+            return
+        self.commands_executed += 1
         r = mio.MAV_RESULT_UNSUPPORTED
         if cmd == mio.MAV_CMD_COMPONENT_ARM_DISARM:
             r = self._arm(p[0] > 0.5, force=abs(p[1] - 21196) < 0.5)
@@ -220,6 +236,10 @@ class MockVehicle:
             r = mio.MAV_RESULT_ACCEPTED
         elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (legacy)
             r = self._request_message(148)
+        if r == mio.MAV_RESULT_ACCEPTED:
+            self._last_cmd[key] = (params, self.now_s())
+        else:
+            self._last_cmd.pop(key, None)
         self._ack(req, cmd, r)
 
     def _request_message(self, msg_id: int) -> int:

@@ -396,3 +396,93 @@ def test_signing_rejects_unsigned(models, tmp_path):
                 gcs_signed.close()
         finally:
             fly.stop()
+
+
+# --------------------------------------------------------------------------- mode changes, lossy links
+def test_pilot_mode_change_stands_by(flight):
+    """A mode change while the link is sound is a pilot's: STANDBY, no OFFBOARD request, until handed back."""
+    mock, fly, _, _ = flight
+    assert wait_until(lambda: flying(mock), 5.0)
+    time.sleep(1.5)  # a HEARTBEAT has confirmed OFFBOARD on a sound link
+    veh = mock.vehicle
+    out0, t0 = len(fly.output), time.monotonic()
+    veh.hold_pos_ned = veh.pos_ned.copy()
+    veh._set_mode(mio.px4_custom_mode(mio.PX4_MAIN_POSCTL), 0)  # the pilot's RC switch
+    assert wait_until(lambda: "-> STANDBY" in fly.output[out0:], 3.0), fly.output[out0:]
+    time.sleep(2.0)
+    assert veh.mode_name != "OFFBOARD" and "REENGAGE" not in fly.output[out0:]
+    assert not [r for r in mock.received if r[0] >= t0 and r[1] == "COMMAND_LONG"]
+    assert mock.setpoints[-1][0] > time.monotonic() - 0.5  # hold setpoints keep streaming
+    veh._set_mode(mio.PX4_OFFBOARD, 0)  # the pilot hands control back
+    assert wait_until(lambda: flying(mock), 5.0), fly.output[out0:]
+
+
+def test_px4_outage_failsafe_reengages_and_arrives(models, tmp_path):
+    """2 s link outage: PX4 leaves OFFBOARD (setpoint loss); the runtime re-streams, asks again, arrives."""
+    port = free_udp_port()
+    goal = np.array([20.0, 0.0, -2.0])
+    outage = {"on": False}
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        veh = mock.vehicle
+        inner = veh.handle
+        veh.handle = lambda msg: None if outage["on"] else inner(msg)  # uplink lost
+        veh.outgoing_hook = lambda msg: None if outage["on"] else msg  # downlink lost
+        fly = Fly(tmp_path, port, models["greedy"], "20,0,-2")
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output
+            time.sleep(0.5)
+            t_out = veh.now_s()
+            outage["on"] = True
+            time.sleep(2.0)
+            outage["on"] = False
+            t_back = time.monotonic()
+            assert wait_until(lambda: np.linalg.norm(veh.pos_ned - goal) < 2.3, 20.0), fly.output
+            time.sleep(0.3)
+        finally:
+            fly.stop()
+    ev = veh.events
+    lost = [t for t, e in ev if e.startswith("HOLD (offboard setpoints lost") and t > t_out]
+    assert lost and lost[0] < t_out + 1.5, ev
+    back = [t for t, e in ev if e == "mode OFFBOARD" and t > lost[0]]
+    assert back, ev
+    first_sp = next(sp[0] for sp in mock.setpoints if sp[0] >= t_back)
+    assert back[0] + veh.t0 - first_sp >= 1.0  # setpoints streamed >= 1 s before OFFBOARD again
+    s = fly.summary()
+    states = [tr["to"] for tr in s["transitions"]]
+    assert s["final_state"] == "ARRIVED" and "REENGAGE" in states and "STANDBY" not in states
+    assert "OFFBOARD re-engaged" in fly.output
+
+
+def test_setup_survives_lost_commands_and_acks(models, tmp_path):
+    """Every first COMMAND_LONG and every first COMMAND_ACK lost: retries (confirmation 1, 2) arm and fly."""
+    port = free_udp_port()
+    confirmations: list[tuple[int, int]] = []
+    acked: set[int] = set()
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        veh = mock.vehicle
+        inner = veh.handle
+
+        def uplink(msg):
+            if msg.get_type() == "COMMAND_LONG":
+                confirmations.append((msg.command, msg.confirmation))
+                if msg.confirmation == 0:
+                    return None
+            return inner(msg)
+
+        def downlink(msg):
+            if msg.get_type() == "COMMAND_ACK" and msg.command not in acked:
+                acked.add(msg.command)
+                return None
+            return msg
+
+        veh.handle = uplink
+        veh.outgoing_hook = downlink
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-2")
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output
+        finally:
+            fly.stop()
+    for c in (mio.MAV_CMD_DO_SET_MODE, mio.MAV_CMD_COMPONENT_ARM_DISARM):
+        assert [k for cmd, k in confirmations if cmd == c][:3] == [0, 1, 2], confirmations
+    assert [e for _, e in veh.events].count("ARMED") == 1
+    assert veh.command_retransmissions >= 2  # the retry after a lost ACK is answered, not re-run

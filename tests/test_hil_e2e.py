@@ -136,11 +136,15 @@ def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
     assert rep["overall"]["success_rate"] == 1.0  # free space: the team still arrives
 
 
-def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path):
-    """2 s outage mid-flight: after the autopilot's setpoint timeout the vehicles hold, then finish."""
+@pytest.mark.parametrize("autopilot,offset", [("ardupilot", 60), ("px4", 100)])
+def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offset):
+    """2 s outage mid-flight: after the autopilot's setpoint timeout the vehicles hold, then finish.
+
+    ArduPilot stays in GUIDED; PX4 leaves OFFBOARD for HOLD and the runtime, which saw the link
+    fail, re-streams setpoints and asks for OFFBOARD again (REENGAGE) instead of standing by."""
     timeout_s = 0.5
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(60),
-                            autopilot="ardupilot", offboard_timeout_s=timeout_s,
+    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(offset),
+                            autopilot=autopilot, offboard_timeout_s=timeout_s,
                             faults=FaultConfig(outage_s=2.0, outage_at_s=3.0), log_dir=str(tmp_path)))  # fmt: skip
     rec = rep["_records"][0]
     t = rec.extra["vehicle_t_s"] - rec.extra["episode_t0_s"]
@@ -154,6 +158,10 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path):
     assert blind <= 5.0 * (timeout_s + 0.2) + 0.1  # at most v * (timeout + a tick) flown blind
     ep = rep["hil"]["episodes"][0]
     assert all("HOLD" in rt["states"] for rt in ep["runtimes"])
+    if autopilot == "px4":
+        assert all("REENGAGE" in rt["states"] and "STANDBY" not in rt["states"]
+                   for rt in ep["runtimes"])  # fmt: skip
+    assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
     assert rep["overall"]["success_rate"] == 1.0
 
@@ -203,3 +211,17 @@ def test_cli_bad_input_one_line(goal_seeker, tmp_path):
 
     assert main(["hil", "--model", goal_seeker, "--drop", "2", "--log-dir", str(tmp_path)]) == 2
     assert main(["hil", "--model", str(tmp_path / "nope.onnx")]) == 2
+
+
+def test_busy_port_refused(goal_seeker, tmp_path):
+    """A second HIL (or SITL) on our ports would silently share them (SO_REUSEADDR): refuse instead."""
+    import socket
+
+    port = _port(110)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as other:
+        other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        other.bind(("0.0.0.0", port + 1))
+        with pytest.raises(ValueError, match=f"UDP port {port + 1} \\(UAV 1\\) is in use"):
+            run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, base_port=port,
+                              log_dir=str(tmp_path)))  # fmt: skip
+    assert all(not _procs_on_port(port + i) for i in range(2))

@@ -232,3 +232,30 @@ def test_cli_process_over_udp():
         proc.terminate()
         proc.wait(timeout=5)
         gcs.close()
+
+
+def test_command_retransmission_is_acked_not_rerun():
+    veh, wire, clock, gcs = make()
+    arm = [1.0] + [0.0] * 6
+    for conf in (0, 1, 2):
+        veh.handle(
+            packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_COMPONENT_ARM_DISARM, conf, *arm))
+        )
+    acks = wire.of("COMMAND_ACK")
+    assert [(a.command, a.result) for a in acks] == [(400, 0)] * 3
+    assert veh.commands_executed == 1 and veh.command_retransmissions == 2
+    assert [e for _, e in veh.events].count("ARMED") == 1
+    # a rejected command is evaluated afresh on its retransmission: OFFBOARD once setpoints stream
+    off = [1.0, float(mio.PX4_MAIN_OFFBOARD)] + [0.0] * 5
+    veh.handle(packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_DO_SET_MODE, 0, *off)))
+    assert wire.of("COMMAND_ACK")[-1].result == mio.MAV_RESULT_TEMPORARILY_REJECTED
+    run_for(veh, clock, 0.3, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
+    veh.handle(packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_DO_SET_MODE, 1, *off)))
+    assert wire.of("COMMAND_ACK")[-1].result == 0 and veh.mode_name == "OFFBOARD"
+    # a new command (confirmation 0) always runs; REQUEST_MESSAGE retransmissions resend the message
+    req = [148.0] + [0.0] * 6
+    for conf in (0, 1):
+        veh.handle(
+            packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_REQUEST_MESSAGE, conf, *req))
+        )
+    assert len(wire.of("AUTOPILOT_VERSION")) == 2

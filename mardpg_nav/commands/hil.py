@@ -29,7 +29,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--json", default=None, help="write the metrics JSON (same shape as `mardpg eval`) here"
     )
-    p.add_argument("--plot", default=None, help="folder for trajectory plots (top and 3-D view, one PNG per episode)")
+    p.add_argument(
+        "--plot",
+        default=None,
+        help="folder for trajectory plots (top and 3-D view, one PNG per episode)",
+    )
     p.add_argument(
         "--realtime",
         action="store_true",
