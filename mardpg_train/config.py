@@ -73,7 +73,9 @@ class TrainConfig:
     # --- learner
     lr_actor: float = _f(1e-3, "actor Adam learning rate (paper 0.01 diverges, see TRAINING.md)")
     lr_critic: float = _f(1e-3, "critic Adam learning rate (paper 0.01 diverges, see TRAINING.md)")
-    gamma: float = _f(0.99, "discount factor (paper)")
+    gamma: float = _f(
+        0.9, "discount factor (paper 0.99: the critic's action signal drowns, see TRAINING.md)"
+    )
     tau: float = _f(0.05, "soft target update rate (paper 0.01: Q lags returns, see TRAINING.md)")
     batch_size: int = _f(
         64, "minibatch, sequences (paper 128; 64 x 40 is 4.5x faster than 128 x 80)"
@@ -85,6 +87,19 @@ class TrainConfig:
     update_every: int = _f(100, "env steps collected per round (paper: 100)")
     updates_per_round: int = _f(1, "learner updates per round")
     grad_clip: float = _f(1.0, "gradient norm clip (0 = none)")
+    action_reg: float = _f(
+        0.01,
+        "weight of the mean squared pre-tanh actor output in the actor loss (0 = off; "
+        "stops the actor saturating at +-1, see TRAINING.md)",
+    )
+    n_step: int = _f(
+        3, "n-step return length of the critic target (paper: 1; faster value propagation)"
+    )
+    policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
+    target_noise: float = _f(
+        0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"
+    )
+    target_noise_clip: float = _f(0.5, "clip of the target policy smoothing noise")
     # --- exploration
     noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
     noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
@@ -127,7 +142,7 @@ class TrainConfig:
         positive = (
             "uavs", "max_steps", "n_envs", "actor_hidden", "critic_hidden", "conv_channels",
             "enc_dim", "batch_size", "window", "buffer_capacity", "update_every",
-            "updates_per_round", "total_steps", "eval_episodes", "checkpoint_every", "log_every",
+            "updates_per_round", "policy_delay", "n_step", "total_steps", "eval_episodes", "checkpoint_every", "log_every",
             "torch_threads",
         )  # fmt: skip
         for name in positive:
@@ -150,7 +165,16 @@ class TrainConfig:
             )
         if self.n_workers > self.n_envs:
             raise ValueError(f"n_workers={self.n_workers} exceeds n_envs={self.n_envs}")
-        for name in ("noise_start", "noise_end", "noise_sigma", "wall_minutes", "grad_clip"):
+        for name in (
+            "noise_start",
+            "noise_end",
+            "noise_sigma",
+            "wall_minutes",
+            "grad_clip",
+            "action_reg",
+            "target_noise",
+            "target_noise_clip",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.collision_penalty > 0:

@@ -14,6 +14,10 @@ One update on a batch of windows:
    as in MADDPG; the critic trunk (the expensive LSTM) is reused from step 2, only the
    cheap head is re-evaluated per agent;
 4. soft target updates with τ.
+
+Stabilisers (``TrainConfig``, measured reasons in docs/TRAINING.md): ``n_step`` targets
+(:func:`n_step_target`), ``action_reg`` (penalty on the pre-tanh actor output against
+saturation), TD3's ``policy_delay`` and ``target_noise``.
 """
 
 from __future__ import annotations
@@ -40,6 +44,31 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for pt, ps in zip(target.parameters(), source.parameters(), strict=True):
             pt.lerp_(ps, tau)
+
+
+def n_step_target(batch: Batch, q_next: torch.Tensor, gamma: float, n: int) -> torch.Tensor:
+    """``y_t = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - term) Q'(h_{t+m})`` (B, W, n_agents).
+
+    ``m <= n`` stops early where the agent's episode ends (terminal: no bootstrap; time
+    limit: bootstrap) and at the window end. ``n = 1`` is (13).
+    """
+    if n == 1:
+        return batch.rew + gamma * (1.0 - batch.term) * q_next
+    w = batch.rew.shape[1]
+    y = torch.zeros_like(batch.rew)
+    alive = torch.ones_like(batch.rew)
+    disc = 1.0
+    for k in range(n):
+        m = w - k  # steps t with t + k inside the window
+        r, term, nxt, q = (x[:, k:] for x in (batch.rew, batch.term, batch.next_active, q_next))
+        # a terminal always ends the sum (also where the data keep the agent "active")
+        stop = torch.maximum(1.0 - nxt, term) if k < n - 1 else torch.ones_like(nxt)
+        stop[:, -1] = 1.0  # window end
+        a = alive[:, :m]
+        y[:, :m] += a * disc * (r + gamma * stop * (1.0 - term) * q)
+        alive[:, :m] = a * (1.0 - stop)
+        disc *= gamma
+    return y
 
 
 class Learner:
@@ -75,6 +104,7 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
+        self._actor_stats = {"actor_loss": 0.0, "pre_tanh_abs": 0.0, "action_saturated": 0.0}
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch) -> dict[str, float]:
@@ -85,10 +115,20 @@ class Learner:
 
         with torch.no_grad():
             a_next, _ = self.actors_targ(batch.obs, state)  # (B, W+1, n, 2)
-            a_next = a_next[:, 1:] * batch.next_active.unsqueeze(-1)
+            a_next = a_next[:, 1:]
+            if cfg.target_noise > 0:  # TD3 target policy smoothing
+                eps = torch.from_numpy(
+                    self.rng.normal(0.0, cfg.target_noise, size=tuple(a_next.shape))
+                ).to(a_next.dtype)
+                clip = cfg.target_noise_clip
+                a_next = (a_next + eps.clamp(-clip, clip)).clamp(-1.0, 1.0)
+            # agents flying at t+1, and agents truncated at t (trapped at the time limit: their
+            # target bootstraps from mu'(h_{t+1}), not from a zero action)
+            flying = (batch.next_active + batch.valid * (1.0 - batch.term)).clamp(max=1.0)
+            a_next = a_next * flying.unsqueeze(-1)
             z_targ = self.critic_targ.trunk(batch.obs, batch.prev_act)  # (B, W+1, G, H)
             q_next = self.critic_targ.q(z_targ[:, 1:], a_next)  # (B, W, n)
-            y = batch.rew + cfg.gamma * (1.0 - batch.term) * q_next
+            y = n_step_target(batch, q_next, cfg.gamma, cfg.n_step)
 
         z = self.critic.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
         q = self.critic.q(z, batch.act)
@@ -99,25 +139,39 @@ class Learner:
             nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
         self.critic_opt.step()
 
-        a_pi, _ = self.actors(batch.obs[:, :w], state)
-        self.critic.requires_grad_(False)
-        q_pi = self.critic.q_policy(z.detach(), batch.act, a_pi)
-        self.critic.requires_grad_(True)
-        actor_loss = -_masked_mean(q_pi, valid)
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        if cfg.grad_clip > 0:
-            nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
-        self.actor_opt.step()
+        # TD3-style delayed policy (and target) updates; the first update always trains it
+        stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
+        if self.n_updates % cfg.policy_delay == 0:
+            u_pi, _ = self.actors(batch.obs[:, :w], state, pre=True)
+            a_pi = torch.tanh(u_pi)
+            self.critic.requires_grad_(False)
+            q_pi = self.critic.q_policy(z.detach(), batch.act, a_pi)
+            self.critic.requires_grad_(True)
+            actor_loss = -_masked_mean(q_pi, valid)
+            if cfg.action_reg > 0:  # keeps the pre-tanh output out of the flat tails of tanh
+                actor_loss = actor_loss + cfg.action_reg * _masked_mean((u_pi**2).mean(-1), valid)
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
+            self.actor_opt.step()
+            soft_update(self.actors_targ, self.actors, cfg.tau)
+            with torch.no_grad():
+                stats = self._actor_stats = {
+                    "actor_loss": float(actor_loss.detach()),
+                    "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
+                    "action_saturated": float(
+                        _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)
+                    ),
+                }
 
         soft_update(self.critic_targ, self.critic, cfg.tau)
-        soft_update(self.actors_targ, self.actors, cfg.tau)
         self.n_updates += 1
         with torch.no_grad():
             q_mean = _masked_mean(q, valid)
         return {
             "critic_loss": float(critic_loss.detach()),
-            "actor_loss": float(actor_loss.detach()),
+            **stats,
             "q_mean": float(q_mean),
             "target_mean": float(_masked_mean(y, valid)),
         }
@@ -133,6 +187,7 @@ class Learner:
             "critic_opt": self.critic_opt.state_dict(),
             "rng": self.rng.bit_generator.state,
             "n_updates": self.n_updates,
+            "actor_stats": dict(self._actor_stats),
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -145,3 +200,4 @@ class Learner:
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.rng.bit_generator.state = d["rng"]
         self.n_updates = int(d["n_updates"])
+        self._actor_stats = dict(d.get("actor_stats", self._actor_stats))

@@ -70,12 +70,24 @@ class Actor(nn.Module):
         self.head = nn.Sequential(
             nn.Linear(hidden_size, hidden_size), nn.ReLU(), nn.Linear(hidden_size, spec.act_dim)
         )
+        # small final layer (as DDPG's +-3e-3 init, milder): the initial policy is ~0 (fly straight,
+        # return ~+55 in the empty world) instead of a random ~+-0.4 turn/climb bias that
+        # circles into the floor or ceiling and fills the replay with crashes only
+        with torch.no_grad():
+            self.head[-1].weight.mul_(0.1)
+            self.head[-1].bias.zero_()
 
     def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
         z = torch.zeros(1, batch, self.hidden_size, device=device)
         return z, z.clone()
 
-    def forward(self, obs: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None):
+    def forward(
+        self,
+        obs: torch.Tensor,
+        state: tuple[torch.Tensor, torch.Tensor] | None = None,
+        pre: bool = False,
+    ):
+        """``pre=True`` returns the head output before the tanh (the learner penalises it)."""
         feat = self.encoder(obs)
         if self.recurrent:
             if state is None:
@@ -83,7 +95,8 @@ class Actor(nn.Module):
             out, state = self.core(feat, state)
         else:
             out = self.core(feat)
-        return torch.tanh(self.head(out)), state
+        u = self.head(out)
+        return (u if pre else torch.tanh(u)), state
 
     def step(self, obs: torch.Tensor, h: torch.Tensor | None = None, c: torch.Tensor | None = None):
         state = None if (h is None or not self.recurrent) else (h, c)
@@ -141,9 +154,14 @@ class ActorGroup(nn.Module):
         return z, z.clone()
 
     def forward(
-        self, obs: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None = None
+        self,
+        obs: torch.Tensor,
+        state: tuple[torch.Tensor, torch.Tensor] | None = None,
+        pre: bool = False,
     ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
-        """obs (B, T, n, obs_dim), state (h, c) each (B, n, H) -> action (B, T, n, 2), state."""
+        """obs (B, T, n, obs_dim), state (h, c) each (B, n, H) -> action (B, T, n, 2), state.
+
+        ``pre=True``: the pre-tanh head output instead of the action."""
         b, t, n, _ = obs.shape
         out = obs.new_empty(b, t, n, self.spec.act_dim)
         if self.recurrent and state is None:
@@ -159,7 +177,7 @@ class ActorGroup(nn.Module):
                 h = state[0][:, idx].reshape(1, b * m, -1)
                 c = state[1][:, idx].reshape(1, b * m, -1)
                 st = (h, c)
-            a, st = self.actors[j](o, st)
+            a, st = self.actors[j](o, st, pre=pre)
             out[:, :, idx] = a.reshape(b, m, t, -1).permute(0, 2, 1, 3)
             if self.recurrent:
                 h_new[:, idx] = st[0].reshape(b, m, -1)

@@ -146,11 +146,13 @@ def test_cli_train_tiny_run_and_sigint_checkpoint(tmp_path):
 
 
 def _fast_learning_cfg(algo, **kw):
+    # the 1-UAV configuration measured in docs/TRAINING.md (MARDPG: eval success 0.5 at 1 500
+    # updates / 85 s, 1.0 at 3 000 updates / 170 s, eval every 500 updates on 8 worlds)
     d = dict(algo=algo, sharing="full" if algo == "rdpg" else "lower", uavs=1, density=0.0,
-             max_steps=200, n_envs=4, n_workers=1, total_steps=40000, learning_starts=1000,
-             batch_size=32, window=20, burn_in=5, eval_every=50, eval_episodes=4,
-             checkpoint_every=10000, log_every=50, wall_minutes=3, update_every=50,
-             noise_decay_steps=20000, arrival_bonus=10.0, collision_penalty=-10.0, tau=0.05)  # fmt: skip
+             max_steps=200, n_envs=4, n_workers=1, total_steps=2_000_000, learning_starts=1000,
+             eval_every=500, eval_episodes=8, checkpoint_every=10**6, log_every=50,
+             wall_minutes=3, gamma=0.9, n_step=3, action_reg=0.01, noise_start=0.3,
+             noise_end=0.1, noise_decay_steps=60000, updates_per_round=3)  # fmt: skip
     d.update(kw)
     return TrainConfig(**d)
 
@@ -158,7 +160,27 @@ def _fast_learning_cfg(algo, **kw):
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
 def test_learning_threshold_slow(tmp_path, algo):
-    """1 UAV, empty world: reach >= 50% eval success within 15 min (not met on 2 shared cores yet)."""
-    cfg = _fast_learning_cfg(algo, wall_minutes=15, total_steps=2_000_000)
+    """1 UAV, empty world: reach >= 50% eval success within 6 min (measured for mardpg only)."""
+    cfg = _fast_learning_cfg(algo, wall_minutes=6)
     res, _, _ = _train(cfg, tmp_path / algo)
     assert res["best"]["success_rate"] >= 0.5, res["best"]
+
+
+def test_real_sim_actor_does_not_saturate(tmp_path):
+    """Regression guard for the collapse of the first runs (every action at +-1, identical eval
+    paths): on the real simulator the default pre-tanh penalty keeps the actor in tanh's linear
+    range, while without it the same short run saturates."""
+    kw = dict(uavs=1, density=0.0, max_steps=100, n_envs=2, n_workers=0, total_steps=6000,
+              learning_starts=400, batch_size=16, window=10, burn_in=2, actor_hidden=16,
+              critic_hidden=16, update_every=20, eval_every=0, checkpoint_every=10**6,
+              log_every=50, wall_minutes=0, buffer_capacity=6000, updates_per_round=4)  # fmt: skip
+    torch.set_num_threads(1)
+    _, hist, _ = _train(TrainConfig(**kw), tmp_path / "reg")
+    _, hist0, _ = _train(TrainConfig(**kw, action_reg=0.0), tmp_path / "noreg")
+    sat = float(np.mean([h["action_saturated"] for h in hist[-50:]]))
+    sat0 = float(np.mean([h["action_saturated"] for h in hist0[-50:]]))
+    assert len(hist) > 1000 and sat < 0.05, sat
+    pre = float(np.mean([h["pre_tanh_abs"] for h in hist[-50:]]))
+    pre0 = float(np.mean([h["pre_tanh_abs"] for h in hist0[-50:]]))
+    # measured: with the penalty 0 % saturated, |pre| 0.66; without it 50 %, |pre| 2.7
+    assert sat0 > 0.2 and pre0 > 2 * pre, (sat0, pre0, pre)

@@ -210,6 +210,10 @@ def test_bad_configs():
         TrainConfig(buffer_capacity=10).validate()
     with pytest.raises(ValueError, match="n_workers"):
         TrainConfig(n_envs=1, n_workers=2).validate()
+    with pytest.raises(ValueError, match="action_reg"):
+        TrainConfig(action_reg=-1.0).validate()
+    with pytest.raises(ValueError, match="n_step"):
+        TrainConfig(n_step=0).validate()
 
 
 @pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
@@ -241,3 +245,63 @@ def test_learning_threshold_bandit(algo):
         a, _ = learner.actors(torch.from_numpy(obs))
     err = float(((a.numpy() - target(obs)) ** 2).mean())
     assert err < 0.5 * float((target(obs) ** 2).mean()), (err, float((target(obs) ** 2).mean()))
+
+
+# ---------------------------------------------------------------------- stabilisers
+def test_n_step_target_matches_reference():
+    """n-step target stops at a terminal (no bootstrap), at a time-limit end (bootstrap) and at
+    the window end; n = 1 is eq. (13)."""
+    from mardpg_train.learner import n_step_target
+    from mardpg_train.replay import Batch
+
+    b_, w, n, g = 3, 7, 2, 0.9
+    gen = torch.Generator().manual_seed(0)
+    rew, q = torch.randn(b_, w, n, generator=gen), torch.randn(b_, w, n, generator=gen)
+    term, nxt = torch.zeros(b_, w, n), torch.ones(b_, w, n)
+    term[0, 3, 0], nxt[0, 3:, 0] = 1.0, 0.0  # agent 0 of window 0 terminates at step 3
+    nxt[1, 4:, 1] = 0.0  # agent 1 of window 1 is truncated (trapped) at step 4
+    batch = Batch(None, None, None, rew, term, torch.ones(b_, w, n), nxt, None, None, None)
+    torch.testing.assert_close(n_step_target(batch, q, g, 1), rew + g * (1 - term) * q)
+    ref = torch.zeros_like(rew)
+    for i in range(b_):
+        for t in range(w):
+            for j in range(n):
+                acc, d = 0.0, 1.0
+                for k in range(3):
+                    s = t + k
+                    acc += d * rew[i, s, j]
+                    if k == 2 or s == w - 1 or nxt[i, s, j] == 0:
+                        acc += d * g * (1 - term[i, s, j]) * q[i, s, j]
+                        break
+                    d *= g
+                ref[i, t, j] = acc
+    torch.testing.assert_close(n_step_target(batch, q, g, 3), ref)
+
+
+def test_actor_starts_near_zero_action():
+    """DDPG final-layer init: the untrained policy flies ~straight (no random turn/climb bias)."""
+    g = ActorGroup(DEFAULT_SPEC, 3, "lower", hidden_size=16)
+    a, _ = g(torch.rand(4, 5, 3, OBS) * 2 - 1)
+    assert float(a.abs().max()) < 0.05
+
+
+def test_action_reg_shrinks_pre_tanh_and_policy_delay_skips_actor():
+    cfg = _cfg(action_reg=5.0, lr_actor=1e-2)
+    rp = _replay(cfg, np.random.default_rng(0))
+    ln = Learner(cfg)
+    with torch.no_grad():  # start saturated
+        for a in ln.actors.actors:
+            a.head[-1].bias.fill_(3.0)
+    first = ln.update(rp.sample(8, 6, 3, ln.rng))["pre_tanh_abs"]
+    for _ in range(60):
+        last = ln.update(rp.sample(8, 6, 3, ln.rng))
+    assert last["pre_tanh_abs"] < 0.5 * first and last["action_saturated"] < 1.0
+
+    ln = Learner(_cfg(policy_delay=2, target_noise=0.2))
+    before = [p.detach().clone() for p in ln.actors.parameters()]
+    ln.update(rp.sample(8, 6, 3, ln.rng))  # update 0 trains the actor
+    mid = [p.detach().clone() for p in ln.actors.parameters()]
+    ln.update(rp.sample(8, 6, 3, ln.rng))  # update 1 does not
+    after = [p.detach().clone() for p in ln.actors.parameters()]
+    assert any(not torch.equal(x, y) for x, y in zip(before, mid, strict=True))
+    assert all(torch.equal(x, y) for x, y in zip(mid, after, strict=True))
