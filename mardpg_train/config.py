@@ -95,6 +95,15 @@ class TrainConfig:
     n_step: int = _f(
         3, "n-step return length of the critic target (paper: 1; faster value propagation)"
     )
+    bc_weight: float = _f(
+        0.0,
+        "demonstration guidance (not in the paper; 0 = off): weight of the mean squared "
+        "distance between the actor's action and the scripted ray-gap expert's action "
+        "(mardpg_sim.baselines.gap) on every replayed observation, added to the actor loss "
+        "(DAgger labels + DDPG, see TRAINING.md)",
+    )
+    bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
+    bc_decay_updates: int = _f(10_000, "learner updates of the linear bc_weight decay")
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(
         0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"
@@ -149,7 +158,8 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("burn_in", "learning_starts", "noise_decay_steps", "eval_every", "n_workers"):
+        for name in ("burn_in", "learning_starts", "noise_decay_steps", "eval_every", "n_workers",
+                     "bc_decay_updates"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.density < 1.0:
@@ -172,6 +182,8 @@ class TrainConfig:
             "wall_minutes",
             "grad_clip",
             "action_reg",
+            "bc_weight",
+            "bc_weight_end",
             "target_noise",
             "target_noise_clip",
         ):
@@ -211,6 +223,19 @@ class TrainConfig:
             max_steps=self.max_steps,
             reward=reward,
         )
+
+
+def train_command(cfg: dict[str, Any]) -> str:
+    """The ``mardpg train`` command line that reproduces a saved config (non-default fields)."""
+    base = TrainConfig()
+    parts = ["mardpg train"]
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == "run_dir" or f.name not in cfg:
+            continue
+        v = cfg[f.name]
+        if v != getattr(base, f.name):
+            parts.append(f"--{f.name.replace('_', '-')} {v}")
+    return " ".join(parts)
 
 
 def help_of(f: dataclasses.Field) -> str:

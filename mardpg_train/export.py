@@ -197,8 +197,32 @@ def export_actor(
     return path
 
 
+def _training_section(train_config: dict, training: dict | None) -> list[str]:
+    """Wall time, machine and the exact command of the run behind a checkpoint."""
+    if not training:
+        return []
+    import platform
+
+    from .config import train_command
+
+    lines = ["## Training", ""]
+    if "wall_s" in training:
+        lines.append(f"- wall time: {training['wall_s'] / 60:.1f} min (across resumes)")
+    for k in ("updates", "env_steps", "episodes"):
+        if k in training:
+            lines.append(f"- {k.replace('_', ' ')}: {training[k]}")
+    lines.append(
+        f"- exported on: {platform.platform()}, {os.cpu_count()} CPUs, "
+        f"python {platform.python_version()}, torch {torch.__version__}"
+    )
+    if train_config and "algo" in train_config:
+        lines += ["", "Command:", "", "```", train_command(train_config), "```"]
+    return lines + [""]
+
+
 def _model_card(files: Sequence[Path], *, algo: str, sharing: str, spec: Spec, train_config: dict,
-                metrics: dict | None, recurrent: bool) -> str:  # fmt: skip
+                metrics: dict | None, recurrent: bool, training: dict | None = None,
+                notes: str | None = None) -> str:  # fmt: skip
     lines = [
         f"# Model card: {algo}",
         "",
@@ -213,6 +237,8 @@ def _model_card(files: Sequence[Path], *, algo: str, sharing: str, spec: Spec, t
             else "; output action (B, 2)"
         ),
         "",
+        *([notes.rstrip(), ""] if notes else []),
+        *_training_section(train_config, training),
         "## Spec",
         "",
         "```json",
@@ -246,10 +272,14 @@ def export_actors(
     train_config: dict,
     metrics: dict | None,
     spec: Spec,
+    training: dict | None = None,
+    notes: str | None = None,
 ) -> list[Path]:
     """Export a team: one actor -> ``actor.onnx``; k actors -> ``actor_0.onnx … actor_{k-1}.onnx``.
 
-    Also writes ``MODEL_CARD.md``. Returns the ONNX paths in agent order.
+    Also writes ``MODEL_CARD.md`` (with ``training``: wall time, counters, machine and the
+    ``mardpg train`` command; ``notes``: markdown placed after the header, e.g. the held-out
+    evaluation). Returns the ONNX paths in agent order.
     """
     if len(actors) == 0:
         raise ValueError("export_actors needs at least one actor, got none")
@@ -270,7 +300,8 @@ def export_actors(
         for i, (a, n) in enumerate(zip(actors, names, strict=True))
     ]
     card = _model_card(paths, algo=algo, sharing=sharing, spec=spec, train_config=train_config,
-                       metrics=metrics, recurrent=bool(getattr(actors[0], "recurrent", False)))  # fmt: skip
+                       metrics=metrics, recurrent=bool(getattr(actors[0], "recurrent", False)),
+                       training=training, notes=notes)  # fmt: skip
     _atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
     return paths
 

@@ -17,7 +17,10 @@ One update on a batch of windows:
 
 Stabilisers (``TrainConfig``, measured reasons in docs/TRAINING.md): ``n_step`` targets
 (:func:`n_step_target`), ``action_reg`` (penalty on the pre-tanh actor output against
-saturation), TD3's ``policy_delay`` and ``target_noise``.
+saturation), TD3's ``policy_delay`` and ``target_noise``, and the optional demonstration
+guidance ``bc_weight``: the scripted ray-gap expert (:mod:`mardpg_sim.baselines.gap`) is a
+function of the observation alone, so every replayed observation gets its label (DAgger)
+and the actor loss adds ``bc · |mu(h_t) - expert(o_t)|^2`` with a decaying weight.
 """
 
 from __future__ import annotations
@@ -104,7 +107,29 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
-        self._actor_stats = {"actor_loss": 0.0, "pre_tanh_abs": 0.0, "action_saturated": 0.0}
+        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0,
+                             "pre_tanh_abs": 0.0, "action_saturated": 0.0}  # fmt: skip
+        self._expert = None
+        if cfg.bc_weight > 0 or cfg.bc_weight_end > 0:
+            from mardpg_sim.baselines.gap import GapPolicy
+
+            self._expert = GapPolicy(spec)
+
+    def bc_weight(self) -> float:
+        """The demonstration weight at the current update (linear decay)."""
+        cfg = self.cfg
+        if self._expert is None:
+            return 0.0
+        f = min(1.0, self.n_updates / cfg.bc_decay_updates) if cfg.bc_decay_updates else 1.0
+        return cfg.bc_weight + f * (cfg.bc_weight_end - cfg.bc_weight)
+
+    def expert_labels(self, obs: torch.Tensor) -> torch.Tensor:
+        """Expert actions (..., 2) for observations (..., obs_dim), no gradient."""
+        from mardpg_sim.baselines.gap import expert_actions
+
+        flat = obs.detach().reshape(-1, obs.shape[-1]).double().numpy()
+        a = expert_actions(flat, self._expert)
+        return torch.from_numpy(a).to(obs.dtype).reshape(*obs.shape[:-1], 2)
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch) -> dict[str, float]:
@@ -150,6 +175,12 @@ class Learner:
             actor_loss = -_masked_mean(q_pi, valid)
             if cfg.action_reg > 0:  # keeps the pre-tanh output out of the flat tails of tanh
                 actor_loss = actor_loss + cfg.action_reg * _masked_mean((u_pi**2).mean(-1), valid)
+            bc_w = self.bc_weight()
+            bc_loss = torch.zeros(())
+            if bc_w > 0:
+                a_exp = self.expert_labels(batch.obs[:, :w])
+                bc_loss = _masked_mean(((a_pi - a_exp) ** 2).sum(-1), valid)
+                actor_loss = actor_loss + bc_w * bc_loss
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             if cfg.grad_clip > 0:
@@ -159,6 +190,8 @@ class Learner:
             with torch.no_grad():
                 stats = self._actor_stats = {
                     "actor_loss": float(actor_loss.detach()),
+                    "bc_loss": float(bc_loss.detach()),
+                    "bc_weight": float(bc_w),
                     "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
                     "action_saturated": float(
                         _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)

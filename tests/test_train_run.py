@@ -184,3 +184,23 @@ def test_real_sim_actor_does_not_saturate(tmp_path):
     pre0 = float(np.mean([h["pre_tanh_abs"] for h in hist0[-50:]]))
     # measured: with the penalty 0 % saturated, |pre| 0.66; without it 50 %, |pre| 2.7
     assert sat0 > 0.2 and pre0 > 2 * pre, (sat0, pre0, pre)
+
+
+@pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
+def test_guided_learning_threshold_real_sim(tmp_path, algo):
+    """Real simulator, pillars at density 0.1, 2 UAVs: with demonstration guidance (the
+    ray-gap expert's labels, ``bc_weight``) each algorithm's actor must reach >= 50 % eval
+    success on 6 held-out worlds within 300 updates. Measured at 300 updates: mardpg 0.92,
+    rdpg 0.92; the same run without guidance (bc_weight 0): 0.0."""
+    cfg = TrainConfig(algo=algo, sharing="full" if algo == "rdpg" else "lower", scene="pillars",
+                      uavs=2, density=0.1, max_steps=200, n_envs=4, n_workers=0,
+                      total_steps=10**6, learning_starts=800, batch_size=16, window=20,
+                      burn_in=5, actor_hidden=32, critic_hidden=32, update_every=100,
+                      updates_per_round=10, eval_every=150, eval_episodes=6,
+                      checkpoint_every=10**6, log_every=50, wall_minutes=0,
+                      buffer_capacity=20_000, bc_weight=10.0, bc_weight_end=10.0,
+                      lr_actor=3e-3)  # fmt: skip
+    cfg.total_steps = cfg.learning_starts + 30 * cfg.update_every  # 300 updates
+    torch.set_num_threads(1)
+    res, _, _ = _train(cfg, tmp_path / algo)
+    assert res["updates"] >= 300 and res["best"]["success_rate"] >= 0.5, res["best"]

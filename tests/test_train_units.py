@@ -282,7 +282,7 @@ def test_actor_starts_near_zero_action():
     """DDPG final-layer init: the untrained policy flies ~straight (no random turn/climb bias)."""
     g = ActorGroup(DEFAULT_SPEC, 3, "lower", hidden_size=16)
     a, _ = g(torch.rand(4, 5, 3, OBS) * 2 - 1)
-    assert float(a.abs().max()) < 0.05
+    assert float(a.detach().abs().max()) < 0.05
 
 
 def test_action_reg_shrinks_pre_tanh_and_policy_delay_skips_actor():
@@ -305,3 +305,24 @@ def test_action_reg_shrinks_pre_tanh_and_policy_delay_skips_actor():
     after = [p.detach().clone() for p in ln.actors.parameters()]
     assert any(not torch.equal(x, y) for x, y in zip(before, mid, strict=True))
     assert all(torch.equal(x, y) for x, y in zip(mid, after, strict=True))
+
+
+def test_bc_weight_decays_and_pulls_the_actor_to_the_expert():
+    """Demonstration guidance: labels come from the ray-gap expert on the replayed obs."""
+    from mardpg_sim.baselines.gap import GapPolicy, expert_actions
+
+    cfg = _cfg(bc_weight=20.0, bc_weight_end=2.0, bc_decay_updates=50, lr_actor=3e-3)
+    rp = _replay(cfg, np.random.default_rng(1))
+    ln = Learner(cfg)
+    assert ln.bc_weight() == pytest.approx(20.0)
+    b = rp.sample(8, 6, 3, ln.rng)
+    labels = ln.expert_labels(b.obs)
+    assert labels.shape == (*b.obs.shape[:-1], 2)
+    ref = expert_actions(b.obs.reshape(-1, OBS).double().numpy(), GapPolicy())
+    np.testing.assert_allclose(labels.reshape(-1, 2).numpy(), ref, atol=1e-6)
+    first = ln.update(b)["bc_loss"]
+    for _ in range(120):
+        last = ln.update(rp.sample(8, 6, 3, ln.rng))
+    assert last["bc_weight"] == pytest.approx(2.0)  # decayed to the end value and held
+    assert last["bc_loss"] < 0.5 * first
+    assert Learner(_cfg()).bc_weight() == 0.0  # off by default: the paper's MARDPG

@@ -15,14 +15,14 @@ import json
 import sys
 from pathlib import Path
 
-BASELINE_NAMES = ("orca3d", "greedy")
+BASELINE_NAMES = ("orca3d", "greedy", "gap")
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("what to evaluate")
     g.add_argument("--policy", action="append", metavar="POLICY",
-                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy; "
+                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap; "
                         "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
     g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
                    help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
@@ -71,6 +71,10 @@ def make_policy(kind: str, path: str | None = None):
         from mardpg_sim.baselines import GreedyPolicy
 
         return GreedyPolicy()
+    if kind == "gap":
+        from mardpg_sim.baselines import GapPolicy
+
+        return GapPolicy()
     if kind == "orca3d":
         from mardpg_sim.baselines.orca import Orca3DPolicy
 
@@ -189,7 +193,7 @@ def run(args) -> int:
     names = _policy_args(args.policy)
     if not names:
         raise ValueError(
-            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d or greedy)"
+            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d, greedy or gap)"
         )
     return evaluate_cli(args, names)
 

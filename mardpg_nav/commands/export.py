@@ -27,6 +27,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--metrics", default=None, help="JSON file of evaluation metrics to store in the metadata"
     )
+    p.add_argument("--notes", default=None,
+                   help="markdown file placed near the top of MODEL_CARD.md (e.g. the held-out evaluation)")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
     from mardpg_train.export import export_actors
 
     metrics = None
+    notes = None
+    training = None
+    if args.notes:
+        notes = Path(args.notes).read_text()
     if args.metrics:
         try:
             metrics = json.loads(Path(args.metrics).read_text())
@@ -68,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"checkpoint {args.checkpoint} does not exist")
         actors, meta = load_actors(args.checkpoint)
         spec = getattr(actors[0], "spec", DEFAULT_SPEC)
-        metrics = metrics if metrics is not None else meta.get("metrics")
+        metrics = metrics if metrics is not None else (meta.get("metrics") or meta.get("eval"))
+        training = {k: meta[k] for k in ("wall_s", "updates", "env_steps", "episodes") if k in meta}
     paths = export_actors(
         actors,
         args.out,
@@ -79,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         or {k: v for k, v in meta.items() if k not in ("spec_json", "metrics")},
         metrics=metrics,
         spec=spec,
+        training=training,
+        notes=notes,
     )
     for pth in paths:
         print(f"wrote {pth}")

@@ -2,21 +2,26 @@
 
 ``greedy``: steer straight at the goal (ignores obstacles) — a floor for the metrics.
 ``orca3d``: ORCA-3D through the real RVO2-3D library (``jt-pyrvo23d``), see :mod:`.orca`.
+``gap``: a reactive ray-gap planner on the actors' own observation, see :mod:`.gap`; also
+the scripted expert of demonstration-guided training (``mardpg train --bc-weight``).
 """
 
 from __future__ import annotations
 
+from .gap import GapPolicy
 from .greedy import GreedyPolicy
 
-__all__ = ["GreedyPolicy", "Orca3DPolicy", "make_baseline", "BASELINES"]
+__all__ = ["GapPolicy", "GreedyPolicy", "Orca3DPolicy", "make_baseline", "BASELINES"]
 
-BASELINES = ("greedy", "orca3d")
+BASELINES = ("greedy", "orca3d", "gap")
 
 
 def make_baseline(name: str, **kwargs):
     """Construct a baseline by name (picklable entry point for worker processes)."""
     if name == "greedy":
         return GreedyPolicy(**kwargs)
+    if name == "gap":
+        return GapPolicy(**kwargs)
     if name == "orca3d":
         from .orca import Orca3DPolicy
 
