@@ -103,6 +103,11 @@ class TrainConfig:
         "(DAgger labels + DDPG, see TRAINING.md)",
     )
     bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
+    bc_q_filter: bool = _f(
+        False,
+        "apply the demonstration term only where the critic rates the expert's action above "
+        "the actor's (Q-filter, Nair et al. 2018), so the actor may improve on the expert",
+    )
     bc_decay_updates: int = _f(10_000, "learner updates of the linear bc_weight decay")
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(

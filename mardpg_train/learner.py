@@ -107,7 +107,7 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
-        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0,
+        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0, "bc_kept": 0.0,
                              "pre_tanh_abs": 0.0, "action_saturated": 0.0}  # fmt: skip
         self._expert = None
         if cfg.bc_weight > 0 or cfg.bc_weight_end > 0:
@@ -176,10 +176,17 @@ class Learner:
             if cfg.action_reg > 0:  # keeps the pre-tanh output out of the flat tails of tanh
                 actor_loss = actor_loss + cfg.action_reg * _masked_mean((u_pi**2).mean(-1), valid)
             bc_w = self.bc_weight()
-            bc_loss = torch.zeros(())
+            bc_loss, bc_kept = torch.zeros(()), 0.0
             if bc_w > 0:
                 a_exp = self.expert_labels(batch.obs[:, :w])
-                bc_loss = _masked_mean(((a_pi - a_exp) ** 2).sum(-1), valid)
+                keep = valid
+                if cfg.bc_q_filter:  # only where Q rates the expert's action above the actor's
+                    with torch.no_grad():
+                        q_exp = self.critic.q_policy(z.detach(), batch.act, a_exp)
+                        keep = valid * (q_exp > q_pi.detach()).float()
+                bc_kept = float(keep.sum() / valid.sum().clamp_min(1.0))
+                sq = ((a_pi - a_exp) ** 2).sum(-1)
+                bc_loss = (sq * keep).sum() / valid.sum().clamp_min(1.0)
                 actor_loss = actor_loss + bc_w * bc_loss
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
@@ -192,6 +199,7 @@ class Learner:
                     "actor_loss": float(actor_loss.detach()),
                     "bc_loss": float(bc_loss.detach()),
                     "bc_weight": float(bc_w),
+                    "bc_kept": bc_kept,
                     "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
                     "action_saturated": float(
                         _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)

@@ -326,3 +326,20 @@ def test_bc_weight_decays_and_pulls_the_actor_to_the_expert():
     assert last["bc_weight"] == pytest.approx(2.0)  # decayed to the end value and held
     assert last["bc_loss"] < 0.5 * first
     assert Learner(_cfg()).bc_weight() == 0.0  # off by default: the paper's MARDPG
+
+
+def test_bc_q_filter_keeps_only_where_the_expert_rates_higher():
+    cfg = _cfg(bc_weight=5.0, bc_q_filter=True)
+    rp = _replay(cfg, np.random.default_rng(2))
+    ln = Learner(cfg)
+    b = rp.sample(8, 6, 3, ln.rng)
+    with torch.no_grad():  # the fraction the filter must keep, computed independently
+        w = b.act.shape[1]
+        z = ln.critic.trunk(b.obs[:, :w], b.prev_act[:, :w])
+        a_pi, _ = ln.actors(b.obs[:, :w], (b.h0, b.c0))
+        q_pi = ln.critic.q_policy(z, b.act, a_pi)
+        q_exp = ln.critic.q_policy(z, b.act, ln.expert_labels(b.obs[:, :w]))
+        valid = b.valid * b.loss_mask.unsqueeze(-1)
+        want = float(((q_exp > q_pi).float() * valid).sum() / valid.sum())
+    out = ln.update(b)
+    assert out["bc_kept"] == pytest.approx(want, abs=1e-6) and 0.0 < want < 1.0
