@@ -300,3 +300,36 @@ def plot_training_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.P
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike) -> Path:
+    """Held-out eval success and collision rate vs wall-clock minutes, from each run's eval.csv."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    n = 0
+    for run in run_dirs:
+        f = Path(run) / "eval.csv"
+        if not f.exists():
+            continue
+        rows = list(csv.DictReader(f.open()))
+        if not rows:
+            continue
+        t = np.array([float(r["wall_s"]) for r in rows]) / 60.0
+        for key, style in (("success_rate", "-"), ("collision_rate", ":")):
+            ax.plot(t, [float(r[key]) for r in rows], style, marker=".",
+                    label=f"{Path(run).name}: {key.replace('_rate', '')}")  # fmt: skip
+        n += 1
+    if n == 0:
+        plt.close(fig)
+        raise ValueError(f"no eval.csv with rows in {', '.join(map(str, run_dirs))}")
+    ax.set_xlabel("wall time, min")
+    ax.set_ylabel("held-out eval rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -73,3 +73,15 @@ def test_training_curves_from_csv_and_tensorboard(tmp_path):
     assert _is_png(plots.plot_training_curves(runs, tmp_path / "fig8.png"))
     with pytest.raises(ValueError, match="no scalar"):
         plots.plot_training_curves([run], tmp_path / "none.png", tag_filter="nothing")
+
+
+def test_eval_curves_from_eval_csv(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = ["wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+            "path_efficiency,mean_reward"]  # fmt: skip
+    rows += [f"{60 * i},{i},{i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)]
+    (run / "eval.csv").write_text("\n".join(rows) + "\n")
+    assert _is_png(plots.plot_eval_curves([run], tmp_path / "eval.png"))
+    with pytest.raises(ValueError, match="no eval.csv"):
+        plots.plot_eval_curves([tmp_path / "missing"], tmp_path / "none.png")

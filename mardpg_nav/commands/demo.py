@@ -32,7 +32,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="episodes (default: 2 through HIL, 10 per baseline)")  # fmt: skip
     parser.add_argument("--uavs", type=int, default=5, help="number of UAVs")
     parser.add_argument(
-        "--density", type=float, default=0.1, help="obstacle volume fraction in [0, 0.5]"
+        "--density",
+        type=float,
+        default=0.2,
+        help="obstacle volume fraction in [0, 0.5] (0.2: the training density)",
     )
     parser.add_argument(
         "--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings")

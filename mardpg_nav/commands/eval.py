@@ -179,6 +179,13 @@ def run(args) -> int:
                 args.training_curves, Path(args.plot) / "training_curves.png"
             )
             print(f"wrote {out}")
+            try:
+                out = plots.plot_eval_curves(
+                    args.training_curves, Path(args.plot) / "eval_curves.png"
+                )
+                print(f"wrote {out}")
+            except ValueError:  # runs without periodic evaluation: the reward curve only
+                pass
         if args.from_json:
             try:
                 report = json.loads(Path(args.from_json).read_text())
