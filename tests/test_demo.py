@@ -57,3 +57,17 @@ def test_demo_rejects_a_bad_model_path(tmp_path, capsys):
     rc = main(["demo", "--model", str(tmp_path / "nope.txt")])
     assert rc == 2
     assert "--model" in capsys.readouterr().err
+
+
+def test_demo_default_flies_the_shipped_mardpg(tmp_path, capsys):
+    """`make demo` = `mardpg demo` with its defaults: the shipped onnx_models/mardpg through HIL."""
+    from mardpg_nav.commands.demo import DEFAULT_MODEL
+
+    assert any(DEFAULT_MODEL.glob("actor*.onnx")), f"no shipped model in {DEFAULT_MODEL}"
+    out = tmp_path / "out"
+    rc = main(["demo", "--uavs", "2", "--episodes", "1", "--out", str(out),
+               "--base-port", str(_free_port_block(2))])  # fmt: skip
+    assert rc == 0
+    assert "hil:" in capsys.readouterr().out
+    report = json.loads((out / "demo.json").read_text())
+    assert report["hil"]["runtime_ticks"] > 0 and report["overall"]["episodes"] == 1
