@@ -27,6 +27,19 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: str | os.PathLike, ax=None) -> Path:
+    """Finish a figure (grid + legend on ``ax`` when given), write the PNG, close it."""
+    if ax is not None:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def _box_corners(o: dict) -> np.ndarray:
     from .geometry import quat_xyzw_to_matrix
 
@@ -166,12 +179,7 @@ def plot_trajectories(
                 Line2D([], [], marker="*", ls="", color="gold", mec="k", ms=10, label="goal")]  # fmt: skip
     ax1.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.8)
     fig.suptitle(title or f"{record.scene}, seed {record.seed}")
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path)
 
 
 FIG9_PANELS = (
@@ -209,12 +217,7 @@ def plot_metrics_vs_density(report: dict, path: str | os.PathLike) -> Path:
         ax.set_ylabel("%")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path)
 
 
 _X_NAMES = ("episode", "global_step", "step", "iteration", "update", "env_steps")
@@ -292,14 +295,7 @@ def plot_training_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.P
         )
     ax.set_xlabel("episode / step")
     ax.set_ylabel(tag_filter)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, ax)
 
 
 def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike) -> Path:
@@ -325,11 +321,4 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
     ax.set_xlabel("wall time, min")
     ax.set_ylabel("held-out eval rate")
     ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path, ax)
