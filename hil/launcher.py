@@ -18,6 +18,7 @@ state, missed control periods, tick latency and lateness; CPU use of bridge and 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -222,6 +223,9 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     from mardpg_sim.metrics import compute_metrics, condition_result
 
     cfg.validate()
+    # the runtimes run with the repository as their cwd: hand them absolute paths
+    cfg = dataclasses.replace(cfg, model=str(Path(cfg.model).resolve()),
+                              log_dir=str(Path(cfg.log_dir).resolve()))  # fmt: skip
     seeds = (
         list(cfg.world_seeds) if cfg.world_seeds is not None else eval_seeds(cfg.seed, cfg.episodes)
     )

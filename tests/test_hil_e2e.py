@@ -225,3 +225,15 @@ def test_busy_port_refused(goal_seeker, tmp_path):
             run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, base_port=port,
                               log_dir=str(tmp_path)))  # fmt: skip
     assert all(not _procs_on_port(port + i) for i in range(2))
+
+
+def test_relative_model_and_log_paths_from_another_folder(goal_seeker, tmp_path, monkeypatch):
+    """The runtimes run in the repository: relative paths given in the user's cwd still work."""
+    import shutil
+
+    shutil.copy(goal_seeker, tmp_path / "actor.onnx")
+    monkeypatch.chdir(tmp_path)
+    rep = run_hil(HilConfig(model="actor.onnx", uavs=1, density=0.0, episodes=1,
+                            base_port=_port(200), log_dir="logs"))  # fmt: skip
+    assert rep["overall"]["success_rate"] == 1.0
+    assert list((tmp_path / "logs" / "flight_logs").glob("*.json"))
