@@ -44,6 +44,8 @@ def run(args: argparse.Namespace) -> int:
     notes = None
     training = None
     if args.notes:
+        if not Path(args.notes).is_file():
+            raise ValueError(f"--notes {args.notes}: no such markdown file")
         notes = Path(args.notes).read_text()
     if args.metrics:
         try:

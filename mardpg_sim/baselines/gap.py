@@ -4,8 +4,8 @@ A vector-field-histogram-style local planner on exactly the learned actors' inpu
 30-d observation), so it is decentralised and memoryless like them. Per UAV:
 
 1. each of the 5×5 ray directions (level heading frame) gets a free distance: its own
-   reading, capped by its yaw neighbours' readings plus a margin (a narrow gap between
-   two close hits is not free);
+   reading, capped by its four grid neighbours' readings plus a margin (a narrow gap
+   between two close hits is not free);
 2. the goal direction is taken straight when the rays around it read farther than the
    goal or than ``clear_m``;
 3. otherwise the candidate maximising ``free/range − w·angle(candidate, goal)/π`` among
@@ -33,11 +33,7 @@ class GapPolicy:
         min_free_m: float = 5.0,
         goal_weight: float = 0.6,
         neighbour_margin_m: float = 0.5,
-        vertical: bool = True,
-        turn_weight: float = 0.0,
     ) -> None:
-        self.turn_weight = float(turn_weight)
-        self.vertical = bool(vertical)
         self.spec = spec
         self.clear_m = float(clear_m)
         self.min_free_m = float(min_free_m)
@@ -64,11 +60,10 @@ def expert_actions(obs: np.ndarray, p: GapPolicy) -> np.ndarray:
     bearing = obs[:, -2] * np.pi
     goal_pitch = obs[:, -1] * np.pi + climb  # absolute goal elevation
 
-    # free distance of each ray direction, capped by its yaw neighbours (+ margin)
+    # free distance of each ray direction, capped by its 4 grid neighbours (+ margin)
     pad = np.pad(rng, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    nb = np.minimum(pad[:, 1:-1, :-2], pad[:, 1:-1, 2:])
-    if p.vertical:
-        nb = np.minimum(nb, np.minimum(pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]))
+    nb = np.minimum(np.minimum(pad[:, 1:-1, :-2], pad[:, 1:-1, 2:]),
+                    np.minimum(pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]))  # fmt: skip
     free = np.minimum(rng, nb + p.margin)
 
     yaw = p._yaw[None, None, :]
@@ -79,7 +74,6 @@ def expert_actions(obs: np.ndarray, p: GapPolicy) -> np.ndarray:
     ang = np.arccos(np.clip(cosang, -1.0, 1.0))
 
     score = free / s.range_max_m - p.goal_weight * ang / np.pi
-    score = score - p.turn_weight * (np.abs(yaw) + np.abs(pitch - climb[:, None, None])) / np.pi
     ok = free >= p.min_free_m
     score = np.where(ok, score, -10.0 + free / s.range_max_m)
     flat = score.reshape(n, -1).argmax(axis=1)
