@@ -17,7 +17,7 @@ from . import __version__
 # name -> (module under mardpg_nav.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "fly the shipped model end to end and print the metrics table"),
-    "eval": ("eval", "evaluate a policy (ONNX, checkpoint, orca3d, greedy, gap) on seeded worlds"),
+    "eval": ("eval", "evaluate a policy (ONNX, checkpoint, orca3d, greedy, gap, oracle) on seeded worlds"),
     "train": ("train", "train MARDPG / MADDPG / RDPG"),
     "export": ("export", "export a trained actor to ONNX with its spec in the metadata"),
     "fly": ("fly", "onboard runtime: fly one UAV over MAVLink with an ONNX policy"),

@@ -103,6 +103,13 @@ class TrainConfig:
         "(DAgger labels + DDPG, see TRAINING.md)",
     )
     bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
+    expert: str = _f(
+        "gap",
+        "demonstrator of the bc term: gap = the ray-gap baseline on the replayed observation "
+        "(labels at update time); oracle = the privileged planner on the true map "
+        "(mardpg_sim.baselines.oracle, labels computed by the collector and stored in the replay)",
+        choices=("gap", "oracle"),
+    )
     bc_q_filter: bool = _f(
         False,
         "apply the demonstration term only where the critic rates the expert's action above "
@@ -143,6 +150,16 @@ class TrainConfig:
         """Actor modules: 1 with full sharing, else one per UAV."""
         return 1 if self.sharing == "full" else self.uavs
 
+    @property
+    def guided(self) -> bool:
+        """The demonstration term is on (at some point of the bc_weight schedule)."""
+        return self.bc_weight > 0 or self.bc_weight_end > 0
+
+    @property
+    def stored_labels(self) -> bool:
+        """Expert labels are computed by the collector and stored with the episodes."""
+        return self.guided and self.expert == "oracle"
+
     def validate(self) -> TrainConfig:
         """Raise ValueError with one sentence on an impossible configuration; return self."""
         if self.algo not in ALGOS:
@@ -151,6 +168,8 @@ class TrainConfig:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
         if self.sharing not in SHARING:
             raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
+        if self.expert not in ("gap", "oracle"):
+            raise ValueError(f"unknown expert {self.expert!r}; expected 'gap' or 'oracle'")
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (

@@ -18,9 +18,12 @@ One update on a batch of windows:
 Stabilisers (``TrainConfig``, measured reasons in docs/TRAINING.md): ``n_step`` targets
 (:func:`n_step_target`), ``action_reg`` (penalty on the pre-tanh actor output against
 saturation), TD3's ``policy_delay`` and ``target_noise``, and the optional demonstration
-guidance ``bc_weight``: the scripted ray-gap expert (:mod:`mardpg_sim.baselines.gap`) is a
-function of the observation alone, so every replayed observation gets its label (DAgger)
-and the actor loss adds ``bc · |mu(h_t) - expert(o_t)|^2`` with a decaying weight.
+guidance ``bc_weight``: the actor loss adds ``bc · |mu(h_t) - expert_t|^2`` with a decaying
+weight. With ``expert="gap"`` the scripted ray-gap expert (:mod:`mardpg_sim.baselines.gap`), a
+function of the observation alone, labels every replayed observation at update time; with
+``expert="oracle"`` the privileged planner (:mod:`mardpg_sim.baselines.oracle`) labelled each
+visited state at collection time and the label comes from the replay (both DAgger-style: the
+states are the learner's own).
 """
 
 from __future__ import annotations
@@ -110,7 +113,7 @@ class Learner:
         self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0, "bc_kept": 0.0,
                              "pre_tanh_abs": 0.0, "action_saturated": 0.0}  # fmt: skip
         self._expert = None
-        if cfg.bc_weight > 0 or cfg.bc_weight_end > 0:
+        if cfg.guided and not cfg.stored_labels:
             from mardpg_sim.baselines.gap import GapPolicy
 
             self._expert = GapPolicy(spec)
@@ -118,7 +121,7 @@ class Learner:
     def bc_weight(self) -> float:
         """The demonstration weight at the current update (linear decay)."""
         cfg = self.cfg
-        if self._expert is None:
+        if not cfg.guided:
             return 0.0
         f = min(1.0, self.n_updates / cfg.bc_decay_updates) if cfg.bc_decay_updates else 1.0
         return cfg.bc_weight + f * (cfg.bc_weight_end - cfg.bc_weight)
@@ -178,7 +181,12 @@ class Learner:
             bc_w = self.bc_weight()
             bc_loss, bc_kept = torch.zeros(()), 0.0
             if bc_w > 0:
-                a_exp = self.expert_labels(batch.obs[:, :w])
+                if cfg.stored_labels:
+                    if batch.expert is None:
+                        raise ValueError("expert=oracle: the batch carries no stored expert labels")
+                    a_exp = batch.expert
+                else:
+                    a_exp = self.expert_labels(batch.obs[:, :w])
                 keep = valid
                 if cfg.bc_q_filter:  # only where Q rates the expert's action above the actor's
                     with torch.no_grad():

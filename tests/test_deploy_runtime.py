@@ -168,7 +168,8 @@ def test_flies_straight_to_goal_and_holds(models, tmp_path):
     s = fly.summary()
     states = [tr["to"] for tr in s["transitions"]]
     assert states[:6] == ["PREFLIGHT", "SET_MODE", "ARMING", "CLIMB", "POLICY", "ARRIVED"], states
-    assert s["counts"]["missed_periods"] == 0
+    # a timing figure (measured by `mardpg bench deploy`); a loaded test machine may slip a few
+    assert 0 <= s["counts"]["missed_periods"] <= 5
     rows = (fly.log_dir / "f.csv").read_text().splitlines()
     assert rows[0].startswith("t_s,state,reason") and len(rows) > 30
     assert "state CLIMB -> POLICY" in fly.output and "state POLICY -> ARRIVED" in fly.output

@@ -15,14 +15,15 @@ import json
 import sys
 from pathlib import Path
 
-BASELINE_NAMES = ("orca3d", "greedy", "gap")
+BASELINE_NAMES = ("orca3d", "greedy", "gap", "oracle")
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("what to evaluate")
     g.add_argument("--policy", action="append", metavar="POLICY",
-                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap; "
+                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | oracle "
+                        "(privileged planner on the true map, a reference); "
                         "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
     g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
                    help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
@@ -75,6 +76,10 @@ def make_policy(kind: str, path: str | None = None):
         from mardpg_sim.baselines import GapPolicy
 
         return GapPolicy()
+    if kind == "oracle":
+        from mardpg_sim.baselines.oracle import OraclePolicy
+
+        return OraclePolicy()
     if kind == "orca3d":
         from mardpg_sim.baselines.orca import Orca3DPolicy
 
@@ -200,7 +205,7 @@ def run(args) -> int:
     names = _policy_args(args.policy)
     if not names:
         raise ValueError(
-            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d, greedy or gap)"
+            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d, greedy, gap or oracle)"
         )
     return evaluate_cli(args, names)
 

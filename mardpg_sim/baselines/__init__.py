@@ -4,6 +4,8 @@
 ``orca3d``: ORCA-3D through the real RVO2-3D library (``jt-pyrvo23d``), see :mod:`.orca`.
 ``gap``: a reactive ray-gap planner on the actors' own observation, see :mod:`.gap`; also
 the scripted expert of demonstration-guided training (``mardpg train --bc-weight``).
+``oracle``: a privileged planner on the true map (not deployable), see :mod:`.oracle`; the
+stored-label expert of ``mardpg train --expert oracle`` and an upper reference.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from .greedy import GreedyPolicy
 
 __all__ = ["GapPolicy", "GreedyPolicy", "Orca3DPolicy", "make_baseline", "BASELINES"]
 
-BASELINES = ("greedy", "orca3d", "gap")
+BASELINES = ("greedy", "orca3d", "gap", "oracle")
 
 
 def make_baseline(name: str, **kwargs):
@@ -22,6 +24,10 @@ def make_baseline(name: str, **kwargs):
         return GreedyPolicy(**kwargs)
     if name == "gap":
         return GapPolicy(**kwargs)
+    if name == "oracle":
+        from .oracle import OraclePolicy
+
+        return OraclePolicy(**kwargs)
     if name == "orca3d":
         from .orca import Orca3DPolicy
 
