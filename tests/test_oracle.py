@@ -204,3 +204,22 @@ def test_eval_cli_knows_the_oracle():
 
     assert describe_policy("oracle")[1] == "oracle"
     assert isinstance(make_policy("oracle"), OraclePolicy)
+
+
+def test_passability_sees_a_closed_wall_and_an_open_one():
+    from mardpg_sim.passability import connected, passable_pairs
+
+    free = np.ones((6, 4, 3), bool)
+    free[3] = False
+    assert not connected(free, (0, 0, 0), (5, 3, 2))
+    free[3, 2, 1] = True  # one hole
+    assert connected(free, (0, 0, 0), (5, 3, 2))
+
+    def world(half_z):
+        wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
+                "half_extents": [1.0, 40.0, half_z]}  # fmt: skip
+        return SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((20.0, 40.0, 30.0),),
+                         goals=((60.0, 40.0, 30.0),))  # fmt: skip
+
+    assert passable_pairs(world(30.0), [0], cell_m=2.0) == (0, 1)  # wall to wall, floor to ceiling
+    assert passable_pairs(world(25.0), [0], cell_m=2.0) == (1, 1)  # 5 m over and under it
