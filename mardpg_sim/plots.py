@@ -322,3 +322,58 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
     ax.set_ylabel("held-out eval rate")
     ax.set_ylim(-0.02, 1.02)
     return _save(plt, fig, path, ax)
+
+
+def convergence_summary(run_dir: str | os.PathLike, fraction: float = 0.9,
+                        last: int = 10) -> dict:  # fmt: skip
+    """Fig. 10 figures of one training run (its ``config.json``, ``eval.csv``, ``metrics.csv``).
+
+    ``converged_*``: the first held-out evaluation reaching ``fraction`` of the run's best
+    success rate (wall minutes, training episodes, updates). ``final_return``: the mean of the
+    last ``last`` logged ``episode/reward`` values (per-agent training episode return).
+    """
+    import json
+
+    run = Path(run_dir)
+    try:
+        cfg = json.loads((run / "config.json").read_text())
+        evals = list(csv.DictReader((run / "eval.csv").open()))
+        rows = list(csv.DictReader((run / "metrics.csv").open()))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{run}: not a finished training run with evaluations ({e})") from None
+    if not evals:
+        raise ValueError(f"{run}: eval.csv has no evaluations (train with --eval-every > 0)")
+    succ = np.array([float(r["success_rate"]) for r in evals])
+    best = float(succ.max())
+    k = int(np.argmax(succ >= fraction * best)) if best > 0 else len(evals) - 1
+    rew = [float(r["value"]) for r in rows if r.get("tag") == "episode/reward"]
+    return {
+        "run": run.name,
+        "algo": cfg.get("algo"),
+        "uavs": int(cfg.get("uavs")),
+        "best_success": best,
+        "converged_min": float(evals[k]["wall_s"]) / 60.0,
+        "converged_episodes": int(float(evals[k]["episodes"])),
+        "converged_updates": int(float(evals[k]["updates"])),
+        "final_return": float(np.mean(rew[-last:])) if rew else float("nan"),
+    }
+
+
+def plot_convergence_vs_uavs(summaries: Sequence[dict], path: str | os.PathLike) -> Path:
+    """Fig. 10: final return (solid) and time to converge (dashed) against the number of UAVs."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ax2 = ax.twinx()
+    for algo in sorted({s["algo"] for s in summaries}):
+        pts = sorted((s for s in summaries if s["algo"] == algo), key=lambda s: s["uavs"])
+        n = [s["uavs"] for s in pts]
+        (line,) = ax.plot(n, [s["final_return"] for s in pts], "-o", label=f"{algo}: final return")
+        ax2.plot(n, [s["converged_episodes"] for s in pts], "--s", color=line.get_color(),
+                 label=f"{algo}: episodes to converge")  # fmt: skip
+    ax.set_xlabel("UAVs")
+    ax.set_ylabel("final training return (per UAV)")
+    ax2.set_ylabel("training episodes to reach 90 % of best eval success")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="best")
+    return _save(plt, fig, path)

@@ -85,3 +85,36 @@ def test_eval_curves_from_eval_csv(tmp_path):
     assert _is_png(plots.plot_eval_curves([run], tmp_path / "eval.png"))
     with pytest.raises(ValueError, match="no eval.csv"):
         plots.plot_eval_curves([tmp_path / "missing"], tmp_path / "none.png")
+
+
+def _fake_run(root, name, algo, uavs, succ, rewards):
+    import json
+
+    run = root / name
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"algo": algo, "uavs": uavs}))
+    rows = ["wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+            "path_efficiency,mean_reward"]  # fmt: skip
+    rows += [f"{60 * (i + 1)},0,{100 * (i + 1)},{10 * (i + 1)},{s},0,0,1,0" for i, s in enumerate(succ)]
+    (run / "eval.csv").write_text("\n".join(rows) + "\n")
+    m = ["wall_s,env_steps,updates,tag,value"] + [f"{i},0,{i},episode/reward,{r}" for i, r in enumerate(rewards)]
+    (run / "metrics.csv").write_text("\n".join(m) + "\n")
+    return run
+
+
+def test_convergence_summary_and_fig10(tmp_path, capsys):
+    from mardpg_nav.cli import main as cli_main
+
+    a = _fake_run(tmp_path, "a", "mardpg", 2, [0.1, 0.5, 0.95, 1.0, 0.9], [0.0] * 5 + [10.0] * 10)
+    b = _fake_run(tmp_path, "b", "mardpg", 5, [0.2, 0.4, 0.8], [1.0, 2.0, 3.0])
+    s = plots.convergence_summary(a)
+    # best 1.0: the first eval >= 0.9 is the third (3 min, 30 episodes, 300 updates)
+    assert (s["uavs"], s["converged_min"], s["converged_episodes"], s["converged_updates"]) == (2, 3.0, 30, 300)
+    assert s["final_return"] == pytest.approx(10.0) and s["best_success"] == 1.0
+    assert plots.convergence_summary(b)["converged_episodes"] == 30  # 0.8 >= 0.9 * 0.8
+    assert cli_main(["eval", "--convergence", str(a), str(b), "--plot", str(tmp_path / "p")]) == 0
+    out = capsys.readouterr().out
+    assert "| a | mardpg | 2 | 1.000 | 3.0 / 30 / 300 | 10.0 |" in out
+    assert _is_png(tmp_path / "p" / "fig10.png")
+    with pytest.raises(ValueError, match="not a finished training run"):
+        plots.convergence_summary(tmp_path / "missing")

@@ -60,6 +60,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     o.add_argument("--training-curves", nargs="+", metavar="RUN",
                    help="only plot: training reward curves (Fig. 8) from run folders (CSV or TensorBoard)")  # fmt: skip
+    o.add_argument("--convergence", nargs="+", metavar="RUN",
+                   help="only summarise: Fig. 10 (final return and time to converge vs UAVs) from "
+                        "training run folders; prints a table, and with --plot DIR draws fig10.png")  # fmt: skip
     o.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -172,7 +175,30 @@ def _validate(args) -> None:
         )
 
 
+def _convergence(args) -> int:
+    from mardpg_sim import plots
+
+    rows = [plots.convergence_summary(r) for r in args.convergence]
+    rows.sort(key=lambda r: (r["algo"], r["uavs"]))
+    print("| run | algo | UAVs | best eval success | converged: min / episodes / updates | final return |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['run']} | {r['algo']} | {r['uavs']} | {r['best_success']:.3f} | "
+              f"{r['converged_min']:.1f} / {r['converged_episodes']} / {r['converged_updates']} | "
+              f"{r['final_return']:.1f} |")  # fmt: skip
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rows, indent=2))
+    if args.plot:
+        print(f"wrote {plots.plot_convergence_vs_uavs(rows, Path(args.plot) / 'fig10.png')}")
+    return 0
+
+
 def run(args) -> int:
+    if getattr(args, "convergence", None):
+        if args.policy or args.sweep or args.training_curves or args.from_json:
+            raise ValueError("--convergence only summarises run folders; give it alone")
+        return _convergence(args)
     _validate(args)
     if args.training_curves or args.from_json:
         if not args.plot:
