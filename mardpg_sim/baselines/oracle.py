@@ -101,17 +101,14 @@ class OraclePolicy:
         w = sim.world
         self._sim = sim
         self.prev_pos = sim.pos.copy()
+        from ..passability import free_grid
+
         lo = np.asarray(w.bounds_m[0], dtype=np.float64)
-        hi = np.asarray(w.bounds_m[1], dtype=np.float64)
-        shape = np.maximum(np.ceil((hi - lo) / self.cell).astype(int), 1)
-        axes = [lo[k] + self.cell * (np.arange(shape[k]) + 0.5) for k in range(3)]
-        centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        free = (w.clearance_m(centres, cutoff_m=self.cell * 1.5) > self.free_clear).reshape(shape)
+        free = free_grid(w, self.cell, self.free_clear)
+        shape = np.asarray(free.shape)
         goal_cells = np.clip(((sim.goal - lo) // self.cell).astype(int), 0, shape - 1)
         self._lo, self._shape = lo, shape
-        self._ctg = geodesic_cost_to_go(free, goal_cells, self.cell)
-        # unreachable cells: large but ordered by straight-line distance (set per lookup)
-        self._ctg[~np.isfinite(self._ctg)] = np.nan
+        self._ctg = geodesic_cost_to_go(free, goal_cells, self.cell)  # inf: unreachable
 
     def cost_to_go(self, agent: np.ndarray, pts: np.ndarray) -> np.ndarray:
         """Trilinear cost-to-go of points ``pts`` (..., 3) for goal ``agent`` (...)."""
@@ -127,7 +124,7 @@ class OraclePolicy:
                            * (f[..., 2] if dz else 1 - f[..., 2]))  # fmt: skip
                     v = self._ctg[agent, i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
                     good = np.isfinite(v)
-                    out += np.where(good, wgt * v, 0.0)
+                    out += wgt * np.where(good, v, 0.0)
                     wsum += np.where(good, wgt, 0.0)
         return np.where(wsum > 1e-6, out / np.maximum(wsum, 1e-6), np.inf)
 
