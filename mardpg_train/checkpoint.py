@@ -53,6 +53,7 @@ def actors_meta(cfg, spec: Spec, eval_metrics: dict | None, counters: dict) -> d
         "hidden_size": cfg.actor_hidden,
         "conv_channels": cfg.conv_channels,
         "enc_dim": cfg.enc_dim,
+        "actor_base": cfg.actor_base,
         "spec_json": spec.to_json(),
         "spec_hash": spec.hash(),
         "train_config": cfg.to_dict(),
@@ -88,7 +89,7 @@ def build_group(meta: dict[str, Any]) -> ActorGroup:
     spec = Spec.from_json(meta["spec_json"])
     return ActorGroup(
         spec, meta["n_agents"], meta["sharing"], meta["hidden_size"], meta["recurrent"],
-        meta["conv_channels"], meta["enc_dim"],
+        meta["conv_channels"], meta["enc_dim"], meta.get("actor_base", "none"),
     )  # fmt: skip
 
 

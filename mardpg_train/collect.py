@@ -57,7 +57,7 @@ class CollectorCore:
         self.n = cfg.uavs
         self.policy = ActorGroup(
             sim_config.spec, cfg.uavs, cfg.sharing, cfg.actor_hidden, cfg.recurrent,
-            cfg.conv_channels, cfg.enc_dim,
+            cfg.conv_channels, cfg.enc_dim, cfg.actor_base,
         ).requires_grad_(False)  # fmt: skip
         self.recurrent = cfg.recurrent
         self.hs = cfg.actor_hidden if cfg.recurrent else 0

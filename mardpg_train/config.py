@@ -64,6 +64,13 @@ class TrainConfig:
     critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
     enc_dim: int = _f(8, "width of the [theta, phi] and xi encoders (paper: 8)")
+    actor_base: str = _f(
+        "none",
+        "base controller under the actor (not in the paper): none = a = tanh(head); gap = "
+        "residual policy a = clip(gap(o) + tanh(head)), the ray-gap baseline as fixed torch "
+        "ops inside the network and its ONNX file (see TRAINING.md)",
+        choices=("none", "gap"),
+    )
     sharing: str = _f(
         "lower",
         "actor parameter sharing: lower = shared encoder, per-agent LSTM+head (paper); "
@@ -168,6 +175,8 @@ class TrainConfig:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
         if self.sharing not in SHARING:
             raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
+        if self.actor_base not in ("none", "gap"):
+            raise ValueError(f"unknown actor_base {self.actor_base!r}; expected 'none' or 'gap'")
         if self.expert not in ("gap", "oracle"):
             raise ValueError(f"unknown expert {self.expert!r}; expected 'gap' or 'oracle'")
         if self.algo == "rdpg" and self.sharing != "full":

@@ -94,6 +94,7 @@ class Learner:
             cfg.recurrent,
             cfg.conv_channels,
             cfg.enc_dim,
+            cfg.actor_base,
         )
         self.critic = Critic(
             spec,
@@ -171,7 +172,7 @@ class Learner:
         stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
         if self.n_updates % cfg.policy_delay == 0:
             u_pi, _ = self.actors(batch.obs[:, :w], state, pre=True)
-            a_pi = torch.tanh(u_pi)
+            a_pi = self.actors.compose(batch.obs[:, :w], u_pi)
             self.critic.requires_grad_(False)
             q_pi = self.critic.q_policy(z.detach(), batch.act, a_pi)
             self.critic.requires_grad_(True)

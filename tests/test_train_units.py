@@ -343,3 +343,41 @@ def test_bc_q_filter_keeps_only_where_the_expert_rates_higher():
         want = float(((q_exp > q_pi).float() * valid).sum() / valid.sum())
     out = ln.update(b)
     assert out["bc_kept"] == pytest.approx(want, abs=1e-6) and 0.0 < want < 1.0
+
+
+def test_gap_base_in_torch_equals_the_numpy_gap_and_the_residual_starts_at_it():
+    """actor_base='gap': the torch copy of the ray-gap baseline matches the numpy one on real
+    observations; an untrained residual actor flies (almost) gap; gradients reach the head
+    even where the summed action is clipped (straight-through)."""
+    pytest.importorskip("pybullet")
+    from mardpg_sim.baselines.gap import GapPolicy
+    from mardpg_sim.core import MultiUAVSim, SimConfig
+    from mardpg_train.networks import GapBase, compose_action
+
+    sim = MultiUAVSim(SimConfig(scene="pillars", density=0.2, n_uavs=5))
+    gap, rng, seen = GapPolicy(), np.random.default_rng(0), []
+    try:
+        for s in range(2):
+            obs = sim.reset(s)
+            while not sim.all_done:
+                seen.append(obs.copy())
+                a = np.clip(gap.act(obs) + rng.normal(0, 0.3, (5, 2)), -1, 1)
+                obs, *_ = sim.step(a * sim.active[:, None])
+    finally:
+        sim.close()
+    o = np.concatenate(seen).astype(np.float32)
+    got = GapBase()(torch.from_numpy(o)).numpy()
+    np.testing.assert_allclose(got, gap.act(o.astype(np.float64)), atol=1e-5)
+    torch.manual_seed(0)
+    actor = Actor(DEFAULT_SPEC, 16, True, base="gap")
+    with torch.no_grad():
+        a, _, _ = actor.step(torch.from_numpy(o[:64]))
+    assert np.abs(a.numpy() - gap.act(o[:64].astype(np.float64))).max() < 0.05
+    u = torch.full((4, 2), 0.5, requires_grad=True)
+    x = torch.from_numpy(o[:4])
+    compose_action(GapBase(), x, u).sum().backward()
+    assert torch.all(u.grad > 0)  # tanh'(0.5) > 0 even where base + residual > 1
+    with pytest.raises(ValueError, match="actor base"):
+        Actor(DEFAULT_SPEC, 16, True, base="pid")
+    with pytest.raises(ValueError, match="actor_base"):
+        _cfg(actor_base="pid").validate()
