@@ -47,15 +47,19 @@ def _torch_episode(actor: Actor, obs: np.ndarray) -> np.ndarray:
     return np.stack(out)
 
 
+def _onnx_episode(path, obs: np.ndarray) -> np.ndarray:
+    pol = OnnxPolicy(path)
+    pol.reset_n(obs.shape[1])
+    return np.stack([pol.step(o) for o in obs])
+
+
 @pytest.mark.parametrize("recurrent", [True, False])
 def test_parity_whole_episode(tmp_path, recurrent):
     actor = _actor(1, recurrent)
     path = export_actor(actor, tmp_path / "a.onnx", agent_index=0, metrics={"success": 0.9}, **KW)
     obs = _episode_obs(np.random.default_rng(0), 300, 4)
     ref = _torch_episode(actor, obs)
-    pol = OnnxPolicy(path)
-    pol.reset_n(4)
-    got = np.stack([pol.step(o) for o in obs])
+    got = _onnx_episode(path, obs)
     assert np.max(np.abs(got - ref)) <= 1e-5
     # the state really carries: a fresh state gives a different action late in the episode
     if recurrent:
@@ -166,8 +170,5 @@ def test_parity_residual_actor_with_the_gap_base_inside(tmp_path):
     path = export_actor(actor, tmp_path / "r.onnx", agent_index=0, metrics=None, **KW)
     obs = _episode_obs(np.random.default_rng(1), 120, 3)
     ref = _torch_episode(actor, obs)
-    pol = OnnxPolicy(path)
-    pol.reset_n(3)
-    got = np.stack([pol.step(o) for o in obs])
-    assert np.max(np.abs(got - ref)) <= 1e-5
+    assert np.max(np.abs(_onnx_episode(path, obs) - ref)) <= 1e-5
     assert np.abs(ref).max() <= 1.0 and np.mean(np.abs(ref) == 1.0) > 0.05  # clipped sums occur
