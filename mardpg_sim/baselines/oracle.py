@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..passability import free_grid
 from ..spec import DEFAULT_SPEC, Spec
 
 _OFFSETS = np.array(
@@ -71,7 +72,6 @@ def geodesic_cost_to_go(free: np.ndarray, goal_cells: np.ndarray, cell_m: float)
 
 class OraclePolicy:
     name = "oracle"
-    privileged = True
 
     def __init__(
         self,
@@ -101,8 +101,6 @@ class OraclePolicy:
         w = sim.world
         self._sim = sim
         self.prev_pos = sim.pos.copy()
-        from ..passability import free_grid
-
         lo = np.asarray(w.bounds_m[0], dtype=np.float64)
         free = free_grid(w, self.cell, self.free_clear)
         shape = np.asarray(free.shape)
@@ -202,6 +200,5 @@ class OraclePolicy:
         cost = np.where(safe, cost, np.inf)
         fallback = -(t_bad * 1e4) + ctg  # none safe: the one that stays safe longest
         j = np.where(safe.any(axis=1), cost.argmin(axis=1), fallback.argmin(axis=1))
-        a = first[np.arange(act.size), j]
-        out[act] = a
+        out[act] = first[np.arange(act.size), j]
         return np.clip(out, -1.0, 1.0)
