@@ -25,6 +25,8 @@ ALGOS: dict[str, dict[str, Any]] = {
     "rdpg": {"recurrent": True, "centralized": False},
 }
 SHARING = ("lower", "full", "none")
+ACTOR_BASES = ("none", "gap")
+EXPERTS = ("gap", "oracle")
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 
 
@@ -69,7 +71,7 @@ class TrainConfig:
         "base controller under the actor (not in the paper): none = a = tanh(head); gap = "
         "residual policy a = clip(gap(o) + tanh(head)), the ray-gap baseline as fixed torch "
         "ops inside the network and its ONNX file (see TRAINING.md)",
-        choices=("none", "gap"),
+        choices=ACTOR_BASES,
     )
     sharing: str = _f(
         "lower",
@@ -115,7 +117,7 @@ class TrainConfig:
         "demonstrator of the bc term: gap = the ray-gap baseline on the replayed observation "
         "(labels at update time); oracle = the privileged planner on the true map "
         "(mardpg_sim.baselines.oracle, labels computed by the collector and stored in the replay)",
-        choices=("gap", "oracle"),
+        choices=EXPERTS,
     )
     bc_q_filter: bool = _f(
         False,
@@ -175,10 +177,10 @@ class TrainConfig:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
         if self.sharing not in SHARING:
             raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
-        if self.actor_base not in ("none", "gap"):
-            raise ValueError(f"unknown actor_base {self.actor_base!r}; expected 'none' or 'gap'")
-        if self.expert not in ("gap", "oracle"):
-            raise ValueError(f"unknown expert {self.expert!r}; expected 'gap' or 'oracle'")
+        if self.actor_base not in ACTOR_BASES:
+            raise ValueError(f"unknown actor_base {self.actor_base!r}; expected one of {ACTOR_BASES}")
+        if self.expert not in EXPERTS:
+            raise ValueError(f"unknown expert {self.expert!r}; expected one of {EXPERTS}")
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (

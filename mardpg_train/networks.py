@@ -17,6 +17,8 @@ from torch import nn
 
 from mardpg_sim.spec import DEFAULT_SPEC, Spec
 
+from .config import ACTOR_BASES
+
 
 class ObsEncoder(nn.Module):
     """obs (..., obs_dim) -> features (..., out_dim). Works on any leading shape."""
@@ -105,9 +107,6 @@ class GapBase(nn.Module):
         return a.clamp(-1.0, 1.0).to(obs.dtype).reshape(*lead, 2)
 
 
-BASES = ("none", "gap")
-
-
 def compose_action(base: nn.Module | None, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Action from the head's pre-tanh output ``u``: ``tanh(u)``, or with a base controller
     ``clip(base(obs) + tanh(u), -1, 1)`` (residual policy; the clip passes gradients straight
@@ -138,10 +137,9 @@ class Actor(nn.Module):
         base: str = "none",
     ):
         super().__init__()
-        if base not in BASES:
-            raise ValueError(f"unknown actor base {base!r}; expected one of {BASES}")
+        if base not in ACTOR_BASES:
+            raise ValueError(f"unknown actor base {base!r}; expected one of {ACTOR_BASES}")
         self.spec = spec
-        self.base_name = base
         self.base = GapBase(spec) if base == "gap" else None
         self.recurrent = recurrent
         self.hidden_size = hidden_size
