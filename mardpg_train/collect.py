@@ -65,13 +65,14 @@ class CollectorCore:
         self.sims = [MultiUAVSim(sim_config) for _ in self.envs]
         self.ep_idx = np.zeros(self.k, np.int64)
         self.obs = np.stack([s.reset(self.seed_of(i)) for i, s in enumerate(self.sims)])
-        # privileged expert (--expert oracle): labels every visited state, stored with the episode
-        self.oracles = None
+        # stored-label expert (--expert memplan|oracle): labels every visited state, stored
+        # with the episode
+        self.labellers = None
         if cfg.stored_labels:
-            from mardpg_sim.baselines.oracle import OraclePolicy
+            from mardpg_sim.baselines import make_baseline
 
-            self.oracles = [OraclePolicy(sim_config.spec) for _ in self.envs]
-            for o, sim in zip(self.oracles, self.sims, strict=True):
+            self.labellers = [make_baseline(cfg.expert, spec=sim_config.spec) for _ in self.envs]
+            for o, sim in zip(self.labellers, self.sims, strict=True):
                 o.reset(sim)
         self.h = np.zeros((self.k, self.n, self.hs), np.float32)
         self.c = np.zeros((self.k, self.n, self.hs), np.float32)
@@ -106,9 +107,9 @@ class CollectorCore:
             if sigma > 0:
                 a = a + self.rng.normal(0.0, sigma, size=a.shape)
             a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
-            if self.oracles is not None:  # the expert's action at the same states
-                for i, (orc, sim) in enumerate(zip(self.oracles, self.sims, strict=True)):
-                    lab = orc.act(self.obs[i], sim) * self.active[i][:, None]
+            if self.labellers is not None:  # the expert's action at the same states
+                for i, (lab_pol, sim) in enumerate(zip(self.labellers, self.sims, strict=True)):
+                    lab = lab_pol.act(self.obs[i], sim) * self.active[i][:, None]
                     self.bufs[i]["exp"].append(lab.astype(np.float32))
             if self.recurrent:
                 h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
@@ -134,7 +135,7 @@ class CollectorCore:
                     np.stack(b["term"]), np.stack(b["active"]),
                     np.stack(b["h"]) if self.recurrent else None,
                     np.stack(b["c"]) if self.recurrent else None,
-                    np.stack(b["exp"]) if self.oracles is not None else None,
+                    np.stack(b["exp"]) if self.labellers is not None else None,
                 )  # fmt: skip
                 episodes.append(ep)
                 stats.append({"seed": self.seed_of(i), "env": self.envs[i], "length": len(b["act"]),
@@ -142,8 +143,8 @@ class CollectorCore:
                               "outcome": np.stack(b["event"]).max(0)})  # fmt: skip
                 self.ep_idx[i] += 1
                 self.obs[i] = sim.reset(self.seed_of(i))
-                if self.oracles is not None:
-                    self.oracles[i].reset(sim)
+                if self.labellers is not None:
+                    self.labellers[i].reset(sim)
                 self.h[i] = 0.0
                 self.c[i] = 0.0
                 self.active[i] = True
@@ -171,11 +172,11 @@ class CollectorCore:
         self.bufs = [{k: list(v) for k, v in b.items()} for b in d["bufs"]]
         for i, sim in enumerate(self.sims):
             o = sim.reset(self.seed_of(i))
-            if self.oracles is not None:
-                self.oracles[i].reset(sim)
+            if self.labellers is not None:
+                self.labellers[i].reset(sim)
             for a in self.bufs[i]["act"]:
-                if self.oracles is not None:
-                    self.oracles[i].prev_pos = sim.pos.copy()  # as its act() at that step left it
+                if self.labellers is not None:  # the expert's memory, as its act() left it
+                    self.labellers[i].act(o, sim)
                 o, *_ = sim.step(a)
             self.obs[i] = o
         return bool(np.array_equal(self.obs, d["obs"]))

@@ -26,7 +26,8 @@ ALGOS: dict[str, dict[str, Any]] = {
 }
 SHARING = ("lower", "full", "none")
 ACTOR_BASES = ("none", "gap")
-EXPERTS = ("gap", "oracle")
+EXPERTS = ("gap", "memplan", "oracle")
+STORED_LABEL_EXPERTS = ("memplan", "oracle")
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 
 
@@ -115,8 +116,10 @@ class TrainConfig:
     expert: str = _f(
         "gap",
         "demonstrator of the bc term: gap = the ray-gap baseline on the replayed observation "
-        "(labels at update time); oracle = the privileged planner on the true map "
-        "(mardpg_sim.baselines.oracle, labels computed by the collector and stored in the replay)",
+        "(labels at update time); memplan = the planner on the UAV's own remembered ray hits "
+        "(mardpg_sim.baselines.memplan, deployable); oracle = the privileged planner on the true "
+        "map (mardpg_sim.baselines.oracle); memplan and oracle labels are computed by the "
+        "collector and stored in the replay",
         choices=EXPERTS,
     )
     bc_q_filter: bool = _f(
@@ -167,7 +170,7 @@ class TrainConfig:
     @property
     def stored_labels(self) -> bool:
         """Expert labels are computed by the collector and stored with the episodes."""
-        return self.guided and self.expert == "oracle"
+        return self.guided and self.expert in STORED_LABEL_EXPERTS
 
     def validate(self) -> TrainConfig:
         """Raise ValueError with one sentence on an impossible configuration; return self."""

@@ -74,15 +74,16 @@ def test_oracle_needs_the_simulator():
         OraclePolicy().act(np.zeros((1, 30)))
 
 
-def test_collector_stores_the_oracle_labels_of_the_visited_states():
-    """--expert oracle: each stored label equals the planner's action at that state, found by
-    replaying the episode's actions in a fresh simulator."""
+@pytest.mark.parametrize("expert", ["oracle", "memplan"])
+def test_collector_stores_the_expert_labels_of_the_visited_states(expert):
+    """--expert oracle|memplan: each stored label equals the planner's action at that state,
+    found by replaying the episode's actions in a fresh simulator."""
     from mardpg_train.collect import CollectorCore
     from mardpg_train.config import TrainConfig
     from mardpg_train.replay import EpisodeReplay
 
     cfg = TrainConfig(uavs=2, density=0.1, max_steps=40, n_envs=1, n_workers=0, actor_hidden=8,
-                      critic_hidden=8, bc_weight=1.0, expert="oracle", buffer_capacity=400)  # fmt: skip
+                      critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=400)  # fmt: skip
     sc = cfg.sim_config()
     core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
     try:
@@ -91,7 +92,7 @@ def test_collector_stores_the_oracle_labels_of_the_visited_states():
         core.close()
     ep = eps[0]
     assert ep.expert is not None and ep.expert.shape == ep.act.shape
-    sim, orc = MultiUAVSim(sc), OraclePolicy(sc.spec)
+    sim, orc = MultiUAVSim(sc), make_baseline(expert, spec=sc.spec)
     try:
         obs = sim.reset(core.seed_of(0, episode=0))
         orc.reset(sim)
@@ -173,14 +174,16 @@ def test_learner_trains_on_the_stored_labels():
         ln.update(b._replace(expert=None))
 
 
-def test_oracle_labels_survive_a_collector_resume():
+@pytest.mark.parametrize("expert", ["oracle", "memplan"])
+def test_expert_labels_survive_a_collector_resume(expert):
     """A collector restored mid-episode (seed reset + replayed actions) labels the next states
-    exactly as the uninterrupted one (the planner's velocity memory is restored too)."""
+    exactly as the uninterrupted one (the planner's memory is restored too: the oracle's last
+    position, memplan's remembered hits and trail)."""
     from mardpg_train.collect import CollectorCore
     from mardpg_train.config import TrainConfig
 
     cfg = TrainConfig(uavs=3, density=0.1, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
-                      critic_hidden=8, bc_weight=1.0, expert="oracle", buffer_capacity=600)  # fmt: skip
+                      critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=600)  # fmt: skip
     sc = cfg.sim_config()
     a = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
     b = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
@@ -188,7 +191,10 @@ def test_oracle_labels_survive_a_collector_resume():
         actor = {k: v.clone() for k, v in a.policy.state_dict().items()}
         a.collect(7, 0.3, actor)
         assert b.load_state_dict(a.state_dict())
-        np.testing.assert_array_equal(b.oracles[0].prev_pos, a.oracles[0].prev_pos)
+        for attr in ("prev_pos",) if expert == "oracle" else ("_hits", "_valid", "_trail"):
+            np.testing.assert_array_equal(
+                getattr(b.labellers[0], attr), getattr(a.labellers[0], attr)
+            )
         a.collect(5, 0.3, actor)
         b.collect(5, 0.3, actor)
         la, lb = np.stack(a.bufs[0]["exp"]), np.stack(b.bufs[0]["exp"])

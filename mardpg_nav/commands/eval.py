@@ -15,15 +15,15 @@ import json
 import sys
 from pathlib import Path
 
-BASELINE_NAMES = ("orca3d", "greedy", "gap", "oracle")
+BASELINE_NAMES = ("orca3d", "greedy", "gap", "memplan", "oracle")
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("what to evaluate")
     g.add_argument("--policy", action="append", metavar="POLICY",
-                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | oracle "
-                        "(privileged planner on the true map, a reference); "
+                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | memplan "
+                        "(planner on its own remembered ray hits) | oracle (privileged planner on the true map, a reference); "
                         "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
     g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
                    help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
@@ -71,22 +71,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def make_policy(kind: str, path: str | None = None):
     """Build a policy from its picklable description (runs inside worker processes)."""
-    if kind == "greedy":
-        from mardpg_sim.baselines import GreedyPolicy
+    if kind in BASELINE_NAMES:
+        from mardpg_sim.baselines import make_baseline
 
-        return GreedyPolicy()
-    if kind == "gap":
-        from mardpg_sim.baselines import GapPolicy
-
-        return GapPolicy()
-    if kind == "oracle":
-        from mardpg_sim.baselines.oracle import OraclePolicy
-
-        return OraclePolicy()
-    if kind == "orca3d":
-        from mardpg_sim.baselines.orca import Orca3DPolicy
-
-        return Orca3DPolicy()
+        return make_baseline(kind)
     if kind == "onnx":
         try:
             from deploy.policy import OnnxPolicy

@@ -6,6 +6,8 @@
 the scripted expert of demonstration-guided training (``mardpg train --bc-weight``).
 ``oracle``: a privileged planner on the true map (not deployable), see :mod:`.oracle`; the
 stored-label expert of ``mardpg train --expert oracle`` and an upper reference.
+``memplan``: motion primitives against the UAV's own remembered ray hits (deployable: own
+sensing, own position, no map), see :mod:`.memplan`.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from .greedy import GreedyPolicy
 
 __all__ = ["GapPolicy", "GreedyPolicy", "Orca3DPolicy", "make_baseline", "BASELINES"]
 
-BASELINES = ("greedy", "orca3d", "gap", "oracle")
+BASELINES = ("greedy", "orca3d", "gap", "memplan", "oracle")
 
 
 def make_baseline(name: str, **kwargs):
@@ -24,6 +26,10 @@ def make_baseline(name: str, **kwargs):
         return GreedyPolicy(**kwargs)
     if name == "gap":
         return GapPolicy(**kwargs)
+    if name == "memplan":
+        from .memplan import MemoryPlannerPolicy
+
+        return MemoryPlannerPolicy(**kwargs)
     if name == "oracle":
         from .oracle import OraclePolicy
 

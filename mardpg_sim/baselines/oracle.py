@@ -40,6 +40,42 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def rollout_primitives(
+    pos: np.ndarray,
+    heading: np.ndarray,
+    climb: np.ndarray,
+    dyaw: np.ndarray,
+    pitch: np.ndarray,
+    horizon: int,
+    spec: Spec = DEFAULT_SPEC,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Motion primitives "steer at the maximum rate toward heading + ``dyaw`` and climb angle
+    ``pitch``, then hold it" for ``k`` UAVs at pos (k, 3), heading, climb (k,), flown ``horizon``
+    steps with equation (1). dyaw, pitch: (m,). Returns points (k, H, m, 3) and first
+    actions (k, m, 2) in [-1, 1]."""
+    s = spec
+    m, H, st, cl = dyaw.size, int(horizon), s.max_steer_rad, s.max_climb_rad
+    k = pos.shape[0]
+    h = np.repeat(np.asarray(heading, dtype=np.float64)[:, None], m, axis=1)
+    c = np.repeat(np.asarray(climb, dtype=np.float64)[:, None], m, axis=1)
+    p = np.repeat(np.asarray(pos, dtype=np.float64)[:, None, :], m, axis=1)
+    ty = h + dyaw[None]
+    tp = np.broadcast_to(pitch[None], (k, m))
+    pts = np.empty((k, H, m, 3))
+    first = np.zeros((k, m, 2))
+    for t in range(H):
+        dh = np.clip(_wrap(ty - h), -st, st)
+        dc = np.clip(tp - c, -st, st)
+        if t == 0:
+            first = np.stack([dh / st, dc / st], axis=-1)
+        h = _wrap(h + dh)
+        c = np.clip(c + dc, -cl, cl)
+        cc = np.cos(c)
+        p = p + s.step_length_m * np.stack([np.cos(h) * cc, np.sin(h) * cc, np.sin(c)], -1)
+        pts[:, t] = p
+    return pts, first
+
+
 def geodesic_cost_to_go(free: np.ndarray, goal_cells: np.ndarray, cell_m: float) -> np.ndarray:
     """Path length (m) from every cell to each goal cell through free cells (26-neighbour).
 
@@ -135,27 +171,8 @@ class OraclePolicy:
     # -- per step -------------------------------------------------------------------
     def _rollout(self, sim, act: np.ndarray):
         """Primitives of the flying UAVs ``act``: points (k, H, m, 3), first actions (k, m, 2)."""
-        s = self.spec
-        m, H, st, cl = self._dyaw.size, self.horizon, s.max_steer_rad, s.max_climb_rad
-        k = act.size
-        h = np.repeat(sim.heading[act][:, None], m, axis=1)
-        c = np.repeat(sim.climb[act][:, None], m, axis=1)
-        p = np.repeat(sim.pos[act][:, None, :], m, axis=1)
-        ty = h + self._dyaw[None]
-        tp = np.broadcast_to(self._pitch[None], (k, m))
-        pts = np.empty((k, H, m, 3))
-        first = None
-        for t in range(H):
-            dh = np.clip(_wrap(ty - h), -st, st)
-            dc = np.clip(tp - c, -st, st)
-            if t == 0:
-                first = np.stack([dh / st, dc / st], axis=-1)
-            h = _wrap(h + dh)
-            c = np.clip(c + dc, -cl, cl)
-            cc = np.cos(c)
-            p = p + s.step_length_m * np.stack([np.cos(h) * cc, np.sin(h) * cc, np.sin(c)], -1)
-            pts[:, t] = p
-        return pts, first
+        return rollout_primitives(sim.pos[act], sim.heading[act], sim.climb[act],
+                                  self._dyaw, self._pitch, self.horizon, self.spec)  # fmt: skip
 
     def _judge(self, sim, act: np.ndarray, pts: np.ndarray, vel: np.ndarray):
         """Primitives of UAVs ``act`` (points (k, H, m, 3)) against obstacles, bounds and every

@@ -1,0 +1,213 @@
+"""Sensed-memory planner: motion primitives checked against the UAV's own remembered ray hits.
+
+A deployable local planner (unlike :mod:`.oracle`): each UAV uses only what it could have on
+board — its own rangefinder readings (from the observation, noise included), its heading and
+climb (observation), its position (the autopilot's local position estimate) and its goal, plus
+the world box as a geofence. It knows nothing of the map or the other UAVs beyond what its
+rays have hit.
+
+Per step, per flying UAV:
+
+1. the readings shorter than the range become world-frame hit points in a ring buffer of the
+   last ``memory_steps`` steps (a point cloud of what it has seen; other UAVs show up in it
+   as they are hit);
+2. the oracle's ``n_yaw × len(pitch_deg)`` primitives are rolled out ``horizon`` steps with
+   equation (1) (:func:`.oracle.rollout_primitives`); a primitive is safe when every point
+   keeps ``margin_m`` + R from every remembered hit and stays in the world box, or reaches
+   the goal first;
+3. space never hit counts as free, but a point outside the current fan's view costs
+   ``unseen_cost_m`` (it may hide what the sparse fan has not swept);
+4. among safe primitives the one ending nearest the goal (straight line, plus the unseen
+   cost) wins; with none safe, the one that stays safe longest. The action is its first step.
+
+Memory is what the 25 sparse rays lack: an obstacle seen while approaching stays known when
+it leaves the ±60° × ±45° fan (a pillar corner beside the UAV, a ring tube passing overhead).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..spec import DEFAULT_SPEC, Spec, ray_directions_world
+from .oracle import rollout_primitives
+
+
+class MemoryPlannerPolicy:
+    name = "memplan"
+
+    def __init__(
+        self,
+        spec: Spec = DEFAULT_SPEC,
+        horizon: int = 10,
+        n_yaw: int = 16,
+        pitch_deg: tuple[float, ...] = (-45.0, -22.5, 0.0, 22.5, 45.0),
+        memory_steps: int = 40,
+        margin_m: float = 0.3,
+        unseen_cost_m: float = 20.0,
+        clear_pref_m: float = 2.5,
+        clear_weight: float = 5.0,
+        loiter: bool = True,
+        no_loiter_cost_m: float = 30.0,
+        visit_weight: float = 2.0,
+        visit_radius_m: float = 2.0,
+    ) -> None:
+        if horizon < 1 or n_yaw < 1 or not pitch_deg or memory_steps < 1:
+            raise ValueError(
+                "memplan: horizon, n_yaw, memory_steps must be positive and pitch_deg non-empty"
+            )
+        self.spec = spec
+        self.horizon = int(horizon)
+        self.memory_steps = int(memory_steps)
+        self.margin = float(margin_m)
+        self.unseen_cost = float(unseen_cost_m)
+        self.clear_pref = float(clear_pref_m)
+        self.clear_weight = float(clear_weight)
+        self.loiter = bool(loiter)
+        self.no_loiter_cost = float(no_loiter_cost_m)
+        self.visit_weight = float(visit_weight)
+        self.visit_radius = float(visit_radius_m)
+        yaw = np.linspace(-np.pi, np.pi, int(n_yaw), endpoint=False)
+        pitch = np.deg2rad(np.asarray(pitch_deg, dtype=np.float64))
+        self._dyaw = np.repeat(yaw, pitch.size)
+        self._pitch = np.tile(pitch, yaw.size)
+        self._fan_yaw = np.deg2rad(max(abs(v) for v in spec.ray_yaw_deg))
+        self._fan_pitch = np.deg2rad(max(abs(v) for v in spec.ray_pitch_deg))
+        self._sim = None
+
+    def reset(self, sim) -> None:
+        n, r = sim.n_uavs, self.spec.n_rays
+        self._sim = sim
+        self._hits = np.zeros((n, self.memory_steps, r, 3))
+        self._valid = np.zeros((n, self.memory_steps, r), dtype=bool)
+        self._t = 0
+        self._trail = np.full((n, sim.config.max_steps + 1, 3), np.nan)
+
+    def remember(self, obs: np.ndarray, pos: np.ndarray, who: np.ndarray) -> None:
+        """Add the hits of observation rows ``who`` (UAVs at ``pos`` (n, 3)) to the memory."""
+        s = self.spec
+        rng = obs[:, 2 : 2 + s.n_rays].astype(np.float64) * s.range_max_m
+        dirs = ray_directions_world(obs[:, 0].astype(np.float64) * np.pi, s)
+        slot = self._t % self.memory_steps
+        self._hits[who, slot] = pos[who, None, :] + rng[who, :, None] * dirs[who]
+        self._valid[who, slot] = rng[who] < s.range_max_m - 1e-6
+        self._t += 1
+
+    def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
+        sim = self._sim if sim is None else sim
+        if sim is None:
+            raise RuntimeError("memplan needs the UAVs' positions: call reset(sim) first")
+        s = self.spec
+        obs = np.asarray(obs)
+        n = obs.shape[0]
+        out = np.zeros((n, 2))
+        act = np.flatnonzero(sim.active)
+        pos = np.asarray(sim.pos, dtype=np.float64)
+        self.remember(obs, pos, act)
+        self._trail[act, min(self._t - 1, self._trail.shape[1] - 1)] = pos[act]
+        if act.size == 0:
+            return out
+        heading = obs[act, 0].astype(np.float64) * np.pi
+        climb = obs[act, 1].astype(np.float64) * np.pi
+        pts, first = rollout_primitives(pos[act], heading, climb, self._dyaw, self._pitch,
+                                        self.horizon, s)  # fmt: skip
+        k, H, m = pts.shape[:3]
+        clouds = [self._hits[i][self._valid[i]] for i in act]
+        clr = self._clearance(clouds, pos[act], pts)
+        clr = np.where(sim.world.in_bounds(pts.reshape(-1, 3)).reshape(k, H, m), clr, -1.0)
+        bad = clr < self.margin
+        t_bad = np.where(bad.any(axis=1), bad.argmax(axis=1), H)
+        dgoal = np.linalg.norm(sim.goal[act][:, None, None, :] - pts, axis=-1)
+        at_goal = dgoal <= sim.config.arrival_radius_m
+        t_goal = np.where(at_goal.any(axis=1), at_goal.argmax(axis=1), H + 1)
+        reaches = t_goal < t_bad
+        safe = (t_bad == H) | reaches
+        cost = dgoal[:, -1] + self.unseen_cost * self._unseen(pts, pos[act], heading)
+        cost = cost + self.clear_weight * np.maximum(0.0, self.clear_pref - clr.min(axis=1))
+        if self.visit_weight > 0.0:
+            cost = cost + self.visit_weight * self._visits(act, pts[:, -1])
+        cost = np.where(reaches, -1e3 + t_goal, cost)
+        cost = np.where(safe, cost, np.inf)
+        if self.loiter:
+            cost = cost + self.no_loiter_cost * ~self._loiter_ok(sim, clouds, pos[act], pts, cost)
+        fallback = -(t_bad * 1e4) + dgoal[:, -1]
+        j = np.where(safe.any(axis=1), cost.argmin(axis=1), fallback.argmin(axis=1))
+        out[act] = first[np.arange(act.size), j]
+        return np.clip(out, -1.0, 1.0)
+
+    def _clearance(self, clouds: list, pos: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """Clearance (distance − R) of points (k, P, m, 3) from each UAV's remembered hits,
+        exact below ``clear_pref_m`` + 2 m (farther hits cannot change a decision)."""
+        s = self.spec
+        k = pts.shape[0]
+        out = np.full(pts.shape[:3], np.inf)
+        cap = self.clear_pref + s.uav_radius_m + 2.0
+        reach = np.linalg.norm(pts - pos[:, None, None, :], axis=-1).max() + cap
+        for row in range(k):
+            cloud = clouds[row]
+            cloud = cloud[np.linalg.norm(cloud - pos[row], axis=1) <= reach]
+            if cloud.size == 0:
+                continue
+            # hits repeat step after step on the same surface: one per 0.2 m voxel is enough
+            _, first = np.unique(np.floor(cloud / 0.2).astype(np.int64), axis=0, return_index=True)
+            cloud = cloud[first]
+            q = pts[row].reshape(-1, 3)
+            d2 = (q * q).sum(1)[:, None] + (cloud * cloud).sum(1)[None, :] - 2.0 * (q @ cloud.T)
+            out[row] = np.sqrt(np.maximum(d2.min(axis=1), 0.0)).reshape(pts.shape[1:3])
+        return out - s.uav_radius_m
+
+    def _loiter_ok(self, sim, clouds, pos, pts, cost, top: int = 8) -> np.ndarray:
+        """(k, m): the primitive is among the ``top`` cheapest and leaves a clear turning
+        circle at its end (the rest count as not clear: checking all costs 3× the planning)."""
+        k, H, m = pts.shape[:3]
+        best = np.argsort(cost, axis=1)[:, : min(top, m)]  # (k, T)
+        sel = np.take_along_axis(pts, best[:, None, :, None], axis=2)  # (k, H, T, 3)
+        circ = self._loiter_points(sel, pos)  # (k, 2, L, T, 3)
+        L, T = circ.shape[2], circ.shape[3]
+        lc = self._clearance(clouds, pos, circ.reshape(k, 2 * L, T, 3))
+        lc = np.where(sim.world.in_bounds(circ.reshape(-1, 3)).reshape(k, 2 * L, T), lc, -1.0)
+        ok_t = (lc.reshape(k, 2, L, T).min(axis=2) >= self.margin).any(axis=1)
+        ok = np.zeros((k, m), dtype=bool)
+        np.put_along_axis(ok, best, ok_t, axis=1)
+        return ok
+
+    def _loiter_points(self, pts: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """Level turning circles, left and right at the steering limit, from each primitive's
+        end: (k, 2, L, m, 3). A constant-speed UAV can always hold such a circle, so a
+        primitive whose end leaves one clear never paints the UAV into a corner."""
+        s = self.spec
+        end = pts[:, -1]
+        prev = pts[:, -2] if pts.shape[1] > 1 else np.broadcast_to(pos[:, None], end.shape)
+        he = np.arctan2(end[..., 1] - prev[..., 1], end[..., 0] - prev[..., 0])  # (k, m)
+        r = s.step_length_m / (2.0 * np.sin(s.max_steer_rad / 2.0))
+        L = int(np.ceil(2 * np.pi / s.max_steer_rad))
+        j = np.arange(1, L + 1)[:, None, None] * s.max_steer_rad  # (L, 1, 1)
+        out = np.empty((pts.shape[0], 2, L) + end.shape[1:])
+        for side, sg in enumerate((1.0, -1.0)):
+            cx = end[..., 0] - sg * r * np.sin(he)
+            cy = end[..., 1] + sg * r * np.cos(he)
+            phi0 = he - sg * np.pi / 2
+            ang = phi0[:, None] + sg * j[None, :, :, 0]  # (k, L, m)
+            out[:, side, :, :, 0] = cx[:, None] + r * np.cos(ang)
+            out[:, side, :, :, 1] = cy[:, None] + r * np.sin(ang)
+            out[:, side, :, :, 2] = end[:, None, :, 2]
+        return out
+
+    def _visits(self, act: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(k, m) how often each UAV has already been near each end point (Gaussian count
+        over its own trail): the tabu term that walks it out of a dead end."""
+        tr = self._trail[act, : min(self._t, self._trail.shape[1])]  # (k, T, 3)
+        d2 = ((ends[:, :, None, :] - tr[:, None, :, :]) ** 2).sum(-1)  # (k, m, T)
+        return np.nansum(np.exp(-0.5 * d2 / self.visit_radius**2), axis=-1)
+
+    def _angles(self, pts, pos, heading):
+        v = pts - pos[:, None, None, :]
+        yaw = np.arctan2(v[..., 1], v[..., 0]) - heading[:, None, None]
+        yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+        pitch = np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
+        return yaw, pitch, np.linalg.norm(v, axis=-1)
+
+    def _unseen(self, pts: np.ndarray, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """Fraction of each primitive's points (k, H, m, 3) outside the current fan (k, m)."""
+        yaw, pitch, _ = self._angles(pts, pos, heading)
+        out = (np.abs(yaw) > self._fan_yaw) | (np.abs(pitch) > self._fan_pitch)
+        return out.mean(axis=1)
