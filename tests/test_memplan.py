@@ -104,6 +104,14 @@ def test_it_flies_pillars_with_fewer_collisions_than_gap():
     assert mem["collision_rate"] <= gap["collision_rate"]
 
 
+def test_it_still_flies_with_sigma_half_a_metre_noise():
+    """Noisy readings scatter hits up to a metre in front of the surfaces, and every primitive
+    can be blocked at once. The fallback must then steer away from the hits, not at the goal
+    (with the old fallback, straight at the goal, it got 37 % at σ = 0.5, 6 UAVs, 10 worlds)."""
+    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2, noise_sigma=0.5)
+    assert evaluate(make_baseline("memplan"), cfg, eval_seeds(2, 2))["success_rate"] >= 0.6
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="memplan"):
         MemoryPlannerPolicy(horizon=0)

@@ -18,7 +18,8 @@ Per step, per flying UAV:
 3. space never hit counts as free, but a point outside the current fan's view costs
    ``unseen_cost_m`` (it may hide what the sparse fan has not swept);
 4. among safe primitives the one ending nearest the goal (straight line, plus the unseen
-   cost) wins; with none safe, the one that stays safe longest. The action is its first step.
+   cost) wins; with none safe, the one that stays safe longest, then the one keeping
+   farthest from the remembered hits. The action is its first step.
 
 Memory is what the 25 sparse rays lack: an obstacle seen while approaching stays known when
 it leaves the ±60° × ±45° fan (a pillar corner beside the UAV, a ring tube passing overhead).
@@ -129,7 +130,8 @@ class MemoryPlannerPolicy:
         cost = np.where(safe, cost, np.inf)
         if self.loiter:
             cost = cost + self.no_loiter_cost * ~self._loiter_ok(sim, clouds, pos[act], pts, cost)
-        fallback = -(t_bad * 1e4) + dgoal[:, -1]
+        # none safe: the one that stays safe longest, then the one keeping farthest away
+        fallback = -(t_bad * 1e4) - 10.0 * np.clip(clr.min(axis=1), -5.0, 5.0) + 0.01 * dgoal[:, -1]
         j = np.where(safe.any(axis=1), cost.argmin(axis=1), fallback.argmin(axis=1))
         out[act] = first[np.arange(act.size), j]
         return np.clip(out, -1.0, 1.0)
