@@ -137,8 +137,9 @@ class MemoryPlannerPolicy:
         return np.clip(out, -1.0, 1.0)
 
     def _clearance(self, clouds: list, pos: np.ndarray, pts: np.ndarray) -> np.ndarray:
-        """Clearance (distance − R) of points (k, P, m, 3) from each UAV's remembered hits,
-        exact below ``clear_pref_m`` + 2 m (farther hits cannot change a decision)."""
+        """Clearance (distance − R) of points (k, P, m, 3) from each UAV's remembered hits
+        (one hit kept per 0.2 m voxel, so within 0.35 m; hits farther than the primitives'
+        reach + ``clear_pref_m`` + R + 2 m are left out: they cannot change a decision)."""
         s = self.spec
         k = pts.shape[0]
         out = np.full(pts.shape[:3], np.inf)
@@ -201,15 +202,11 @@ class MemoryPlannerPolicy:
         d2 = ((ends[:, :, None, :] - tr[:, None, :, :]) ** 2).sum(-1)  # (k, m, T)
         return np.nansum(np.exp(-0.5 * d2 / self.visit_radius**2), axis=-1)
 
-    def _angles(self, pts, pos, heading):
+    def _unseen(self, pts: np.ndarray, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """Fraction of each primitive's points (k, H, m, 3) outside the current fan (k, m)."""
         v = pts - pos[:, None, None, :]
         yaw = np.arctan2(v[..., 1], v[..., 0]) - heading[:, None, None]
         yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
         pitch = np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
-        return yaw, pitch, np.linalg.norm(v, axis=-1)
-
-    def _unseen(self, pts: np.ndarray, pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """Fraction of each primitive's points (k, H, m, 3) outside the current fan (k, m)."""
-        yaw, pitch, _ = self._angles(pts, pos, heading)
         out = (np.abs(yaw) > self._fan_yaw) | (np.abs(pitch) > self._fan_pitch)
         return out.mean(axis=1)
