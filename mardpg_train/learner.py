@@ -21,8 +21,9 @@ saturation), TD3's ``policy_delay`` and ``target_noise``, and the optional demon
 guidance ``bc_weight``: the actor loss adds ``bc · |mu(h_t) - expert_t|^2`` with a decaying
 weight. With ``expert="gap"`` the scripted ray-gap expert (:mod:`mardpg_sim.baselines.gap`), a
 function of the observation alone, labels every replayed observation at update time; with
-``expert="oracle"`` the privileged planner (:mod:`mardpg_sim.baselines.oracle`) labelled each
-visited state at collection time and the label comes from the replay (both DAgger-style: the
+``expert="oracle"`` (the privileged planner, :mod:`mardpg_sim.baselines.oracle`) or
+``expert="memplan"`` (the planner on each UAV's remembered hits,
+:mod:`mardpg_sim.baselines.memplan`) the collector labelled each visited state and the label comes from the replay (both DAgger-style: the
 states are the learner's own).
 """
 
@@ -184,7 +185,7 @@ class Learner:
             if bc_w > 0:
                 if cfg.stored_labels:
                     if batch.expert is None:
-                        raise ValueError("expert=oracle: the batch carries no stored expert labels")
+                        raise ValueError(f"expert={cfg.expert}: the batch carries no stored expert labels")
                     a_exp = batch.expert
                 else:
                     a_exp = self.expert_labels(batch.obs[:, :w])

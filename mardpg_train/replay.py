@@ -30,7 +30,7 @@ class Episode(NamedTuple):
     active: np.ndarray  # (L, n) bool, the agent was flying before step t (valid transition)
     h: np.ndarray | None  # (L, n, H) actor LSTM state before step t (None: feed-forward)
     c: np.ndarray | None
-    expert: np.ndarray | None = None  # (L, n, 2) stored expert action at obs[t] (--expert oracle)
+    expert: np.ndarray | None = None  # (L, n, 2) stored expert action at obs[t] (--expert memplan|oracle)
 
 
 class Batch(NamedTuple):
