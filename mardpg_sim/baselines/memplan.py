@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..spec import DEFAULT_SPEC, Spec, ray_directions_world
-from .oracle import rollout_primitives
+from .oracle import primitive_grid, primitive_outcomes, rollout_primitives
 
 
 class MemoryPlannerPolicy:
@@ -67,10 +67,7 @@ class MemoryPlannerPolicy:
         self.no_loiter_cost = float(no_loiter_cost_m)
         self.visit_weight = float(visit_weight)
         self.visit_radius = float(visit_radius_m)
-        yaw = np.linspace(-np.pi, np.pi, int(n_yaw), endpoint=False)
-        pitch = np.deg2rad(np.asarray(pitch_deg, dtype=np.float64))
-        self._dyaw = np.repeat(yaw, pitch.size)
-        self._pitch = np.tile(pitch, yaw.size)
+        self._dyaw, self._pitch = primitive_grid(n_yaw, pitch_deg)
         self._fan_yaw = np.deg2rad(max(abs(v) for v in spec.ray_yaw_deg))
         self._fan_pitch = np.deg2rad(max(abs(v) for v in spec.ray_pitch_deg))
         self._sim = None
@@ -115,14 +112,10 @@ class MemoryPlannerPolicy:
         clouds = [self._hits[i][self._valid[i]] for i in act]
         clr = self._clearance(clouds, pos[act], pts)
         clr = np.where(sim.world.in_bounds(pts.reshape(-1, 3)).reshape(k, H, m), clr, -1.0)
-        bad = clr < self.margin
-        t_bad = np.where(bad.any(axis=1), bad.argmax(axis=1), H)
-        dgoal = np.linalg.norm(sim.goal[act][:, None, None, :] - pts, axis=-1)
-        at_goal = dgoal <= sim.config.arrival_radius_m
-        t_goal = np.where(at_goal.any(axis=1), at_goal.argmax(axis=1), H + 1)
-        reaches = t_goal < t_bad
-        safe = (t_bad == H) | reaches
-        cost = dgoal[:, -1] + self.unseen_cost * self._unseen(pts, pos[act], heading)
+        safe, t_bad, t_goal, reaches, dg_end = primitive_outcomes(
+            clr, pts, sim.goal[act], self.margin, sim.config.arrival_radius_m
+        )
+        cost = dg_end + self.unseen_cost * self._unseen(pts, pos[act], heading)
         cost = cost + self.clear_weight * np.maximum(0.0, self.clear_pref - clr.min(axis=1))
         if self.visit_weight > 0.0:
             cost = cost + self.visit_weight * self._visits(act, pts[:, -1])
@@ -131,7 +124,7 @@ class MemoryPlannerPolicy:
         if self.loiter:
             cost = cost + self.no_loiter_cost * ~self._loiter_ok(sim, clouds, pos[act], pts, cost)
         # none safe: the one that stays safe longest, then the one keeping farthest away
-        fallback = -(t_bad * 1e4) - 10.0 * np.clip(clr.min(axis=1), -5.0, 5.0) + 0.01 * dgoal[:, -1]
+        fallback = -(t_bad * 1e4) - 10.0 * np.clip(clr.min(axis=1), -5.0, 5.0) + 0.01 * dg_end
         j = np.where(safe.any(axis=1), cost.argmin(axis=1), fallback.argmin(axis=1))
         out[act] = first[np.arange(act.size), j]
         return np.clip(out, -1.0, 1.0)

@@ -40,6 +40,31 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def primitive_grid(n_yaw: int, pitch_deg) -> tuple[np.ndarray, np.ndarray]:
+    """The primitives' targets: ``n_yaw`` heading offsets over the full circle × the climb
+    angles ``pitch_deg``, as flat (m,) arrays (dyaw, pitch) in rad."""
+    yaw = np.linspace(-np.pi, np.pi, int(n_yaw), endpoint=False)
+    pitch = np.deg2rad(np.asarray(pitch_deg, dtype=np.float64))
+    return np.repeat(yaw, pitch.size), np.tile(pitch, yaw.size)
+
+
+def primitive_outcomes(
+    clr: np.ndarray, pts: np.ndarray, goal: np.ndarray, margin_m: float, arrival_radius_m: float
+):
+    """Judge primitives from their clearance ``clr`` (k, H, m) and points ``pts`` (k, H, m, 3)
+    for UAVs with goals ``goal`` (k, 3). Returns (safe, t_bad, t_goal, reaches) each (k, m)
+    and the end's goal distance (k, m): a primitive is safe when it keeps ``margin_m``
+    throughout, or reaches the goal before it first does not."""
+    H = pts.shape[1]
+    bad = clr < margin_m
+    t_bad = np.where(bad.any(axis=1), bad.argmax(axis=1), H)
+    dgoal = np.linalg.norm(goal[:, None, None, :] - pts, axis=-1)  # (k, H, m)
+    at_goal = dgoal <= arrival_radius_m
+    t_goal = np.where(at_goal.any(axis=1), at_goal.argmax(axis=1), H + 1)
+    reaches = t_goal < t_bad
+    return (t_bad == H) | reaches, t_bad, t_goal, reaches, dgoal[:, -1]
+
+
 def rollout_primitives(
     pos: np.ndarray,
     heading: np.ndarray,
@@ -126,10 +151,7 @@ class OraclePolicy:
         self.margin = float(margin_m)
         self.cell = float(cell_m)
         self.free_clear = float(free_clear_m)
-        yaw = np.linspace(-np.pi, np.pi, int(n_yaw), endpoint=False)
-        pitch = np.deg2rad(np.asarray(pitch_deg, dtype=np.float64))
-        self._dyaw = np.repeat(yaw, pitch.size)
-        self._pitch = np.tile(pitch, yaw.size)
+        self._dyaw, self._pitch = primitive_grid(n_yaw, pitch_deg)
         self._sim = None
 
     # -- per episode ----------------------------------------------------------------
@@ -191,13 +213,7 @@ class OraclePolicy:
             own = act[:, None] == fly[None, :]  # (k, f): not oneself
             d = np.where(own[:, None, None, :], np.inf, d)
             clr = np.minimum(clr, d.min(axis=-1) - 2 * s.uav_radius_m)
-        bad = clr < self.margin
-        t_bad = np.where(bad.any(axis=1), bad.argmax(axis=1), H)
-        dgoal = np.linalg.norm(sim.goal[act][:, None, None, :] - pts, axis=-1)  # (k, H, m)
-        at_goal = dgoal <= sim.config.arrival_radius_m
-        t_goal = np.where(at_goal.any(axis=1), at_goal.argmax(axis=1), H + 1)
-        reaches = t_goal < t_bad
-        return (t_bad == H) | reaches, t_bad, t_goal, reaches, dgoal[:, -1]
+        return primitive_outcomes(clr, pts, sim.goal[act], self.margin, sim.config.arrival_radius_m)
 
     def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
         sim = self._sim if sim is None else sim
