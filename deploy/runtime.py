@@ -37,6 +37,7 @@ import numpy as np
 
 from deploy import mavlink_io as mio
 from deploy.flightlog import FlightLog
+from deploy.planner import load_runtime_policy, parse_geofence
 from deploy.policy import OnnxPolicy
 from deploy.sensors import SensorState
 from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
@@ -76,13 +77,17 @@ class FlyConfig:
     preflight_stream_s: float = 1.2
     step_timeout_s: float = 15.0  # SET_MODE / ARMING each, s (commands retried all along)
     reengage_timeout_s: float = 15.0  # REENGAGE: STANDBY when the mode is not back by then
+    shield: bool = False  # fly the ONNX model under memplan's safety shield (deploy.planner)
+    geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m) for memplan / the shield
     extra: dict = field(default_factory=dict)
 
 
 class Runtime:
     def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None):
         self.cfg = cfg
-        self.policy = policy or OnnxPolicy(cfg.model)
+        self.policy = policy or load_runtime_policy(
+            cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m
+        )
         self.spec = self.policy.spec
         self.period_s = 1.0 / (cfg.rate_hz or 1.0 / self.spec.step_dt_s)
         if cfg.rate_hz and abs(self.period_s - self.spec.step_dt_s) > 1e-9:
@@ -547,7 +552,12 @@ class Runtime:
         except ValueError as e:
             self._enter_fault("HOLD", f"observation refused: {e}", now)
             return
-        a = self.policy.step(obs, np.array([self.cfg.uav_index]))[0].astype(np.float64)
+        ids = np.array([self.cfg.uav_index])
+        if getattr(self.policy, "needs_pose", False):  # memplan / the shield: deploy.planner
+            a = self.policy.step(obs, ids, pos_m=pos_sim, goal_m=self.goal_sim)[0]
+        else:
+            a = self.policy.step(obs, ids)[0]
+        a = a.astype(np.float64)
         self._last_action = (float(a[0]), float(a[1]))
         if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
             self._enter_fault(
@@ -642,6 +652,9 @@ class Runtime:
         return self.exit_code or 0
 
     def close(self) -> None:
+        if hasattr(self.policy, "vetoes"):
+            self.counts["shield_vetoes"] = int(self.policy.vetoes)
+            self.counts["shield_decisions"] = int(self.policy.decisions)
         summary = {
             "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
             "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,

@@ -63,6 +63,14 @@ class HilConfig:
     world_seeds: tuple | None = None
     """Explicit world seeds instead of ``eval_seeds(seed, episodes)``."""
     runtime_log_level: str = "WARNING"
+    shield: bool = False
+    """Fly the ONNX model under memplan's safety shield (``mardpg fly --shield``)."""
+
+    @property
+    def is_planner(self) -> bool:
+        from deploy.planner import PLANNER_NAMES
+
+        return str(self.model) in PLANNER_NAMES
 
     def validate(self) -> None:
         if not isinstance(self.uavs, int) or not 1 <= self.uavs <= 200:
@@ -77,7 +85,11 @@ class HilConfig:
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
         if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
-        if not Path(self.model).exists():
+        if self.is_planner and self.shield:
+            raise ValueError(
+                "--shield needs a learned --model (ONNX); memplan is the shield itself"
+            )
+        if not self.is_planner and not Path(self.model).exists():
             raise FileNotFoundError(f"--model {self.model} does not exist")
 
 
@@ -138,7 +150,7 @@ class RuntimeGroup:
 
 
 def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, stem: str,
-                  log_dir: Path) -> list[str]:  # fmt: skip
+                  log_dir: Path, geofence_ned: np.ndarray | None = None) -> list[str]:  # fmt: skip
     port = cfg.base_port + i
     common = [
         "--connect", f"udpin:0.0.0.0:{port}", "--model", str(cfg.model),
@@ -148,6 +160,10 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
         "--log-dir", str(log_dir), "--log-name", stem, "--setup-timeout", "120",
         "--log-level", cfg.runtime_log_level,
     ]  # fmt: skip
+    if cfg.shield:
+        common.append("--shield")
+    if geofence_ned is not None:  # the world box, for memplan / the shield
+        common.append("--geofence=" + ",".join(repr(float(x)) for x in np.ravel(geofence_ned)))
     if cfg.realtime:
         return [sys.executable, "-m", "mardpg_nav.cli", "fly", *common]
     return [sys.executable, "-m", "hil.lockstep_runtime", *common]
@@ -220,21 +236,23 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     from hil.bridge import Bridge, BridgeConfig
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import Condition, eval_seeds, sweep_meta
+    from mardpg_sim.frames import sim_to_ned
     from mardpg_sim.metrics import compute_metrics, condition_result
+    from mardpg_sim.spec import DEFAULT_SPEC
 
     cfg.validate()
     # the runtimes run with the repository as their cwd: hand them absolute paths
-    cfg = dataclasses.replace(cfg, model=str(Path(cfg.model).resolve()),
-                              log_dir=str(Path(cfg.log_dir).resolve()))  # fmt: skip
+    model = cfg.model if cfg.is_planner else str(Path(cfg.model).resolve())
+    cfg = dataclasses.replace(cfg, model=model, log_dir=str(Path(cfg.log_dir).resolve()))
     seeds = (
         list(cfg.world_seeds) if cfg.world_seeds is not None else eval_seeds(cfg.seed, cfg.episodes)
     )
     try:
         from deploy.policy import OnnxPolicy
 
-        spec = OnnxPolicy(cfg.model).spec
+        spec = DEFAULT_SPEC if cfg.is_planner else OnnxPolicy(cfg.model).spec
     except ImportError:  # pragma: no cover - onnxruntime is part of the deploy layer
-        from mardpg_sim.spec import DEFAULT_SPEC as spec
+        spec = DEFAULT_SPEC
     sim_cfg = SimConfig(
         scene="custom" if cfg.obstacles is not None else cfg.scene, density=float(cfg.density),
         n_uavs=cfg.uavs, noise_sigma=float(cfg.noise), max_steps=cfg.max_steps,
@@ -260,10 +278,13 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
             check_ports_free(cfg.base_port, cfg.uavs)
             bridge.open(seed)
             goals = bridge.goals_ned()
+            fence = None
+            if cfg.is_planner or cfg.shield:
+                fence = sim_to_ned(np.asarray(bridge.sim.world.bounds_m, dtype=np.float64))
             stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]
             for i in range(cfg.uavs):
                 argv = _runtime_argv(
-                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir
+                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir, fence
                 )
                 group.start(argv, flight_dir / f"{stems[i]}.stderr")
             bridge.alive_check = group.alive
@@ -299,7 +320,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     )
     cond = Condition(scene=cfg.scene if cfg.obstacles is None else "custom", density=cfg.density,
                      uavs=cfg.uavs, noise=cfg.noise, max_steps=cfg.max_steps)  # fmt: skip
-    name = f"hil:{Path(cfg.model).name}"
+    name = f"hil:{Path(cfg.model).name}" + ("+shield" if cfg.shield else "")
     result = condition_result(cond.as_dict(name), records)
     missed = [
         f["counts"]["missed_periods"] for ep in episodes for f in ep["runtimes"] if f.get("counts")

@@ -25,6 +25,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
                    help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | memplan "
                         "(planner on its own remembered ray hits) | oracle (privileged planner on the true map, a reference); "
                         "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
+    g.add_argument("--shield", action="store_true",
+                   help="fly the learned policies (models, checkpoints) under memplan's safety shield: "
+                        "a proposal that its remembered hits rate unsafe is replaced by memplan's choice "
+                        "(the simulator twin of `mardpg fly --shield`)")  # fmt: skip
     g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
                    help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
     c = parser.add_argument_group("single condition (defaults: pillars, 0.2, 5 UAVs, σ 0)")
@@ -69,8 +73,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 # -- policies -----------------------------------------------------------------------------
 
 
-def make_policy(kind: str, path: str | None = None):
-    """Build a policy from its picklable description (runs inside worker processes)."""
+def make_policy(kind: str, path: str | None = None, shield: bool = False):
+    """Build a policy from its picklable description (runs inside worker processes).
+
+    ``shield``: fly it under memplan's safety shield (:class:`~mardpg_sim.baselines.memplan.ShieldedPolicy`)."""
+    if shield:
+        from mardpg_sim.baselines.memplan import ShieldedPolicy
+
+        return ShieldedPolicy(make_policy(kind, path))
     if kind in BASELINE_NAMES:
         from mardpg_sim.baselines import make_baseline
 
@@ -241,9 +251,13 @@ def evaluate_cli(args, names: list[str]) -> int:
     factories = {}
     for arg in names:
         label, kind, path = describe_policy(arg)
+        shield = bool(getattr(args, "shield", False)) and kind in ("onnx", "checkpoint")
+        if shield:
+            label += "+shield"
         if label in factories:
             raise ValueError(f"--policy {arg!r} given twice (label {label!r})")
-        factory = functools.partial(make_policy, kind, path)
+        extra = {"shield": True} if shield else {}
+        factory = functools.partial(make_policy, kind, path, **extra)
         probe = factory()  # fail fast in this process: bad file, spec mismatch
         check_policy_spec(probe, DEFAULT_SPEC)
         del probe

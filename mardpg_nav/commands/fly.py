@@ -10,7 +10,13 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="pymavlink URL of the autopilot link (PX4 SITL offboard port: udpin:0.0.0.0:14540; "
                         "serial: /dev/ttyACM0,921600)")  # fmt: skip
     p.add_argument("--model", required=True,
-                   help="exported ONNX actor (.onnx) or a folder with actor.onnx / actor_<i>.onnx")  # fmt: skip
+                   help="exported ONNX actor (.onnx), a folder with actor.onnx / actor_<i>.onnx, or memplan "
+                        "(the sensed-memory planner: own readings, local position, goal, --geofence)")  # fmt: skip
+    p.add_argument("--shield", action="store_true",
+                   help="fly the ONNX model under memplan's safety shield: a proposal that the remembered "
+                        "ray hits rate unsafe is replaced by memplan's choice")  # fmt: skip
+    p.add_argument("--geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
+                   help="box the planner (memplan, --shield) keeps inside: two opposite corners, local NED, m")  # fmt: skip
     p.add_argument(
         "--goal", required=True, help="goal N,E,D in the local NED frame, m (D negative = up)"
     )
@@ -83,6 +89,11 @@ def setup_from_args(args: argparse.Namespace):
         raise ValueError(
             f"--start-alt must be a positive height above home in m, got {args.start_alt}"
         )
+    from deploy.planner import PLANNER_NAMES, parse_geofence
+
+    parse_geofence(getattr(args, "geofence", None))  # a clear error before anything connects
+    if getattr(args, "shield", False) and args.model in PLANNER_NAMES:
+        raise ValueError("--shield needs a learned --model (ONNX); memplan is the shield itself")
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
     signal.signal(
@@ -105,6 +116,8 @@ def setup_from_args(args: argparse.Namespace):
         log_stem=args.log_name,
         duration_s=args.duration,
         setup_timeout_s=args.setup_timeout,
+        shield=bool(getattr(args, "shield", False)),
+        geofence=getattr(args, "geofence", None),
     )
 
 

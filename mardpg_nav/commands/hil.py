@@ -9,8 +9,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
         required=True,
-        help="exported ONNX actor (.onnx) or folder (actor.onnx / actor_<i>.onnx)",
+        help="exported ONNX actor (.onnx) or folder (actor.onnx / actor_<i>.onnx), or memplan "
+        "(the sensed-memory planner flies each UAV; the world box is its geofence)",
     )
+    p.add_argument("--shield", action="store_true",
+                   help="fly the model under memplan's safety shield in every runtime (`mardpg fly --shield`)")  # fmt: skip
     p.add_argument(
         "--uavs",
         type=int,
@@ -97,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
                     episodes=args.episodes, seed=args.seed, realtime=args.realtime,
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
-                    offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir)  # fmt: skip
+                    offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
+                    shield=args.shield)  # fmt: skip
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(

@@ -12,7 +12,7 @@ Per step, per flying UAV:
    last ``memory_steps`` steps (a point cloud of what it has seen; other UAVs show up in it
    as they are hit);
 2. the oracle's ``n_yaw × len(pitch_deg)`` primitives are rolled out ``horizon`` steps with
-   equation (1) (:func:`.oracle.rollout_primitives`); a primitive is safe when every point
+   equation (1) (:func:`mardpg_sim.primitives.rollout_primitives`); a primitive is safe when every point
    keeps ``margin_m`` + R from every remembered hit and stays in the world box, or reaches
    the goal first;
 3. space never hit counts as free, but a point outside the current fan's view costs
@@ -29,8 +29,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..spec import DEFAULT_SPEC, Spec, ray_directions_world
-from .oracle import primitive_grid, primitive_outcomes, rollout_primitives
+from ..primitives import primitive_grid, primitive_outcomes, rollout_primitives
+from ..spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
+
+
+def _inside(pts: np.ndarray, bounds_m) -> np.ndarray:
+    """(...) bool: points (..., 3) inside the box (lo, hi); everything when ``bounds_m`` is None."""
+    if bounds_m is None:
+        return np.ones(pts.shape[:-1], dtype=bool)
+    lo, hi = np.asarray(bounds_m[0], dtype=np.float64), np.asarray(bounds_m[1], dtype=np.float64)
+    return np.all((pts >= lo) & (pts <= hi), axis=-1)
 
 
 class MemoryPlannerPolicy:
@@ -73,12 +81,16 @@ class MemoryPlannerPolicy:
         self._sim = None
 
     def reset(self, sim) -> None:
-        n, r = sim.n_uavs, self.spec.n_rays
         self._sim = sim
+        self.reset_n(sim.n_uavs, trail_steps=sim.config.max_steps + 1)
+
+    def reset_n(self, n: int, trail_steps: int = 600) -> None:
+        """Empty memory for ``n`` UAVs; the visit trail keeps the last ``trail_steps`` positions."""
+        r = self.spec.n_rays
         self._hits = np.zeros((n, self.memory_steps, r, 3))
         self._valid = np.zeros((n, self.memory_steps, r), dtype=bool)
         self._t = 0
-        self._trail = np.full((n, sim.config.max_steps + 1, 3), np.nan)
+        self._trail = np.full((n, max(1, int(trail_steps)), 3), np.nan)
 
     def remember(self, obs: np.ndarray, pos: np.ndarray, who: np.ndarray) -> None:
         """Add the hits of observation rows ``who`` (UAVs at ``pos`` (n, 3)) to the memory."""
@@ -94,14 +106,33 @@ class MemoryPlannerPolicy:
         sim = self._sim if sim is None else sim
         if sim is None:
             raise RuntimeError("memplan needs the UAVs' positions: call reset(sim) first")
+        return self.plan(obs, sim.pos, sim.goal, sim.active, sim.world.bounds_m,
+                         sim.config.arrival_radius_m)  # fmt: skip
+
+    def plan(
+        self,
+        obs: np.ndarray,
+        pos_m: np.ndarray,
+        goal_m: np.ndarray,
+        active: np.ndarray,
+        bounds_m=None,
+        arrival_radius_m: float = 2.0,
+    ) -> np.ndarray:
+        """Actions (n, 2) of ``n`` UAVs from their observations (n, obs_dim), positions and goals
+        (n, 3, world frame, m), which of them fly (n,) bool, the geofence box ``bounds_m`` =
+        (lo (3,), hi (3,)) or None, and the arrival radius. Call :meth:`reset_n` (or
+        :meth:`reset`) first; every call adds the readings to the memory."""
         s = self.spec
         obs = np.asarray(obs)
         n = obs.shape[0]
+        if self._hits.shape[0] != n:
+            raise ValueError(f"memplan was reset for {self._hits.shape[0]} UAVs, got {n} rows")
         out = np.zeros((n, 2))
-        act = np.flatnonzero(sim.active)
-        pos = np.asarray(sim.pos, dtype=np.float64)
+        act = np.flatnonzero(active)
+        pos = np.asarray(pos_m, dtype=np.float64)
+        goal = np.asarray(goal_m, dtype=np.float64)
         self.remember(obs, pos, act)
-        self._trail[act, min(self._t - 1, self._trail.shape[1] - 1)] = pos[act]
+        self._trail[act, (self._t - 1) % self._trail.shape[1]] = pos[act]
         if act.size == 0:
             return out
         heading = obs[act, 0].astype(np.float64) * np.pi
@@ -111,9 +142,9 @@ class MemoryPlannerPolicy:
         k, H, m = pts.shape[:3]
         clouds = [self._hits[i][self._valid[i]] for i in act]
         clr = self._clearance(clouds, pos[act], pts)
-        clr = np.where(sim.world.in_bounds(pts.reshape(-1, 3)).reshape(k, H, m), clr, -1.0)
+        clr = np.where(_inside(pts, bounds_m), clr, -1.0)
         safe, t_bad, t_goal, reaches, dg_end = primitive_outcomes(
-            clr, pts, sim.goal[act], self.margin, sim.config.arrival_radius_m
+            clr, pts, goal[act], self.margin, arrival_radius_m
         )
         cost = dg_end + self.unseen_cost * self._unseen(pts, pos[act], heading)
         cost = cost + self.clear_weight * np.maximum(0.0, self.clear_pref - clr.min(axis=1))
@@ -122,12 +153,55 @@ class MemoryPlannerPolicy:
         cost = np.where(reaches, -1e3 + t_goal, cost)
         cost = np.where(safe, cost, np.inf)
         if self.loiter:
-            cost = cost + self.no_loiter_cost * ~self._loiter_ok(sim, clouds, pos[act], pts, cost)
+            ok = self._loiter_ok(bounds_m, clouds, pos[act], pts, cost)
+            cost = cost + self.no_loiter_cost * ~ok
         # none safe: the one that stays safe longest, then the one keeping farthest away
         fallback = -(t_bad * 1e4) - 10.0 * np.clip(clr.min(axis=1), -5.0, 5.0) + 0.01 * dg_end
         j = np.where(safe.any(axis=1), cost.argmin(axis=1), fallback.argmin(axis=1))
         out[act] = first[np.arange(act.size), j]
         return np.clip(out, -1.0, 1.0)
+
+    def check(
+        self, proposal: np.ndarray, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray,
+        bounds_m=None,
+    ) -> np.ndarray:  # fmt: skip
+        """(n,) bool: is each UAV's ``proposal`` (n, 2) action safe against its memory?
+
+        The safety shield of a learned policy (:class:`ShieldedPolicy`; ``mardpg fly --shield``):
+        the proposal is flown for one step and its heading and climb then held for the
+        horizon; it passes when that path keeps ``margin_m`` from every remembered hit, stays
+        in the geofence and leaves a clear turning circle at its end (the test memplan applies
+        to its own choice). Call after :meth:`plan` of the same step (which stored the
+        readings). Rows that do not fly pass."""
+        s = self.spec
+        prop = np.asarray(proposal, dtype=np.float64)
+        obs = np.asarray(obs)
+        ok = np.ones(prop.shape[0], dtype=bool)
+        act = np.flatnonzero(active)
+        if act.size == 0:
+            return ok
+        pos = np.asarray(pos_m, dtype=np.float64)
+        if not np.all(np.isfinite(prop[act])):
+            ok[act] = False
+            return ok
+        p, h, c = pos[act], obs[act, 0].astype(np.float64) * np.pi, obs[act, 1] * np.pi
+        a = np.clip(prop[act], -1.0, 1.0)
+        pts = np.empty((act.size, self.horizon, 1, 3))
+        for t in range(self.horizon):
+            p, h, c = step_kinematics(p, h, c, a if t == 0 else np.zeros_like(a), s)
+            pts[:, t, 0] = p
+        clouds = [self._hits[i][self._valid[i]] for i in act]
+        clr = np.where(_inside(pts, bounds_m), self._clearance(clouds, pos[act], pts), -1.0)
+        good = clr.min(axis=1)[:, 0] >= self.margin
+        if self.loiter:
+            k = act.size
+            circ = self._loiter_points(pts, pos[act])  # (k, 2, L, 1, 3)
+            L = circ.shape[2]
+            circ = circ.reshape(k, 2 * L, 1, 3)
+            lc = np.where(_inside(circ, bounds_m), self._clearance(clouds, pos[act], circ), -1.0)
+            good &= (lc.reshape(k, 2, L).min(axis=2) >= self.margin).any(axis=1)
+        ok[act] = good
+        return ok
 
     def _clearance(self, clouds: list, pos: np.ndarray, pts: np.ndarray) -> np.ndarray:
         """Clearance (distance − R) of points (k, P, m, 3) from each UAV's remembered hits
@@ -151,7 +225,7 @@ class MemoryPlannerPolicy:
             out[row] = np.sqrt(np.maximum(d2.min(axis=1), 0.0)).reshape(pts.shape[1:3])
         return out - s.uav_radius_m
 
-    def _loiter_ok(self, sim, clouds, pos, pts, cost, top: int = 8) -> np.ndarray:
+    def _loiter_ok(self, bounds_m, clouds, pos, pts, cost, top: int = 8) -> np.ndarray:
         """(k, m): the primitive is among the ``top`` cheapest and leaves a clear turning
         circle at its end (the rest count as not clear: checking all costs 3× the planning)."""
         k, H, m = pts.shape[:3]
@@ -160,7 +234,7 @@ class MemoryPlannerPolicy:
         circ = self._loiter_points(sel, pos)  # (k, 2, L, T, 3)
         L, T = circ.shape[2], circ.shape[3]
         lc = self._clearance(clouds, pos, circ.reshape(k, 2 * L, T, 3))
-        lc = np.where(sim.world.in_bounds(circ.reshape(-1, 3)).reshape(k, 2 * L, T), lc, -1.0)
+        lc = np.where(_inside(circ.reshape(k, 2 * L, T, 3), bounds_m), lc, -1.0)
         ok_t = (lc.reshape(k, 2, L, T).min(axis=2) >= self.margin).any(axis=1)
         ok = np.zeros((k, m), dtype=bool)
         np.put_along_axis(ok, best, ok_t, axis=1)
@@ -203,3 +277,33 @@ class MemoryPlannerPolicy:
         pitch = np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))
         out = (np.abs(yaw) > self._fan_yaw) | (np.abs(pitch) > self._fan_pitch)
         return out.mean(axis=1)
+
+
+class ShieldedPolicy:
+    """A learned policy flying under memplan's safety shield (in the simulator).
+
+    Every step the inner policy proposes; memplan (fed the same readings) checks the proposal
+    against its remembered hits (:meth:`MemoryPlannerPolicy.check`) and, where it fails,
+    flies its own choice instead. The onboard equivalent is ``mardpg fly --shield``.
+    ``vetoes`` / ``decisions`` count since :meth:`reset`."""
+
+    def __init__(self, inner, planner: MemoryPlannerPolicy | None = None) -> None:
+        self.inner = inner
+        self.spec = getattr(inner, "spec", DEFAULT_SPEC)
+        self.planner = planner if planner is not None else MemoryPlannerPolicy(self.spec)
+        self.name = f"{getattr(inner, 'name', 'policy')}+shield"
+        self.vetoes = self.decisions = 0
+
+    def reset(self, sim) -> None:
+        self.inner.reset(sim)
+        self.planner.reset(sim)
+        self.vetoes = self.decisions = 0
+
+    def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
+        sim = self.planner._sim if sim is None else sim
+        proposal = np.asarray(self.inner.act(obs, sim), dtype=np.float64)
+        fallback = self.planner.act(obs, sim)
+        ok = self.planner.check(proposal, obs, sim.pos, sim.active, sim.world.bounds_m)
+        self.vetoes += int((~ok & sim.active).sum())
+        self.decisions += int(sim.active.sum())
+        return np.where(ok[:, None], np.clip(proposal, -1.0, 1.0), fallback)

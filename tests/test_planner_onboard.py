@@ -1,0 +1,168 @@
+"""memplan on the aircraft (deploy.planner) and as a learned policy's safety shield."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+pytest.importorskip("onnxruntime")
+
+from deploy.planner import OnboardPlanner, load_runtime_policy, parse_geofence  # noqa: E402
+from deploy.policy import OnnxPolicy  # noqa: E402
+from mardpg_sim.baselines.greedy import GreedyPolicy  # noqa: E402
+from mardpg_sim.baselines.memplan import MemoryPlannerPolicy, ShieldedPolicy  # noqa: E402
+from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
+from mardpg_sim.evaluation import evaluate_records  # noqa: E402
+from mardpg_sim.frames import sim_to_ned  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+SHIPPED = REPO / "onnx_models" / "mardpg"
+
+
+def _wall_world(n=1):
+    """A wall across the straight line from start to goal (5 m thick, 16 m wide and tall)."""
+    wall = {"shape": "box", "position": [40.0, 40.0 + 3.0 * (n - 1), 30.0],
+            "orientation": [0, 0, 0, 1], "half_extents": [2.5, 8.0 + 3.0 * n, 8.0]}  # fmt: skip
+    starts = tuple((20.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
+    goals = tuple((62.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
+    return SimConfig(scene="custom", n_uavs=n, obstacles=(wall,), starts=starts, goals=goals,
+                     max_steps=300)  # fmt: skip
+
+
+def test_deploy_planner_imports_without_pybullet():
+    code = "import sys, deploy.planner, deploy.runtime; print('pybullet' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, check=True)  # fmt: skip
+    assert out.stdout.strip() == "False"
+
+
+def test_onboard_planner_flies_as_the_simulators_memplan():
+    """Fed each step's observation, position and goal (one UAV per runtime), the onboard
+    planner gives the simulator policy's actions exactly."""
+    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2)
+    sim, ref = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
+    try:
+        obs = sim.reset(11)
+        ref.reset(sim)
+        fence = sim.world.bounds_m
+        onboard = [OnboardPlanner(None, fence, cfg.arrival_radius_m) for _ in range(3)]
+        for p in onboard:
+            p.reset_n(1)
+        for _ in range(60):
+            a = ref.act(obs, sim)
+            for i in np.flatnonzero(sim.active):
+                b = onboard[i].step(obs[i : i + 1], np.array([0]), pos_m=sim.pos[i : i + 1],
+                                    goal_m=sim.goal[i : i + 1])  # fmt: skip
+                np.testing.assert_allclose(b[0], a[i], atol=1e-6)
+            obs, *_ = sim.step(np.where(sim.active[:, None], a, 0.0))
+            if sim.all_done:
+                break
+    finally:
+        sim.close()
+
+
+def test_shield_vetoes_a_path_into_a_remembered_wall():
+    cfg = _wall_world()
+    sim, planner = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
+    try:
+        obs = sim.reset(0)
+        planner.reset(sim)
+        straight = np.zeros((1, 2))
+        for _ in range(60):  # fly straight at the wall until the shield says no
+            planner.act(obs, sim)
+            ok = planner.check(straight, obs, sim.pos, sim.active, sim.world.bounds_m)
+            if not ok[0]:
+                break
+            obs, *_ = sim.step(straight)
+        assert not ok[0], "flying straight into the wall was never vetoed"
+        gap = 37.5 - 0.5 - sim.pos[0, 0]  # wall face minus R
+        assert 0.3 < gap < 10.0, gap  # vetoed before contact, after the wall was seen
+        # the planner's own choice passes its check
+        choice = planner.plan(obs, sim.pos, sim.goal, sim.active, sim.world.bounds_m, 2.0)
+        assert planner.check(choice, obs, sim.pos, sim.active, sim.world.bounds_m)[0]
+        # a non-finite proposal never passes
+        assert not planner.check(np.full((1, 2), np.nan), obs, sim.pos, sim.active)[0]
+    finally:
+        sim.close()
+
+
+def test_shielded_goal_seeker_gets_round_the_wall():
+    cfg = _wall_world(n=2)
+    alone = evaluate_records(GreedyPolicy(), cfg, [0])[0]
+    assert (alone.outcome == 2).all()  # straight at the goal, into the wall
+    pol = ShieldedPolicy(GreedyPolicy())
+    shielded = evaluate_records(pol, cfg, [0])[0]
+    assert (shielded.outcome == 1).all(), shielded.outcome
+    assert 0 < pol.vetoes < pol.decisions
+
+
+def test_onboard_shield_matches_the_simulator_shield():
+    cfg = SimConfig(scene="pillars", n_uavs=2, density=0.2)
+    sim = MultiUAVSim(cfg)
+    try:
+        obs = sim.reset(4)
+        ref = ShieldedPolicy(OnnxPolicy(SHIPPED))
+        ref.reset(sim)
+        onboard = [OnboardPlanner(OnnxPolicy(SHIPPED), sim.world.bounds_m) for _ in range(2)]
+        for i, p in enumerate(onboard):
+            p.reset_n(i + 1)  # the runtime of UAV i: actor file i % k, one row
+        for _ in range(80):
+            a = ref.act(obs, sim)
+            for i in np.flatnonzero(sim.active):
+                b = onboard[i].step(obs[i : i + 1], np.array([i]), pos_m=sim.pos[i : i + 1],
+                                    goal_m=sim.goal[i : i + 1])  # fmt: skip
+                np.testing.assert_allclose(b[0], a[i], atol=1e-5)
+            obs, *_ = sim.step(np.where(sim.active[:, None], a, 0.0))
+            if sim.all_done:
+                break
+        assert sum(p.vetoes for p in onboard) == ref.vetoes
+    finally:
+        sim.close()
+
+
+def test_geofence_and_model_arguments_are_checked():
+    lo, hi = parse_geofence("10,0,-2,0,20,-50")
+    np.testing.assert_allclose(lo, [0.0, 0.0, 2.0])
+    np.testing.assert_allclose(hi, [20.0, 10.0, 50.0])
+    np.testing.assert_allclose(np.sort(sim_to_ned(np.stack([lo, hi])), axis=0),
+                               [[0.0, 0.0, -50.0], [10.0, 20.0, -2.0]])  # fmt: skip
+    assert parse_geofence(None) is None
+    for bad in ("1,2,3", "0,0,0,1,1,nan", "0,0,0,0,5,5", "a,b,c,d,e,f"):
+        with pytest.raises(ValueError, match="--geofence"):
+            parse_geofence(bad)
+    with pytest.raises(ValueError, match="--shield needs a learned"):
+        load_runtime_policy("memplan", shield=True)
+    assert isinstance(load_runtime_policy("memplan"), OnboardPlanner)
+    assert isinstance(load_runtime_policy(str(SHIPPED)), OnnxPolicy)
+    sh = load_runtime_policy(str(SHIPPED), shield=True)
+    assert isinstance(sh, OnboardPlanner) and sh.learned is not None
+    assert sh.metadata["planner"] == "memplan-shield" and sh.recurrent
+
+
+@pytest.mark.parametrize(
+    "model,shield,offset", [("memplan", False, 400), ("goal_seeker", True, 420)]
+)
+def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, offset):
+    """memplan alone, and the shield round a goal seeker that would fly into the wall."""
+    from hil.launcher import HilConfig, run_hil
+    from hil.models import export_goal_seeker
+
+    w = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    wi = int(w[2:]) if w.startswith("gw") and w[2:].isdigit() else 0
+    cfg = _wall_world(n=2)
+    path = "memplan" if model == "memplan" else str(export_goal_seeker(tmp_path / "gs.onnx"))
+    rep = run_hil(HilConfig(model=path, uavs=2, episodes=1, base_port=21000 + 1000 * wi + offset,
+                            obstacles=cfg.obstacles, starts=cfg.starts, goals=cfg.goals,
+                            shield=shield, log_dir=str(tmp_path)))  # fmt: skip
+    ep = rep["hil"]["episodes"][0]
+    assert rep["overall"]["success_rate"] == 1.0, ep
+    assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
+    if shield:
+        assert rep["overall"]["policy"].endswith("+shield")
+        assert sum(rt["counts"]["shield_vetoes"] for rt in ep["runtimes"]) > 0
