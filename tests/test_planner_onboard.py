@@ -166,3 +166,17 @@ def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, 
     if shield:
         assert rep["overall"]["policy"].endswith("+shield")
         assert sum(rt["counts"]["shield_vetoes"] for rt in ep["runtimes"]) > 0
+
+
+def test_eval_cli_shields_the_learned_policies_only(tmp_path):
+    import json
+
+    from mardpg_nav.cli import main
+
+    out = tmp_path / "r.json"
+    rc = main(["eval", "--policy", str(SHIPPED), "--policy", "greedy", "--shield", "--uavs", "2",
+               "--episodes", "1", "--max-steps", "60", "--workers", "1", "--json", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    names = {c["policy"] for c in json.loads(out.read_text())["conditions"]}
+    assert names == {"mardpg+shield", "greedy"}
+    assert main(["eval", "--policy", "memplan", "--shield", "--episodes", "1", "--quiet"]) != 0
