@@ -89,6 +89,8 @@ class Runtime:
             cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m
         )
         self.spec = self.policy.spec
+        if getattr(self.policy, "needs_pose", False) and cfg.geofence is None:
+            log.warning("no --geofence: the planner keeps clear of what its rays hit, nothing else")
         self.period_s = 1.0 / (cfg.rate_hz or 1.0 / self.spec.step_dt_s)
         if cfg.rate_hz and abs(self.period_s - self.spec.step_dt_s) > 1e-9:
             log.warning(
@@ -618,11 +620,18 @@ class Runtime:
             "latency_us": (time.monotonic() - now) * 1e6, "late_us": late_s * 1e6,
         })  # fmt: skip
 
+    def _policy_kind(self) -> str:
+        kind = "LSTM" if self.policy.recurrent else "feed-forward"
+        planner = getattr(self.policy, "metadata", {}).get("planner")
+        if planner == "memplan":
+            return "memplan planner"
+        return kind + (" under memplan's shield" if planner == "memplan-shield" else "")
+
     def run(self) -> int:
         """Fixed-rate loop on monotonic deadlines until done, ``duration_s`` or an exception."""
         log.info(
             "fly: model %s (spec %s, %s), goal NED %s m, start altitude %.1f m, %.1f Hz on %s",
-            self.cfg.model, self.spec.hash(), "LSTM" if self.policy.recurrent else "feed-forward",
+            self.cfg.model, self.spec.hash(), self._policy_kind(),
             self.goal_ned.tolist(), self.start_alt_m, 1 / self.period_s, self.cfg.connect,
         )  # fmt: skip
         t_end = self.t0 + self.cfg.duration_s if self.cfg.duration_s > 0 else math.inf
