@@ -92,15 +92,17 @@ class OnboardPlanner:
         full[ids], pos[ids], goal[ids] = obs, pos_m, goal_m
         active = np.zeros(n, dtype=bool)
         active[ids] = True
-        planned = self.planner.plan(full, pos, goal, active, self.geofence, self.arrival_radius_m)
+        mp, box, r = self.planner, self.geofence, self.arrival_radius_m
         if self.learned is None:
-            return planned[ids].astype(np.float32)
+            return mp.plan(full, pos, goal, active, box, r)[ids].astype(np.float32)
         proposal = np.zeros((n, 2))
         proposal[ids] = self.learned.step(obs, ids)
-        ok = self.planner.check(proposal, full, pos, active, self.geofence)
-        self.vetoes += int((~ok[ids]).sum())
+        mp.observe(full, pos, active)
+        veto = active & ~mp.check(proposal, full, pos, active, box)
+        planned = mp.plan(full, pos, goal, veto, box, r, observe=False)  # only where vetoed
+        self.vetoes += int(veto.sum())
         self.decisions += m
-        return np.where(ok[:, None], proposal, planned)[ids].astype(np.float32)
+        return np.where(veto[:, None], planned, proposal)[ids].astype(np.float32)
 
 
 def load_runtime_policy(model: str, shield: bool = False, geofence_m=None,

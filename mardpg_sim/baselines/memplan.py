@@ -102,6 +102,19 @@ class MemoryPlannerPolicy:
         self._valid[who, slot] = rng[who] < s.range_max_m - 1e-6
         self._t += 1
 
+    def observe(self, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray) -> None:
+        """This step's readings of the flying UAVs into the memory, their positions into the
+        visit trail."""
+        obs = np.asarray(obs)
+        if self._hits.shape[0] != obs.shape[0]:
+            raise ValueError(
+                f"memplan was reset for {self._hits.shape[0]} UAVs, got {obs.shape[0]} rows"
+            )
+        act = np.flatnonzero(active)
+        pos = np.asarray(pos_m, dtype=np.float64)
+        self.remember(obs, pos, act)
+        self._trail[act, (self._t - 1) % self._trail.shape[1]] = pos[act]
+
     def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
         sim = self._sim if sim is None else sim
         if sim is None:
@@ -117,22 +130,23 @@ class MemoryPlannerPolicy:
         active: np.ndarray,
         bounds_m=None,
         arrival_radius_m: float = 2.0,
+        observe: bool = True,
     ) -> np.ndarray:
         """Actions (n, 2) of ``n`` UAVs from their observations (n, obs_dim), positions and goals
         (n, 3, world frame, m), which of them fly (n,) bool, the geofence box ``bounds_m`` =
         (lo (3,), hi (3,)) or None, and the arrival radius. Call :meth:`reset_n` (or
-        :meth:`reset`) first; every call adds the readings to the memory."""
-        s = self.spec
+        :meth:`reset`) first. Each call first adds the readings to the memory (:meth:`observe`);
+        ``observe=False`` when that was done for this step already (the shield plans only for
+        the UAVs whose proposal failed). Rows that do not fly get 0."""
         obs = np.asarray(obs)
         n = obs.shape[0]
-        if self._hits.shape[0] != n:
-            raise ValueError(f"memplan was reset for {self._hits.shape[0]} UAVs, got {n} rows")
         out = np.zeros((n, 2))
         act = np.flatnonzero(active)
         pos = np.asarray(pos_m, dtype=np.float64)
         goal = np.asarray(goal_m, dtype=np.float64)
-        self.remember(obs, pos, act)
-        self._trail[act, (self._t - 1) % self._trail.shape[1]] = pos[act]
+        if observe:
+            self.observe(obs, pos, active)
+        s = self.spec
         if act.size == 0:
             return out
         heading = obs[act, 0].astype(np.float64) * np.pi
@@ -171,8 +185,8 @@ class MemoryPlannerPolicy:
         the proposal is flown for one step and its heading and climb then held for the
         horizon; it passes when that path keeps ``margin_m`` from every remembered hit, stays
         in the geofence and leaves a clear turning circle at its end (the test memplan applies
-        to its own choice). Call after :meth:`plan` of the same step (which stored the
-        readings). Rows that do not fly pass."""
+        to its own choice). Call after :meth:`observe` (or :meth:`plan`) of the same step,
+        which stored the readings. Rows that do not fly pass."""
         s = self.spec
         prop = np.asarray(proposal, dtype=np.float64)
         obs = np.asarray(obs)
@@ -302,8 +316,12 @@ class ShieldedPolicy:
     def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
         sim = self.planner._sim if sim is None else sim
         proposal = np.asarray(self.inner.act(obs, sim), dtype=np.float64)
-        fallback = self.planner.act(obs, sim)
-        ok = self.planner.check(proposal, obs, sim.pos, sim.active, sim.world.bounds_m)
-        self.vetoes += int((~ok & sim.active).sum())
+        mp, box = self.planner, sim.world.bounds_m
+        mp.observe(obs, sim.pos, sim.active)
+        ok = mp.check(proposal, obs, sim.pos, sim.active, box)
+        veto = sim.active & ~ok
+        fallback = mp.plan(obs, sim.pos, sim.goal, veto, box, sim.config.arrival_radius_m,
+                           observe=False)  # fmt: skip
+        self.vetoes += int(veto.sum())
         self.decisions += int(sim.active.sum())
-        return np.where(ok[:, None], np.clip(proposal, -1.0, 1.0), fallback)
+        return np.where(veto[:, None], fallback, np.clip(proposal, -1.0, 1.0))
