@@ -43,6 +43,23 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
     assert (out / "demo_trajectories.png").stat().st_size > 10_000
 
 
+def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
+    from hil.models import export_goal_seeker
+
+    model = export_goal_seeker(tmp_path / "actor.onnx")
+    out = tmp_path / "out"
+    rc = main(["demo", "--model", str(model), "--shield", "--uavs", "2", "--episodes", "1",
+               "--density", "0.0", "--out", str(out), "--base-port", str(_free_port_block(2))])  # fmt: skip
+    assert rc == 0
+    report = json.loads((out / "demo.json").read_text())
+    assert report["overall"]["policy"] == "hil:actor.onnx+shield"
+    assert report["overall"]["success_rate"] == pytest.approx(1.0)
+    runtimes = report["hil"]["episodes"][0]["runtimes"]
+    assert all(rt["counts"]["shield_decisions"] > 0 for rt in runtimes)
+    assert main(["demo", "--baselines", "--shield", "--out", str(out)]) == 2
+    assert "--shield needs a model" in capsys.readouterr().err
+
+
 def test_demo_without_model_runs_the_baselines(tmp_path, capsys):
     out = tmp_path / "out"
     rc = main(["demo", "--model", str(tmp_path / "missing"), "--baselines", "--episodes", "1",

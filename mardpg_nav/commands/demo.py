@@ -28,6 +28,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--baselines", action="store_true", help="evaluate greedy and ORCA-3D instead of a model"
     )
+    parser.add_argument("--shield", action="store_true",
+                        help="fly the model under memplan's safety shield in every runtime (DEPLOY.md)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=None,
                         help="episodes (default: 2 through HIL, 10 per baseline)")  # fmt: skip
     parser.add_argument("--uavs", type=int, default=5, help="number of UAVs")
@@ -66,6 +68,10 @@ def run(args) -> int:
     model = Path(args.model)
     if not args.baselines and _has_model(model):
         return _fly_model(args, model, out)
+    if getattr(args, "shield", False):
+        raise ValueError(
+            f"--shield needs a model to fly; {args.model} is not an .onnx file or a model folder"
+        )
     if not args.baselines and args.model != str(DEFAULT_MODEL):
         raise ValueError(f"--model {args.model} is not an .onnx file or a folder with actor*.onnx")
     return _baselines(args, out)
@@ -76,12 +82,14 @@ def _fly_model(args, model: Path, out: Path) -> int:
     from mardpg_sim.sweeps import markdown_table
 
     episodes = args.episodes or 2
-    print(f"mardpg demo: flying {model} through HIL (mock autopilots + {args.uavs} `mardpg fly` "
+    shield = bool(getattr(args, "shield", False))
+    print(f"mardpg demo: flying {model}{' under memplan shield' if shield else ''} through HIL "
+          f"(mock autopilots + {args.uavs} `mardpg fly` "
           f"runtimes over UDP MAVLink), {args.scene}, density {args.density:g}, "
           f"{episodes} episodes", file=sys.stderr)  # fmt: skip
     cfg = HilConfig(model=str(model), uavs=args.uavs, scene=args.scene, density=args.density,
                     episodes=episodes, seed=args.seed, base_port=args.base_port,
-                    log_dir=str(out / "flight_logs"))  # fmt: skip
+                    log_dir=str(out / "flight_logs"), shield=shield)  # fmt: skip
     report = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     print(markdown_table(report))
     write_report(report, out / "demo.json")
