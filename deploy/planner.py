@@ -97,12 +97,10 @@ class OnboardPlanner:
             return mp.plan(full, pos, goal, active, box, r)[ids].astype(np.float32)
         proposal = np.zeros((n, 2))
         proposal[ids] = self.learned.step(obs, ids)
-        mp.observe(full, pos, active)
-        veto = active & ~mp.check(proposal, full, pos, active, box)
-        planned = mp.plan(full, pos, goal, veto, box, r, observe=False)  # only where vetoed
+        a, veto = mp.shield(proposal, full, pos, goal, active, box, r)
         self.vetoes += int(veto.sum())
         self.decisions += m
-        return np.where(veto[:, None], planned, proposal)[ids].astype(np.float32)
+        return a[ids].astype(np.float32)
 
 
 def load_runtime_policy(model: str, shield: bool = False, geofence_m=None,

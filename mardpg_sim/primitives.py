@@ -76,3 +76,12 @@ def rollout_primitives(
         p = p + s.step_length_m * np.stack([np.cos(h) * cc, np.sin(h) * cc, np.sin(c)], -1)
         pts[:, t] = p
     return pts, first
+
+
+def in_box(points: np.ndarray, bounds_m) -> np.ndarray:
+    """(...) bool: points (..., 3) inside the box ``bounds_m`` = (lo (3,), hi (3,)), edges
+    included; everything when ``bounds_m`` is None (no geofence)."""
+    if bounds_m is None:
+        return np.ones(np.shape(points)[:-1], dtype=bool)
+    lo, hi = np.asarray(bounds_m[0], dtype=np.float64), np.asarray(bounds_m[1], dtype=np.float64)
+    return np.all((points >= lo) & (points <= hi), axis=-1)

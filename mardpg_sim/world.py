@@ -43,6 +43,7 @@ import pybullet as p
 from pybullet_utils import bullet_client
 
 from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
+from .primitives import in_box
 from .spec import DEFAULT_SPEC, Spec
 
 SCENES = ("pillars", "cylinders", "forest", "rings")
@@ -381,8 +382,7 @@ class World:
         return d
 
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
-        lo, hi = np.asarray(self.bounds_m[0]), np.asarray(self.bounds_m[1])
-        return np.all((points >= lo) & (points <= hi), axis=-1)
+        return in_box(points, self.bounds_m)
 
     def close(self) -> None:
         if self.client is not None:

@@ -249,13 +249,12 @@ def evaluate_cli(args, names: list[str]) -> int:
     from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
 
     factories = {}
-    if getattr(args, "shield", False) and not any(
-        describe_policy(a)[1] in ("onnx", "checkpoint") for a in names
-    ):
+    described = [(arg, *describe_policy(arg)) for arg in names]
+    learned = ("onnx", "checkpoint")
+    if getattr(args, "shield", False) and not any(kind in learned for _, _, kind, _ in described):
         raise ValueError("--shield needs a learned --policy (a model folder, .onnx or checkpoint)")
-    for arg in names:
-        label, kind, path = describe_policy(arg)
-        shield = bool(getattr(args, "shield", False)) and kind in ("onnx", "checkpoint")
+    for arg, label, kind, path in described:
+        shield = bool(getattr(args, "shield", False)) and kind in learned
         if shield:
             label += "+shield"
         if label in factories:

@@ -29,16 +29,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..primitives import primitive_grid, primitive_outcomes, rollout_primitives
+from ..primitives import in_box, primitive_grid, primitive_outcomes, rollout_primitives
 from ..spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
-
-
-def _inside(pts: np.ndarray, bounds_m) -> np.ndarray:
-    """(...) bool: points (..., 3) inside the box (lo, hi); everything when ``bounds_m`` is None."""
-    if bounds_m is None:
-        return np.ones(pts.shape[:-1], dtype=bool)
-    lo, hi = np.asarray(bounds_m[0], dtype=np.float64), np.asarray(bounds_m[1], dtype=np.float64)
-    return np.all((pts >= lo) & (pts <= hi), axis=-1)
 
 
 class MemoryPlannerPolicy:
@@ -155,8 +147,7 @@ class MemoryPlannerPolicy:
                                         self.horizon, s)  # fmt: skip
         k, H, m = pts.shape[:3]
         clouds = [self._hits[i][self._valid[i]] for i in act]
-        clr = self._clearance(clouds, pos[act], pts)
-        clr = np.where(_inside(pts, bounds_m), clr, -1.0)
+        clr = self._fenced_clearance(clouds, pos[act], pts, bounds_m)
         safe, t_bad, t_goal, reaches, dg_end = primitive_outcomes(
             clr, pts, goal[act], self.margin, arrival_radius_m
         )
@@ -205,15 +196,10 @@ class MemoryPlannerPolicy:
             p, h, c = step_kinematics(p, h, c, a if t == 0 else np.zeros_like(a), s)
             pts[:, t, 0] = p
         clouds = [self._hits[i][self._valid[i]] for i in act]
-        clr = np.where(_inside(pts, bounds_m), self._clearance(clouds, pos[act], pts), -1.0)
+        clr = self._fenced_clearance(clouds, pos[act], pts, bounds_m)
         good = clr.min(axis=1)[:, 0] >= self.margin
         if self.loiter:
-            k = act.size
-            circ = self._loiter_points(pts, pos[act])  # (k, 2, L, 1, 3)
-            L = circ.shape[2]
-            circ = circ.reshape(k, 2 * L, 1, 3)
-            lc = np.where(_inside(circ, bounds_m), self._clearance(clouds, pos[act], circ), -1.0)
-            good &= (lc.reshape(k, 2, L).min(axis=2) >= self.margin).any(axis=1)
+            good &= self._circle_clear(bounds_m, clouds, pos[act], pts)[:, 0]
         ok[act] = good
         return ok
 
@@ -245,14 +231,33 @@ class MemoryPlannerPolicy:
         k, H, m = pts.shape[:3]
         best = np.argsort(cost, axis=1)[:, : min(top, m)]  # (k, T)
         sel = np.take_along_axis(pts, best[:, None, :, None], axis=2)  # (k, H, T, 3)
-        circ = self._loiter_points(sel, pos)  # (k, 2, L, T, 3)
-        L, T = circ.shape[2], circ.shape[3]
-        lc = self._clearance(clouds, pos, circ.reshape(k, 2 * L, T, 3))
-        lc = np.where(_inside(circ.reshape(k, 2 * L, T, 3), bounds_m), lc, -1.0)
-        ok_t = (lc.reshape(k, 2, L, T).min(axis=2) >= self.margin).any(axis=1)
+        ok_t = self._circle_clear(bounds_m, clouds, pos, sel)
         ok = np.zeros((k, m), dtype=bool)
         np.put_along_axis(ok, best, ok_t, axis=1)
         return ok
+
+    def _fenced_clearance(self, clouds: list, pos: np.ndarray, pts: np.ndarray, bounds_m):
+        """:meth:`_clearance` of points (k, P, m, 3), −1 where a point leaves the geofence."""
+        return np.where(in_box(pts, bounds_m), self._clearance(clouds, pos, pts), -1.0)
+
+    def _circle_clear(self, bounds_m, clouds: list, pos: np.ndarray, pts: np.ndarray):
+        """(k, m) bool: a level turning circle (left or right) at the end of each path
+        (k, H, m, 3) keeps ``margin_m`` from the remembered hits and stays in the geofence."""
+        circ = self._loiter_points(pts, pos)  # (k, 2, L, m, 3)
+        k, _, L, m = circ.shape[:4]
+        lc = self._fenced_clearance(clouds, pos, circ.reshape(k, 2 * L, m, 3), bounds_m)
+        return (lc.reshape(k, 2, L, m).min(axis=2) >= self.margin).any(axis=1)
+
+    def shield(self, proposal, obs, pos_m, goal_m, active, bounds_m=None,
+               arrival_radius_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """One shielded step: store the readings, :meth:`check` the ``proposal`` (n, 2) and
+        plan only for the flying UAVs whose proposal failed. Returns (actions (n, 2), vetoed
+        (n,) bool)."""
+        self.observe(obs, pos_m, active)
+        veto = np.asarray(active, dtype=bool) & ~self.check(proposal, obs, pos_m, active, bounds_m)
+        planned = self.plan(obs, pos_m, goal_m, veto, bounds_m, arrival_radius_m, observe=False)
+        own = np.clip(np.asarray(proposal, dtype=np.float64), -1.0, 1.0)
+        return np.where(veto[:, None], planned, own), veto
 
     def _loiter_points(self, pts: np.ndarray, pos: np.ndarray) -> np.ndarray:
         """Level turning circles, left and right at the steering limit, from each primitive's
@@ -316,12 +321,8 @@ class ShieldedPolicy:
     def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
         sim = self.planner._sim if sim is None else sim
         proposal = np.asarray(self.inner.act(obs, sim), dtype=np.float64)
-        mp, box = self.planner, sim.world.bounds_m
-        mp.observe(obs, sim.pos, sim.active)
-        ok = mp.check(proposal, obs, sim.pos, sim.active, box)
-        veto = sim.active & ~ok
-        fallback = mp.plan(obs, sim.pos, sim.goal, veto, box, sim.config.arrival_radius_m,
-                           observe=False)  # fmt: skip
+        a, veto = self.planner.shield(proposal, obs, sim.pos, sim.goal, sim.active,
+                                      sim.world.bounds_m, sim.config.arrival_radius_m)  # fmt: skip
         self.vetoes += int(veto.sum())
         self.decisions += int(sim.active.sum())
-        return np.where(veto[:, None], fallback, np.clip(proposal, -1.0, 1.0))
+        return a
