@@ -103,17 +103,20 @@ class OnboardPlanner:
         return a[ids].astype(np.float32)
 
 
+def check_model_args(model: str, shield: bool) -> None:
+    """ValueError unless ``--model``/``--shield`` make sense together (fly, hil, the runtime)."""
+    if shield and str(model) in PLANNER_NAMES:
+        raise ValueError("--shield needs a learned --model (ONNX); memplan is the shield itself")
+
+
 def load_runtime_policy(model: str, shield: bool = False, geofence_m=None,
                         arrival_radius_m: float = 2.0):  # fmt: skip
     """The runtime's policy for ``--model``: an :class:`OnnxPolicy`, memplan (``--model
     memplan``) or an ONNX policy under memplan's shield (``shield=True``)."""
     from deploy.policy import OnnxPolicy
 
+    check_model_args(model, shield)
     if str(model) in PLANNER_NAMES:
-        if shield:
-            raise ValueError(
-                "--shield needs a learned --model (ONNX); memplan is the shield itself"
-            )
         return OnboardPlanner(None, geofence_m, arrival_radius_m)
     learned = OnnxPolicy(model)
     if not shield:

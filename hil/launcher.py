@@ -85,10 +85,9 @@ class HilConfig:
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
         if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
-        if self.is_planner and self.shield:
-            raise ValueError(
-                "--shield needs a learned --model (ONNX); memplan is the shield itself"
-            )
+        from deploy.planner import check_model_args
+
+        check_model_args(self.model, self.shield)
         if not self.is_planner and not Path(self.model).exists():
             raise FileNotFoundError(f"--model {self.model} does not exist")
 

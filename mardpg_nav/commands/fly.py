@@ -89,11 +89,10 @@ def setup_from_args(args: argparse.Namespace):
         raise ValueError(
             f"--start-alt must be a positive height above home in m, got {args.start_alt}"
         )
-    from deploy.planner import PLANNER_NAMES, parse_geofence
+    from deploy.planner import check_model_args, parse_geofence
 
     parse_geofence(getattr(args, "geofence", None))  # a clear error before anything connects
-    if getattr(args, "shield", False) and args.model in PLANNER_NAMES:
-        raise ValueError("--shield needs a learned --model (ONNX); memplan is the shield itself")
+    check_model_args(args.model, getattr(args, "shield", False))
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
     signal.signal(
