@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mardpg_sim.baselines.memplan import MemoryPlannerPolicy
+from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
 from mardpg_sim.frames import ned_to_sim
 from mardpg_sim.spec import DEFAULT_SPEC
 
@@ -54,7 +54,7 @@ class OnboardPlanner:
     def __init__(self, learned=None, geofence_m=None, arrival_radius_m: float = 2.0) -> None:
         self.learned = learned
         self.spec = learned.spec if learned is not None else DEFAULT_SPEC
-        self.planner = MemoryPlannerPolicy(self.spec)
+        self.planner = MemoryPlannerPolicy(self.spec, **(SHIELD_PLANNER if learned is not None else {}))
         self.geofence = geofence_m
         self.arrival_radius_m = float(arrival_radius_m)
         self.recurrent = bool(learned.recurrent) if learned is not None else False

@@ -16,7 +16,11 @@ pytest.importorskip("onnxruntime")
 from deploy.planner import OnboardPlanner, load_runtime_policy, parse_geofence  # noqa: E402
 from deploy.policy import OnnxPolicy  # noqa: E402
 from mardpg_sim.baselines.greedy import GreedyPolicy  # noqa: E402
-from mardpg_sim.baselines.memplan import MemoryPlannerPolicy, ShieldedPolicy  # noqa: E402
+from mardpg_sim.baselines.memplan import (  # noqa: E402
+    SHIELD_PLANNER,
+    MemoryPlannerPolicy,
+    ShieldedPolicy,
+)
 from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
 from mardpg_sim.evaluation import evaluate_records  # noqa: E402
 from mardpg_sim.frames import sim_to_ned  # noqa: E402
@@ -100,6 +104,64 @@ def test_shielded_goal_seeker_gets_round_the_wall():
     shielded = evaluate_records(pol, cfg, [0])[0]
     assert (shielded.outcome == 1).all(), shielded.outcome
     assert 0 < pol.vetoes < pol.decisions
+
+
+def test_shield_passes_a_proposal_that_arrives_before_the_wall():
+    """A goal 2 m before a wall: flying straight at it arrives first, so it passes the check
+    given the goal, and fails it without (the held path runs on into the wall)."""
+    wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
+            "half_extents": [2.5, 11.0, 8.0]}  # fmt: skip
+    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((24.0, 40.0, 30.0),),
+                    goals=((35.5, 40.0, 30.0),), max_steps=100)  # fmt: skip
+    sim, planner = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
+    try:
+        obs = sim.reset(0)
+        planner.reset(sim)
+        straight = np.zeros((1, 2))
+        while np.linalg.norm(sim.goal[0] - sim.pos[0]) > 4.0:
+            planner.observe(obs, sim.pos, sim.active)
+            obs, *_ = sim.step(straight)
+        planner.observe(obs, sim.pos, sim.active)
+        box = sim.world.bounds_m
+        assert planner.check(straight, obs, sim.pos, sim.active, box, sim.goal, 2.0)[0]
+        assert not planner.check(straight, obs, sim.pos, sim.active, box)[0]
+    finally:
+        sim.close()
+
+
+def test_seen_free_space_is_what_the_rays_swept():
+    """Seen-free voxels: along each ray short of its reading, and where the UAV is; not past
+    a hit, not behind the fan."""
+    mp = MemoryPlannerPolicy(**SHIELD_PLANNER)
+    s = mp.spec
+    mp.reset_n(1)
+    obs = np.zeros((1, s.obs_dim), np.float32)
+    ranges = np.full(s.n_rays, s.range_max_m)
+    centre = s.ray_pitch_deg.index(0.0) * len(s.ray_yaw_deg) + s.ray_yaw_deg.index(0.0)
+    ranges[centre] = 4.0  # the ray straight ahead hits at 4 m
+    obs[0, 2 : 2 + s.n_rays] = ranges / s.range_max_m
+    mp.observe(obs, np.zeros((1, 3)), np.array([True]))
+    c30, s30 = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    pts = np.array([[[2.0, 0.2, 0.2],  # ahead, short of the hit
+                     [6.0 * c30, 6.0 * s30, 0.2],  # along the free 30° ray
+                     [0.1, 0.1, 0.1],  # where the UAV is
+                     [7.0, 0.2, 0.2],  # past the hit, between the rays
+                     [-5.0, 0.2, 0.2]]])  # behind the fan  # fmt: skip
+    assert mp._seen(np.array([0]), pts)[0].tolist() == [True, True, True, False, False]
+    with pytest.raises(ValueError, match="seen_frac"):
+        MemoryPlannerPolicy(seen_frac=1.5)
+
+
+def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
+    """Pillars worlds where the hits-only shield flies a UAV into a dead end: with turning
+    circles required in seen-free space (the shipped shield) no UAV collides."""
+    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2)
+    seeds = [10**6 + k for k in (1, 6, 16)]  # Table I evaluation worlds
+    collided = {}
+    for name, kw in (("hits-only", {}), ("seen", SHIELD_PLANNER)):
+        pol = ShieldedPolicy(OnnxPolicy(SHIPPED), MemoryPlannerPolicy(cfg.spec, **kw))
+        collided[name] = sum(int((r.outcome == 2).sum()) for r in evaluate_records(pol, cfg, seeds))
+    assert collided["seen"] == 0 < collided["hits-only"], collided
 
 
 def test_onboard_shield_matches_the_simulator_shield():

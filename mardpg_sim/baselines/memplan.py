@@ -18,8 +18,16 @@ Per step, per flying UAV:
 3. space never hit counts as free, but a point outside the current fan's view costs
    ``unseen_cost_m`` (it may hide what the sparse fan has not swept);
 4. among safe primitives the one ending nearest the goal (straight line, plus the unseen
-   cost) wins; with none safe, the one that stays safe longest, then the one keeping
-   farthest from the remembered hits. The action is its first step.
+   cost) wins, preferring those that leave a clear turning circle at their end; with none
+   safe, the one that stays safe longest, then the one keeping farthest from the remembered
+   hits. The action is its first step.
+
+With ``seen_frac`` > 0 (the safety shield's setting, :data:`SHIELD_PLANNER`) a turning circle
+counts as clear only when at least that fraction of its points lies in *seen-free* space:
+``seen_voxel_m`` voxels that a remembered ray passed through short of its reading, or that the
+UAV flew through. Five ray headings 30° apart leave gaps wider than a pillar a few metres
+ahead; "never hit" is not "free", and a turn into such a gap is how the shield used to fly
+into dead ends (docs/DEPLOY.md).
 
 Memory is what the 25 sparse rays lack: an obstacle seen while approaching stays known when
 it leaves the ±60° × ±45° fan (a pillar corner beside the UAV, a ring tube passing overhead).
@@ -31,6 +39,10 @@ import numpy as np
 
 from ..primitives import in_box, primitive_grid, primitive_outcomes, rollout_primitives
 from ..spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
+
+SHIELD_PLANNER = {"seen_frac": 0.75, "seen_voxel_m": 1.5}
+"""memplan's settings as the safety shield (:class:`ShieldedPolicy`, ``mardpg fly --shield``):
+turning circles must lie in seen-free space (measured in docs/RESULTS.md)."""
 
 
 class MemoryPlannerPolicy:
@@ -51,10 +63,17 @@ class MemoryPlannerPolicy:
         no_loiter_cost_m: float = 30.0,
         visit_weight: float = 2.0,
         visit_radius_m: float = 2.0,
+        seen_frac: float = 0.0,
+        seen_voxel_m: float = 1.5,
     ) -> None:
         if horizon < 1 or n_yaw < 1 or not pitch_deg or memory_steps < 1:
             raise ValueError(
                 "memplan: horizon, n_yaw, memory_steps must be positive and pitch_deg non-empty"
+            )
+        if not (0.0 <= seen_frac <= 1.0) or not seen_voxel_m > 0.0:
+            raise ValueError(
+                f"memplan: seen_frac must be in [0, 1] and seen_voxel_m > 0, got {seen_frac!r}, "
+                f"{seen_voxel_m!r}"
             )
         self.spec = spec
         self.horizon = int(horizon)
@@ -67,6 +86,8 @@ class MemoryPlannerPolicy:
         self.no_loiter_cost = float(no_loiter_cost_m)
         self.visit_weight = float(visit_weight)
         self.visit_radius = float(visit_radius_m)
+        self.seen_frac = float(seen_frac)
+        self.seen_voxel = float(seen_voxel_m)
         self._dyaw, self._pitch = primitive_grid(n_yaw, pitch_deg)
         self._fan_yaw = np.deg2rad(max(abs(v) for v in spec.ray_yaw_deg))
         self._fan_pitch = np.deg2rad(max(abs(v) for v in spec.ray_pitch_deg))
@@ -83,6 +104,10 @@ class MemoryPlannerPolicy:
         self._valid = np.zeros((n, self.memory_steps, r), dtype=bool)
         self._t = 0
         self._trail = np.full((n, max(1, int(trail_steps)), 3), np.nan)
+        n_free = int(self.spec.range_max_m / (0.5 * self.seen_voxel))
+        self._free_s = (np.arange(n_free) + 0.5) * 0.5 * self.seen_voxel  # along each ray, m
+        self._free = np.zeros((n, self.memory_steps, r * n_free + 1), dtype=np.int64)
+        self._free_ok = np.zeros((n, self.memory_steps, r * n_free + 1), dtype=bool)
 
     def remember(self, obs: np.ndarray, pos: np.ndarray, who: np.ndarray) -> None:
         """Add the hits of observation rows ``who`` (UAVs at ``pos`` (n, 3)) to the memory."""
@@ -92,7 +117,30 @@ class MemoryPlannerPolicy:
         slot = self._t % self.memory_steps
         self._hits[who, slot] = pos[who, None, :] + rng[who, :, None] * dirs[who]
         self._valid[who, slot] = rng[who] < s.range_max_m - 1e-6
+        if self.seen_frac > 0.0:
+            # seen-free space: voxels along each ray short of its reading, and the UAV's own
+            f = self._free_s
+            pts = pos[who, None, None, :] + f[None, None, :, None] * dirs[who][:, :, None, :]
+            ok = f[None, None, :] < rng[who, :, None] - 0.5 * self.seen_voxel
+            k = self._voxel_keys(pts.reshape(who.size, -1, 3))
+            self._free[who, slot, :-1] = k
+            self._free_ok[who, slot, :-1] = ok.reshape(who.size, -1)
+            self._free[who, slot, -1] = self._voxel_keys(pos[who])
+            self._free_ok[who, slot, -1] = True
         self._t += 1
+
+    def _voxel_keys(self, p: np.ndarray) -> np.ndarray:
+        v = np.floor(np.asarray(p) / self.seen_voxel).astype(np.int64) + (1 << 16)
+        return v[..., 0] + (v[..., 1] << 17) + (v[..., 2] << 34)
+
+    def _seen(self, rows: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """(k, ...) bool: points (k, ..., 3) of UAVs ``rows`` in space their rays have seen
+        free (or they flew through) within the memory."""
+        out = np.zeros(pts.shape[:-1], dtype=bool)
+        for j, i in enumerate(rows):
+            known = np.unique(self._free[i][self._free_ok[i]])
+            out[j] = np.isin(self._voxel_keys(pts[j]), known)
+        return out
 
     def observe(self, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray) -> None:
         """This step's readings of the flying UAVs into the memory, their positions into the
@@ -158,7 +206,7 @@ class MemoryPlannerPolicy:
         cost = np.where(reaches, -1e3 + t_goal, cost)
         cost = np.where(safe, cost, np.inf)
         if self.loiter:
-            ok = self._loiter_ok(bounds_m, clouds, pos[act], pts, cost)
+            ok = self._loiter_ok(bounds_m, clouds, pos[act], pts, cost, act)
             cost = cost + self.no_loiter_cost * ~ok
         # none safe: the one that stays safe longest, then the one keeping farthest away
         fallback = -(t_bad * 1e4) - 10.0 * np.clip(clr.min(axis=1), -5.0, 5.0) + 0.01 * dg_end
@@ -168,7 +216,7 @@ class MemoryPlannerPolicy:
 
     def check(
         self, proposal: np.ndarray, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray,
-        bounds_m=None,
+        bounds_m=None, goal_m=None, arrival_radius_m: float = 2.0,
     ) -> np.ndarray:  # fmt: skip
         """(n,) bool: is each UAV's ``proposal`` (n, 2) action safe against its memory?
 
@@ -197,9 +245,15 @@ class MemoryPlannerPolicy:
             pts[:, t, 0] = p
         clouds = [self._hits[i][self._valid[i]] for i in act]
         clr = self._fenced_clearance(clouds, pos[act], pts, bounds_m)
-        good = clr.min(axis=1)[:, 0] >= self.margin
+        if goal_m is None:
+            good, reaches = clr.min(axis=1)[:, 0] >= self.margin, np.zeros(act.size, dtype=bool)
+        else:
+            good, _, _, reaches, _ = primitive_outcomes(
+                clr, pts, np.asarray(goal_m, dtype=np.float64)[act], self.margin, arrival_radius_m
+            )
+            good, reaches = good[:, 0], reaches[:, 0]
         if self.loiter:
-            good &= self._circle_clear(bounds_m, clouds, pos[act], pts)[:, 0]
+            good &= reaches | self._circle_clear(bounds_m, clouds, pos[act], pts, act)[:, 0]
         ok[act] = good
         return ok
 
@@ -225,13 +279,13 @@ class MemoryPlannerPolicy:
             out[row] = np.sqrt(np.maximum(d2.min(axis=1), 0.0)).reshape(pts.shape[1:3])
         return out - s.uav_radius_m
 
-    def _loiter_ok(self, bounds_m, clouds, pos, pts, cost, top: int = 8) -> np.ndarray:
+    def _loiter_ok(self, bounds_m, clouds, pos, pts, cost, rows=None, top: int = 8) -> np.ndarray:
         """(k, m): the primitive is among the ``top`` cheapest and leaves a clear turning
         circle at its end (the rest count as not clear: checking all costs 3× the planning)."""
         k, H, m = pts.shape[:3]
         best = np.argsort(cost, axis=1)[:, : min(top, m)]  # (k, T)
         sel = np.take_along_axis(pts, best[:, None, :, None], axis=2)  # (k, H, T, 3)
-        ok_t = self._circle_clear(bounds_m, clouds, pos, sel)
+        ok_t = self._circle_clear(bounds_m, clouds, pos, sel, rows)
         ok = np.zeros((k, m), dtype=bool)
         np.put_along_axis(ok, best, ok_t, axis=1)
         return ok
@@ -240,13 +294,16 @@ class MemoryPlannerPolicy:
         """:meth:`_clearance` of points (k, P, m, 3), −1 where a point leaves the geofence."""
         return np.where(in_box(pts, bounds_m), self._clearance(clouds, pos, pts), -1.0)
 
-    def _circle_clear(self, bounds_m, clouds: list, pos: np.ndarray, pts: np.ndarray):
+    def _circle_clear(self, bounds_m, clouds: list, pos: np.ndarray, pts: np.ndarray, rows=None):
         """(k, m) bool: a level turning circle (left or right) at the end of each path
         (k, H, m, 3) keeps ``margin_m`` from the remembered hits and stays in the geofence."""
         circ = self._loiter_points(pts, pos)  # (k, 2, L, m, 3)
         k, _, L, m = circ.shape[:4]
         lc = self._fenced_clearance(clouds, pos, circ.reshape(k, 2 * L, m, 3), bounds_m)
-        return (lc.reshape(k, 2, L, m).min(axis=2) >= self.margin).any(axis=1)
+        ok = lc.reshape(k, 2, L, m).min(axis=2) >= self.margin
+        if self.seen_frac > 0.0 and rows is not None:
+            ok &= self._seen(rows, circ).mean(axis=2) >= self.seen_frac
+        return ok.any(axis=1)
 
     def shield(self, proposal, obs, pos_m, goal_m, active, bounds_m=None,
                arrival_radius_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
@@ -254,7 +311,9 @@ class MemoryPlannerPolicy:
         plan only for the flying UAVs whose proposal failed. Returns (actions (n, 2), vetoed
         (n,) bool)."""
         self.observe(obs, pos_m, active)
-        veto = np.asarray(active, dtype=bool) & ~self.check(proposal, obs, pos_m, active, bounds_m)
+        veto = np.asarray(active, dtype=bool) & ~self.check(
+            proposal, obs, pos_m, active, bounds_m, goal_m, arrival_radius_m
+        )
         planned = self.plan(obs, pos_m, goal_m, veto, bounds_m, arrival_radius_m, observe=False)
         own = np.clip(np.asarray(proposal, dtype=np.float64), -1.0, 1.0)
         return np.where(veto[:, None], planned, own), veto
@@ -309,7 +368,9 @@ class ShieldedPolicy:
     def __init__(self, inner, planner: MemoryPlannerPolicy | None = None) -> None:
         self.inner = inner
         self.spec = getattr(inner, "spec", DEFAULT_SPEC)
-        self.planner = planner if planner is not None else MemoryPlannerPolicy(self.spec)
+        self.planner = planner if planner is not None else MemoryPlannerPolicy(
+            self.spec, **SHIELD_PLANNER
+        )
         self.name = f"{getattr(inner, 'name', 'policy')}+shield"
         self.vetoes = self.decisions = 0
 
