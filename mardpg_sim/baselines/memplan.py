@@ -106,8 +106,8 @@ class MemoryPlannerPolicy:
         self._trail = np.full((n, max(1, int(trail_steps)), 3), np.nan)
         n_free = int(self.spec.range_max_m / (0.5 * self.seen_voxel))
         self._free_s = (np.arange(n_free) + 0.5) * 0.5 * self.seen_voxel  # along each ray, m
-        self._free = np.zeros((n, self.memory_steps, r * n_free + 1), dtype=np.int64)
-        self._free_ok = np.zeros((n, self.memory_steps, r * n_free + 1), dtype=bool)
+        # seen-free voxels per UAV: voxel key -> the last remember() call that saw it free
+        self._seen_at: list[dict[int, int]] = [{} for _ in range(n)]
 
     def remember(self, obs: np.ndarray, pos: np.ndarray, who: np.ndarray) -> None:
         """Add the hits of observation rows ``who`` (UAVs at ``pos`` (n, 3)) to the memory."""
@@ -121,12 +121,18 @@ class MemoryPlannerPolicy:
             # seen-free space: voxels along each ray short of its reading, and the UAV's own
             f = self._free_s
             pts = pos[who, None, None, :] + f[None, None, :, None] * dirs[who][:, :, None, :]
-            ok = f[None, None, :] < rng[who, :, None] - 0.5 * self.seen_voxel
-            k = self._voxel_keys(pts.reshape(who.size, -1, 3))
-            self._free[who, slot, :-1] = k
-            self._free_ok[who, slot, :-1] = ok.reshape(who.size, -1)
-            self._free[who, slot, -1] = self._voxel_keys(pos[who])
-            self._free_ok[who, slot, -1] = True
+            ok = (f[None, None, :] < rng[who, :, None] - 0.5 * self.seen_voxel).reshape(
+                who.size, -1
+            )
+            keys = self._voxel_keys(pts.reshape(who.size, -1, 3))
+            own = self._voxel_keys(pos[who])
+            for j, i in enumerate(who):
+                seen = self._seen_at[i]
+                seen.update(dict.fromkeys(np.unique(keys[j][ok[j]]).tolist(), self._t))
+                seen[int(own[j])] = self._t
+                if len(seen) > 4096:  # forget what fell out of the memory
+                    old = self._t - self.memory_steps
+                    self._seen_at[i] = {k: c for k, c in seen.items() if c >= old}
         self._t += 1
 
     def _voxel_keys(self, p: np.ndarray) -> np.ndarray:
@@ -135,11 +141,15 @@ class MemoryPlannerPolicy:
 
     def _seen(self, rows: np.ndarray, pts: np.ndarray) -> np.ndarray:
         """(k, ...) bool: points (k, ..., 3) of UAVs ``rows`` in space their rays have seen
-        free (or they flew through) within the memory."""
+        free (or they flew through) within the memory (the last ``memory_steps`` steps)."""
         out = np.zeros(pts.shape[:-1], dtype=bool)
+        old = self._t - self.memory_steps
         for j, i in enumerate(rows):
-            known = np.unique(self._free[i][self._free_ok[i]])
-            out[j] = np.isin(self._voxel_keys(pts[j]), known)
+            seen = self._seen_at[i]
+            keys = self._voxel_keys(pts[j]).ravel().tolist()
+            out[j] = np.fromiter(
+                (seen.get(k, old - 1) >= old for k in keys), bool, len(keys)
+            ).reshape(out.shape[1:])
         return out
 
     def observe(self, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray) -> None:
@@ -368,8 +378,8 @@ class ShieldedPolicy:
     def __init__(self, inner, planner: MemoryPlannerPolicy | None = None) -> None:
         self.inner = inner
         self.spec = getattr(inner, "spec", DEFAULT_SPEC)
-        self.planner = planner if planner is not None else MemoryPlannerPolicy(
-            self.spec, **SHIELD_PLANNER
+        self.planner = (
+            planner if planner is not None else MemoryPlannerPolicy(self.spec, **SHIELD_PLANNER)
         )
         self.name = f"{getattr(inner, 'name', 'policy')}+shield"
         self.vetoes = self.decisions = 0
