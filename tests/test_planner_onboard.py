@@ -148,6 +148,12 @@ def test_seen_free_space_is_what_the_rays_swept():
                      [7.0, 0.2, 0.2],  # past the hit, between the rays
                      [-5.0, 0.2, 0.2]]])  # behind the fan  # fmt: skip
     assert mp._seen(np.array([0]), pts)[0].tolist() == [True, True, True, False, False]
+    # forgotten with the hits: memory_steps later, flying elsewhere, none of it is seen any more
+    for t in range(1, 400):
+        mp.observe(obs, np.array([[0.0, 100.0 + 0.5 * t, 0.0]]), np.array([True]))
+        if t == mp.memory_steps:
+            assert not mp._seen(np.array([0]), pts)[0].any()
+    assert len(mp._seen_at[0]) < 4096 + 2 * s.n_rays * mp._free_s.size  # pruned, not growing
     with pytest.raises(ValueError, match="seen_frac"):
         MemoryPlannerPolicy(seen_frac=1.5)
 
