@@ -54,7 +54,8 @@ class OnboardPlanner:
     def __init__(self, learned=None, geofence_m=None, arrival_radius_m: float = 2.0) -> None:
         self.learned = learned
         self.spec = learned.spec if learned is not None else DEFAULT_SPEC
-        self.planner = MemoryPlannerPolicy(self.spec, **(SHIELD_PLANNER if learned is not None else {}))
+        settings = SHIELD_PLANNER if learned is not None else {}  # memplan alone: hits only
+        self.planner = MemoryPlannerPolicy(self.spec, **settings)
         self.geofence = geofence_m
         self.arrival_radius_m = float(arrival_radius_m)
         self.recurrent = bool(learned.recurrent) if learned is not None else False

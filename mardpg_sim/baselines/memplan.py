@@ -233,8 +233,10 @@ class MemoryPlannerPolicy:
         The safety shield of a learned policy (:class:`ShieldedPolicy`; ``mardpg fly --shield``):
         the proposal is flown for one step and its heading and climb then held for the
         horizon; it passes when that path keeps ``margin_m`` from every remembered hit, stays
-        in the geofence and leaves a clear turning circle at its end (the test memplan applies
-        to its own choice). Call after :meth:`observe` (or :meth:`plan`) of the same step,
+        in the geofence and either reaches the goal ``goal_m`` (n, 3) first or leaves a clear
+        turning circle at its end (the test memplan applies to its own choice; with
+        ``seen_frac`` > 0 the circle must lie in seen-free space). Without ``goal_m`` nothing
+        counts as arrived. Call after :meth:`observe` (or :meth:`plan`) of the same step,
         which stored the readings. Rows that do not fly pass."""
         s = self.spec
         prop = np.asarray(proposal, dtype=np.float64)
@@ -255,13 +257,11 @@ class MemoryPlannerPolicy:
             pts[:, t, 0] = p
         clouds = [self._hits[i][self._valid[i]] for i in act]
         clr = self._fenced_clearance(clouds, pos[act], pts, bounds_m)
-        if goal_m is None:
-            good, reaches = clr.min(axis=1)[:, 0] >= self.margin, np.zeros(act.size, dtype=bool)
-        else:
-            good, _, _, reaches, _ = primitive_outcomes(
-                clr, pts, np.asarray(goal_m, dtype=np.float64)[act], self.margin, arrival_radius_m
-            )
-            good, reaches = good[:, 0], reaches[:, 0]
+        goal = np.full((act.size, 3), np.inf) if goal_m is None else np.asarray(goal_m)[act]
+        good, _, _, reaches, _ = primitive_outcomes(
+            clr, pts, goal.astype(np.float64), self.margin, arrival_radius_m
+        )
+        good, reaches = good[:, 0], reaches[:, 0]
         if self.loiter:
             good &= reaches | self._circle_clear(bounds_m, clouds, pos[act], pts, act)[:, 0]
         ok[act] = good
@@ -289,7 +289,7 @@ class MemoryPlannerPolicy:
             out[row] = np.sqrt(np.maximum(d2.min(axis=1), 0.0)).reshape(pts.shape[1:3])
         return out - s.uav_radius_m
 
-    def _loiter_ok(self, bounds_m, clouds, pos, pts, cost, rows=None, top: int = 8) -> np.ndarray:
+    def _loiter_ok(self, bounds_m, clouds, pos, pts, cost, rows, top: int = 8) -> np.ndarray:
         """(k, m): the primitive is among the ``top`` cheapest and leaves a clear turning
         circle at its end (the rest count as not clear: checking all costs 3× the planning)."""
         k, H, m = pts.shape[:3]
@@ -304,14 +304,15 @@ class MemoryPlannerPolicy:
         """:meth:`_clearance` of points (k, P, m, 3), −1 where a point leaves the geofence."""
         return np.where(in_box(pts, bounds_m), self._clearance(clouds, pos, pts), -1.0)
 
-    def _circle_clear(self, bounds_m, clouds: list, pos: np.ndarray, pts: np.ndarray, rows=None):
+    def _circle_clear(self, bounds_m, clouds: list, pos: np.ndarray, pts: np.ndarray, rows):
         """(k, m) bool: a level turning circle (left or right) at the end of each path
-        (k, H, m, 3) keeps ``margin_m`` from the remembered hits and stays in the geofence."""
+        (k, H, m, 3) of UAVs ``rows`` keeps ``margin_m`` from the remembered hits, stays in the
+        geofence and, with ``seen_frac`` > 0, lies that much in seen-free space."""
         circ = self._loiter_points(pts, pos)  # (k, 2, L, m, 3)
         k, _, L, m = circ.shape[:4]
         lc = self._fenced_clearance(clouds, pos, circ.reshape(k, 2 * L, m, 3), bounds_m)
         ok = lc.reshape(k, 2, L, m).min(axis=2) >= self.margin
-        if self.seen_frac > 0.0 and rows is not None:
+        if self.seen_frac > 0.0:
             ok &= self._seen(rows, circ).mean(axis=2) >= self.seen_frac
         return ok.any(axis=1)
 
