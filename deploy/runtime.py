@@ -19,11 +19,13 @@ Commands (COMMAND_LONG) are retried on a missing COMMAND_ACK like ground station
 (MAVSDK: 3 tries 0.5 s apart, ``confirmation`` 0, 1, 2), then issued afresh while the
 set-up step's state is not confirmed by the HEARTBEAT.
 
-Safety: a sensor older than ``stale_periods`` control periods, a non-finite or
-out-of-range reading, a sensor layout that is not the model's, or a non-finite
+Safety: a sensor older than ``stale_periods`` control periods, a non-finite, unknown
+(UINT16_MAX) or invalid reading, a sensor layout that is not the model's, or a non-finite
 policy output is never fed on: the runtime commands hold (zero velocity, current
 yaw), zeroes the LSTM state, logs why, and resumes with a fresh heading/climb
-(from ATTITUDE yaw, climb 0) once the data is sound again.
+(from ATTITUDE yaw, climb 0) once the data is sound again. A reading above the
+sensor's ``max_distance`` is no return within range (how ArduPilot and PX4 report open
+space) and is fed as the maximum range (:mod:`deploy.sensors`).
 """
 
 from __future__ import annotations
@@ -664,6 +666,7 @@ class Runtime:
         if hasattr(self.policy, "vetoes"):
             self.counts["shield_vetoes"] = int(self.policy.vetoes)
             self.counts["shield_decisions"] = int(self.policy.decisions)
+        self.counts["no_return_readings"] = int(self.sensors.no_returns)
         summary = {
             "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
             "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,

@@ -2,7 +2,15 @@
 
 Every input keeps the monotonic time it arrived. :meth:`SensorState.fault` says,
 at a control tick, why the inputs must not be fed to the policy (stale, non-finite,
-outside [min, max], wrong sensor layout) or returns None when they are sound.
+unknown or invalid readings, wrong sensor layout) or returns None when they are sound.
+
+A DISTANCE_SENSOR reading above its ``max_distance`` is no return within range, not a
+fault: ArduPilot's rangefinder drivers report it as max + 1 m, and PX4 sends it flagged
+``signal_quality`` 1 (a reading outside the sensor's bounds with no quality of its own).
+It becomes the maximum range, which is what the model was trained on for "nothing seen";
+ArduPilot's own obstacle database treats it the same way (the sector is cleared). A
+reading of UINT16_MAX (unknown), below ``min_distance`` or flagged invalid within range
+holds the vehicle.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from mardpg_sim.frames import quat_forward_frd, ray_directions_frd
 from mardpg_sim.spec import Spec
 
 _LAYOUT_TOL_RAD = math.radians(1.0)
+UINT16_MAX = 65535
 
 
 class SensorLayoutError(ValueError):
@@ -47,6 +56,7 @@ class SensorState:
         self.layout_error: str | None = None
         self.last_range_t = -math.inf
         self.ignored_ids: set[int] = set()
+        self.no_returns = 0  # readings above max_distance: nothing within range
         self.acks: dict[int, int] = {}
 
     @property
@@ -91,10 +101,17 @@ class SensorState:
                 return
             self.layout_checked[i] = True
         bad = None
-        if quality == 1:
+        if cm == UINT16_MAX:
+            bad = f"DISTANCE_SENSOR id {i} reading is unknown ({UINT16_MAX})"
+        elif cm > dmax:
+            # no return within range: ArduPilot drivers send max + 1 m, PX4 also flags it
+            # signal_quality 1. The model's "nothing seen" is the maximum range.
+            cm = dmax
+            self.no_returns += 1
+        elif quality == 1:
             bad = f"DISTANCE_SENSOR id {i} reports an invalid reading (signal_quality 1)"
-        elif cm < dmin or cm > dmax:
-            bad = f"DISTANCE_SENSOR id {i} reading {cm} cm is outside [{dmin}, {dmax}] cm"
+        elif cm < dmin:
+            bad = f"DISTANCE_SENSOR id {i} reading {cm} cm is below its minimum {dmin} cm"
         self.range_bad[i] = bad
         self.range_m[i] = cm / 100.0
         self.range_t[i] = now

@@ -16,7 +16,11 @@ The seam for a HIL bridge is :class:`MockVehicle`: it owns no socket. Give it th
 with :meth:`MockVehicle.handle`, and call :meth:`MockVehicle.tick` (free-running) or
 :meth:`MockVehicle.step_physics` + :meth:`MockVehicle.publish` (lock-step). Range
 readings come from ``ranges_provider(vehicle) -> (25,) m`` (default: free space,
-max range). :func:`serve` runs any number of vehicles on their links in one thread.
+max range). A ray that reads the maximum range (nothing within range) goes out as real
+autopilots send it: ``max_distance`` + 100 cm, ``signal_quality`` 1 on PX4 (an
+out-of-bounds reading of a driver with no quality) and 0 (unknown) on ArduPilot (whose
+drivers report max + 1 m); ``no_return_over_max=False`` sends ``max_distance`` instead.
+:func:`serve` runs any number of vehicles on their links in one thread.
 
 Motion: the velocity follows the setpoint with a first-order lag ``tau_s``, its
 norm limited to ``spec.speed_m_s``; yaw follows the yaw setpoint with the same lag;
@@ -66,6 +70,7 @@ class MockVehicle:
         tau_s: float = 0.05,
         offboard_timeout_s: float | None = None,
         clock: Callable[[], float] = time.monotonic,
+        no_return_over_max: bool = True,
     ):
         if personality not in ("px4", "ardupilot"):
             raise ValueError(f"personality must be 'px4' or 'ardupilot', got {personality!r}")
@@ -79,6 +84,7 @@ class MockVehicle:
         self.ranges_provider = ranges_provider or (
             lambda v: np.full(v.spec.n_rays, v.spec.range_max_m)
         )
+        self.no_return_over_max = bool(no_return_over_max)
         self.outgoing_hook: OutgoingHook | None = None
         self.tau_s = tau_s
         self.offboard_timeout_s = offboard_timeout_s or (1.0 if self.px4 else 3.0)
@@ -435,9 +441,15 @@ class MockVehicle:
         for i in range(self.spec.n_rays):
             r = ranges[i]
             cm = int(np.clip(round(r * 100), 0, 65535)) if math.isfinite(r) else 65535
+            quality = 100
+            if self.no_return_over_max and cm != 65535 and cm >= dmax:
+                # nothing within range, as real autopilots send it: ArduPilot's drivers
+                # report max + 1 m (quality unknown); PX4 flags the out-of-bounds reading
+                # invalid (signal_quality 1)
+                cm, quality = dmax + 100, (1 if self.px4 else 0)
             self._send(self.mav.distance_sensor_encode(
                 tb, dmin, dmax, cm, 0, i, mio.MAV_SENSOR_ROTATION_CUSTOM, 255,
-                0.0, 0.0, [float(x) for x in self.quats[i]], 100))  # fmt: skip
+                0.0, 0.0, [float(x) for x in self.quats[i]], quality))  # fmt: skip
 
     def _send_heartbeat(self) -> None:
         base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 8 | 16

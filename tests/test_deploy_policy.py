@@ -64,8 +64,15 @@ def test_sensor_state_faults():
     assert s.layout_complete and s.armed and s.fault(10.05, 0.3, 3.0) is None
     assert "stale" in s.fault(10.31, 0.3, 3.0)
     assert "link lost" in s.fault(13.1, 100.0, 3.0)
-    s.on_distance_sensor(_ds(5, cm=1001), 10.1)
-    assert "id 5 reading 1001 cm is outside" in s.fault(10.1, 0.3, 3.0)
+    # above max_distance: no return within range (ArduPilot: max + 1 m; PX4: also quality 1)
+    for quality in (0, 1):
+        s.on_distance_sensor(_ds(5, cm=1100, quality=quality), 10.1)
+        assert s.fault(10.1, 0.3, 3.0) is None and s.range_m[5] == 10.0
+    assert s.no_returns == 2
+    s.on_distance_sensor(_ds(5, cm=65535), 10.1)
+    assert "id 5 reading is unknown (65535)" in s.fault(10.1, 0.3, 3.0)
+    s.on_distance_sensor(_ds(5, cm=30, mn=50), 10.1)
+    assert "id 5 reading 30 cm is below its minimum 50 cm" in s.fault(10.1, 0.3, 3.0)
     s.on_distance_sensor(_ds(5, cm=400, quality=1), 10.1)
     assert "invalid" in s.fault(10.1, 0.3, 3.0)
     s.on_distance_sensor(_ds(5, cm=400), 10.1)

@@ -192,8 +192,9 @@ class Faults:
         if t == "DISTANCE_SENSOR":
             if msg.id in self.drop_ids:
                 return None
-            if msg.id in self.range_cm:
+            if msg.id in self.range_cm:  # a return at this distance (a good reading)
                 msg.current_distance = self.range_cm[msg.id]
+                msg.signal_quality = 100
         elif t == "ATTITUDE" and self.yaw is not None:
             msg.yaw = self.yaw
         elif t == "LOCAL_POSITION_NED" and self.pos_x is not None:
@@ -279,13 +280,27 @@ def test_inf_position_holds(flight):
     )
 
 
-def test_out_of_range_reading_holds(flight):
+def test_unknown_reading_holds(flight):
     _cycle(
         flight,
-        lambda f: f.range_cm.update({4: 1500}),
-        "DISTANCE_SENSOR id 4 reading 1500 cm is outside",
+        lambda f: f.range_cm.update({4: 65535}),
+        "DISTANCE_SENSOR id 4 reading is unknown (65535)",
         PERIOD + SLACK,
     )
+
+
+def test_no_return_reading_flies_on(flight):
+    # above max_distance = nothing within range (the mock already sends free rays so; here
+    # one ray reads 15 m): no hold (fed as 15 m it would fail the spec range check)
+    mock, fly, faults, _ = flight
+    assert wait_until(lambda: flying(mock), 5.0)
+    t0, out0 = time.monotonic(), len(fly.output)
+    faults.range_cm.update({4: 1500})
+    try:
+        time.sleep(1.0)
+    finally:
+        faults.clear()
+    assert_no_hold_since(mock, fly, t0, out0)
 
 
 def test_nan_policy_output_holds(flight):

@@ -97,7 +97,8 @@ def test_heartbeat_and_streams():
     q = ray_quaternions_frd(DEFAULT_SPEC)
     for m in ds[:25]:
         assert m.orientation == 100 and m.max_distance == 1000 and m.min_distance == 0
-        assert m.current_distance == 1000  # free space reads max range
+        # free space: no return within range, as PX4 sends it (over max, flagged invalid)
+        assert m.current_distance == 1100 and m.signal_quality == 1
         assert np.allclose(m.quaternion, q[m.id], atol=1e-6)
 
 
