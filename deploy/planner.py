@@ -51,16 +51,18 @@ class OnboardPlanner:
 
     needs_pose = True
 
-    def __init__(self, learned=None, geofence_m=None, arrival_radius_m: float = 2.0) -> None:
+    def __init__(self, learned=None, geofence_m=None, arrival_radius_m: float = 2.0,
+                 range_sigma_m: float = 0.0) -> None:  # fmt: skip
         self.learned = learned
         self.spec = learned.spec if learned is not None else DEFAULT_SPEC
         settings = SHIELD_PLANNER if learned is not None else {}  # memplan alone: hits only
-        self.planner = MemoryPlannerPolicy(self.spec, **settings)
+        self.planner = MemoryPlannerPolicy(self.spec, range_sigma_m=range_sigma_m, **settings)
         self.geofence = geofence_m
         self.arrival_radius_m = float(arrival_radius_m)
         self.recurrent = bool(learned.recurrent) if learned is not None else False
         base = dict(learned.metadata) if learned is not None else {"algo": "memplan"}
         base["planner"] = "memplan-shield" if learned is not None else "memplan"
+        base["range_sigma_m"] = float(range_sigma_m)
         base["geofence_m"] = (
             None if geofence_m is None else [np.asarray(v).tolist() for v in geofence_m]
         )
@@ -111,15 +113,17 @@ def check_model_args(model: str, shield: bool) -> None:
 
 
 def load_runtime_policy(model: str, shield: bool = False, geofence_m=None,
-                        arrival_radius_m: float = 2.0):  # fmt: skip
+                        arrival_radius_m: float = 2.0, range_sigma_m: float = 0.0):  # fmt: skip
     """The runtime's policy for ``--model``: an :class:`OnnxPolicy`, memplan (``--model
-    memplan``) or an ONNX policy under memplan's shield (``shield=True``)."""
+    memplan``) or an ONNX policy under memplan's shield (``shield=True``; ``range_sigma_m``:
+    the rangefinders' noise σ, so that the shield takes readings within 3σ of the maximum
+    range as no return)."""
     from deploy.policy import OnnxPolicy
 
     check_model_args(model, shield)
     if str(model) in PLANNER_NAMES:
-        return OnboardPlanner(None, geofence_m, arrival_radius_m)
+        return OnboardPlanner(None, geofence_m, arrival_radius_m, range_sigma_m)
     learned = OnnxPolicy(model)
     if not shield:
         return learned
-    return OnboardPlanner(learned, geofence_m, arrival_radius_m)
+    return OnboardPlanner(learned, geofence_m, arrival_radius_m, range_sigma_m)

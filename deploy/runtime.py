@@ -81,6 +81,7 @@ class FlyConfig:
     reengage_timeout_s: float = 15.0  # REENGAGE: STANDBY when the mode is not back by then
     shield: bool = False  # fly the ONNX model under memplan's safety shield (deploy.planner)
     geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m) for memplan / the shield
+    range_sigma_m: float = 0.0  # the rangefinders' noise sigma, m, for memplan / the shield
     extra: dict = field(default_factory=dict)
 
 
@@ -88,7 +89,8 @@ class Runtime:
     def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None):
         self.cfg = cfg
         self.policy = policy or load_runtime_policy(
-            cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m
+            cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m,
+            cfg.range_sigma_m,
         )
         self.spec = self.policy.spec
         if getattr(self.policy, "needs_pose", False) and cfg.geofence is None:

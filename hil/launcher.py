@@ -160,7 +160,7 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
         "--log-level", cfg.runtime_log_level,
     ]  # fmt: skip
     if cfg.shield:
-        common.append("--shield")
+        common += ["--shield", "--range-sigma", repr(float(cfg.noise))]  # the bridge's noise
     if geofence_ned is not None:  # the world box, for memplan / the shield
         common.append("--geofence=" + ",".join(repr(float(x)) for x in np.ravel(geofence_ned)))
     if cfg.realtime:

@@ -107,3 +107,8 @@ def test_fly_bad_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
                         "--goal", "1,2,-3"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "does not exist" in r.stderr and r.stderr.strip().count("\n") == 0
+    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
+                        "--goal", "1,2,-3", "--shield", "--range-sigma", "-1"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "--range-sigma must be a noise sigma >= 0" in r.stderr
+    assert r.stderr.strip().count("\n") == 0

@@ -158,6 +158,41 @@ def test_seen_free_space_is_what_the_rays_swept():
         MemoryPlannerPolicy(seen_frac=1.5)
 
 
+def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
+    """With the sensor's sigma known, a reading within 3 sigma of the maximum range (where noise
+    puts open-space rays) is no hit; nearer ones are hits; at sigma 0 only the maximum is free."""
+    s = MemoryPlannerPolicy().spec
+    obs = np.zeros((1, s.obs_dim), np.float32)
+    ranges = np.full(s.n_rays, s.range_max_m)
+    ranges[:3] = (s.range_max_m - 0.2, s.range_max_m - 1.4, s.range_max_m - 1.6)
+    obs[0, 2 : 2 + s.n_rays] = ranges / s.range_max_m
+    hits = {}
+    for sigma in (0.0, 0.5):
+        mp = MemoryPlannerPolicy(range_sigma_m=sigma, **SHIELD_PLANNER)
+        mp.reset_n(1)
+        mp.observe(obs, np.zeros((1, 3)), np.array([True]))
+        hits[sigma] = np.flatnonzero(mp._valid[0, 0]).tolist()
+    assert hits == {0.0: [0, 1, 2], 0.5: [2]}
+    plain = MemoryPlannerPolicy(range_sigma_m=0.5)  # memplan alone: no band
+    plain.reset_n(1)
+    plain.observe(obs, np.zeros((1, 3)), np.array([True]))
+    assert np.flatnonzero(plain._valid[0, 0]).tolist() == [0, 1, 2]
+    # the simulator's noise reaches the shield at reset; the onboard one takes --range-sigma
+    sim = MultiUAVSim(SimConfig(scene="pillars", n_uavs=1, density=0.1, noise_sigma=0.3))
+    try:
+        sim.reset(3)
+        sh = ShieldedPolicy(GreedyPolicy())
+        sh.reset(sim)
+        assert sh.planner.range_sigma == 0.3
+    finally:
+        sim.close()
+    onboard = load_runtime_policy(str(SHIPPED), shield=True, range_sigma_m=0.5)
+    assert onboard.planner.range_sigma == 0.5 and onboard.metadata["range_sigma_m"] == 0.5
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="range sigma must be >= 0"):
+            MemoryPlannerPolicy(range_sigma_m=bad)
+
+
 def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
     """Pillars worlds where the hits-only shield flies a UAV into a dead end: with turning
     circles required in seen-free space (the shipped shield) no UAV collides."""

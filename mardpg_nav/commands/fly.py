@@ -17,6 +17,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                         "ray hits rate unsafe is replaced by memplan's choice")  # fmt: skip
     p.add_argument("--geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
                    help="box the planner (memplan, --shield) keeps inside: two opposite corners, local NED, m")  # fmt: skip
+    p.add_argument("--range-sigma", type=float, default=0.0, metavar="M",
+                   help="the rangefinders' noise sigma, m: the shield takes readings within 3 sigma "
+                        "of the maximum range as no return (default 0)")  # fmt: skip
     p.add_argument(
         "--goal", required=True, help="goal N,E,D in the local NED frame, m (D negative = up)"
     )
@@ -73,6 +76,7 @@ def setup_from_args(args: argparse.Namespace):
     Shared by ``mardpg fly`` and the lock-step HIL runtime (``hil.lockstep_runtime``).
     """
     import logging
+    import math
     import signal
     import sys
 
@@ -92,6 +96,9 @@ def setup_from_args(args: argparse.Namespace):
     from deploy.planner import check_model_args, parse_geofence
 
     parse_geofence(getattr(args, "geofence", None))  # a clear error before anything connects
+    sigma = float(getattr(args, "range_sigma", 0.0))
+    if not (math.isfinite(sigma) and sigma >= 0.0):
+        raise ValueError(f"--range-sigma must be a noise sigma >= 0 in m, got {sigma}")
     check_model_args(args.model, getattr(args, "shield", False))
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
@@ -117,6 +124,7 @@ def setup_from_args(args: argparse.Namespace):
         setup_timeout_s=args.setup_timeout,
         shield=bool(getattr(args, "shield", False)),
         geofence=getattr(args, "geofence", None),
+        range_sigma_m=sigma,
     )
 
 

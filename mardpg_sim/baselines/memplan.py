@@ -29,6 +29,12 @@ UAV flew through. Five ray headings 30° apart leave gaps wider than a pillar a 
 ahead; "never hit" is not "free", and a turn into such a gap is how the shield used to fly
 into dead ends (docs/DEPLOY.md).
 
+With ``noise_band`` k > 0 (the shield: 3) and the rangefinders' noise σ known
+(:meth:`MemoryPlannerPolicy.set_range_sigma`; the simulator's ``noise_sigma`` at
+:meth:`~MemoryPlannerPolicy.reset`, ``mardpg fly --range-sigma`` on board), a reading within
+k·σ of the maximum range is no return rather than a hit: noise leaves about half of the
+open-space rays just under the maximum.
+
 Memory is what the 25 sparse rays lack: an obstacle seen while approaching stays known when
 it leaves the ±60° × ±45° fan (a pillar corner beside the UAV, a ring tube passing overhead).
 """
@@ -40,9 +46,10 @@ import numpy as np
 from ..primitives import in_box, primitive_grid, primitive_outcomes, rollout_primitives
 from ..spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
 
-SHIELD_PLANNER = {"seen_frac": 0.75, "seen_voxel_m": 1.5}
+SHIELD_PLANNER = {"seen_frac": 0.75, "seen_voxel_m": 1.5, "noise_band": 3.0}
 """memplan's settings as the safety shield (:class:`ShieldedPolicy`, ``mardpg fly --shield``):
-turning circles must lie in seen-free space (measured in docs/RESULTS.md)."""
+turning circles must lie in seen-free space, and readings within 3σ of the maximum range are
+no return (measured in docs/RESULTS.md)."""
 
 
 class MemoryPlannerPolicy:
@@ -65,6 +72,8 @@ class MemoryPlannerPolicy:
         visit_radius_m: float = 2.0,
         seen_frac: float = 0.0,
         seen_voxel_m: float = 1.5,
+        noise_band: float = 0.0,
+        range_sigma_m: float = 0.0,
     ) -> None:
         if horizon < 1 or n_yaw < 1 or not pitch_deg or memory_steps < 1:
             raise ValueError(
@@ -75,6 +84,10 @@ class MemoryPlannerPolicy:
                 f"memplan: seen_frac must be in [0, 1] and seen_voxel_m > 0, got {seen_frac!r}, "
                 f"{seen_voxel_m!r}"
             )
+        if not (np.isfinite(noise_band) and noise_band >= 0.0):
+            raise ValueError(f"memplan: noise_band must be >= 0, got {noise_band!r}")
+        self.noise_band = float(noise_band)
+        self.set_range_sigma(range_sigma_m)
         self.spec = spec
         self.horizon = int(horizon)
         self.memory_steps = int(memory_steps)
@@ -93,8 +106,19 @@ class MemoryPlannerPolicy:
         self._fan_pitch = np.deg2rad(max(abs(v) for v in spec.ray_pitch_deg))
         self._sim = None
 
+    def set_range_sigma(self, sigma_m: float) -> None:
+        """The rangefinders' noise σ (m). With ``noise_band`` k > 0, a reading within k·σ of
+        the maximum range is taken as no return, not a hit: noise puts about half of the
+        open-space readings just under the maximum, where they would fill the memory with
+        hits that are not there (an obstacle range shorter than the sensor's, as a costmap's
+        ``obstacle_range``)."""
+        if not (np.isfinite(sigma_m) and sigma_m >= 0.0):
+            raise ValueError(f"memplan: range sigma must be >= 0 m, got {sigma_m!r}")
+        self.range_sigma = float(sigma_m)
+
     def reset(self, sim) -> None:
         self._sim = sim
+        self.set_range_sigma(sim.config.noise_sigma)
         self.reset_n(sim.n_uavs, trail_steps=sim.config.max_steps + 1)
 
     def reset_n(self, n: int, trail_steps: int = 600) -> None:
@@ -116,7 +140,9 @@ class MemoryPlannerPolicy:
         dirs = ray_directions_world(obs[:, 0].astype(np.float64) * np.pi, s)
         slot = self._t % self.memory_steps
         self._hits[who, slot] = pos[who, None, :] + rng[who, :, None] * dirs[who]
-        self._valid[who, slot] = rng[who] < s.range_max_m - 1e-6
+        self._valid[who, slot] = rng[who] < s.range_max_m - max(
+            1e-6, self.noise_band * self.range_sigma
+        )
         if self.seen_frac > 0.0:
             # seen-free space: voxels along each ray short of its reading, and the UAV's own
             f = self._free_s
