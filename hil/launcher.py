@@ -83,6 +83,8 @@ class HilConfig:
             raise ValueError(f"--autopilot must be px4 or ardupilot, got {self.autopilot!r}")
         if not (math.isfinite(self.sensor_hz) and 1.0 <= self.sensor_hz <= 200.0):
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
+        if not (math.isfinite(self.noise) and self.noise >= 0.0):
+            raise ValueError(f"--noise must be a sigma >= 0 in m, got {self.noise}")
         if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
         from deploy.planner import check_model_args

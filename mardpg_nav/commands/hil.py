@@ -23,6 +23,9 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="pillars", help="pillars | cylinders | forest | rings | all")
     p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5]")
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
+    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                   help="Gaussian rangefinder noise sigma, m, on the bridge's readings (with --shield "
+                        "the runtimes are told it: `mardpg fly --range-sigma`)")  # fmt: skip
     p.add_argument(
         "--seed",
         type=int,
@@ -101,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
                     offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
-                    shield=args.shield)  # fmt: skip
+                    shield=args.shield, noise=args.noise)  # fmt: skip
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(
