@@ -71,7 +71,14 @@ class CollectorCore:
         if cfg.stored_labels:
             from mardpg_sim.baselines import make_baseline
 
-            self.labellers = [make_baseline(cfg.expert, spec=sim_config.spec) for _ in self.envs]
+            if cfg.expert == "shield":  # memplan's shield rates the actor's own clean action
+                from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
+
+                self.labellers = [MemoryPlannerPolicy(sim_config.spec, **SHIELD_PLANNER)
+                                  for _ in self.envs]  # fmt: skip
+            else:
+                self.labellers = [make_baseline(cfg.expert, spec=sim_config.spec)
+                                  for _ in self.envs]  # fmt: skip
             for o, sim in zip(self.labellers, self.sims, strict=True):
                 o.reset(sim)
         self.h = np.zeros((self.k, self.n, self.hs), np.float32)
@@ -104,12 +111,13 @@ class CollectorCore:
                 )
                 a, st = self.policy.step(o, st)
                 a = a.numpy().astype(np.float64)
+            clean = a
             if sigma > 0:
                 a = a + self.rng.normal(0.0, sigma, size=a.shape)
             a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
             if self.labellers is not None:  # the expert's action at the same states
                 for i, (lab_pol, sim) in enumerate(zip(self.labellers, self.sims, strict=True)):
-                    lab = lab_pol.act(self.obs[i], sim) * self.active[i][:, None]
+                    lab = self._label(lab_pol, i, sim, clean[i]) * self.active[i][:, None]
                     self.bufs[i]["exp"].append(lab.astype(np.float32))
             if self.recurrent:
                 h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
@@ -152,6 +160,14 @@ class CollectorCore:
             self.env_steps += self.k
         return episodes, stats, self.env_steps
 
+    def _label(self, lab, i: int, sim, clean: np.ndarray) -> np.ndarray:
+        """The stored expert label of world ``i``'s flying UAVs at this step."""
+        if self.cfg.expert != "shield":
+            return lab.act(self.obs[i], sim)
+        a, _ = lab.shield(clean, self.obs[i], sim.pos, sim.goal, sim.active, sim.world.bounds_m,
+                          sim.config.arrival_radius_m)  # fmt: skip
+        return a
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "envs": list(self.envs), "ep_idx": self.ep_idx.copy(), "obs": self.obs.copy(),
@@ -175,8 +191,12 @@ class CollectorCore:
             if self.labellers is not None:
                 self.labellers[i].reset(sim)
             for a in self.bufs[i]["act"]:
-                if self.labellers is not None:  # the expert's memory, as its act() left it
-                    self.labellers[i].act(o, sim)
+                if self.labellers is not None:  # the expert's memory, as labelling left it
+                    lab = self.labellers[i]
+                    if self.cfg.expert == "shield":  # its memory depends on the readings only
+                        lab.observe(o, sim.pos, sim.active)
+                    else:
+                        lab.act(o, sim)
                 o, *_ = sim.step(a)
             self.obs[i] = o
         return bool(np.array_equal(self.obs, d["obs"]))

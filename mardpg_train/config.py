@@ -26,8 +26,8 @@ ALGOS: dict[str, dict[str, Any]] = {
 }
 SHARING = ("lower", "full", "none")
 ACTOR_BASES = ("none", "gap")
-EXPERTS = ("gap", "memplan", "oracle")
-STORED_LABEL_EXPERTS = ("memplan", "oracle")
+EXPERTS = ("gap", "memplan", "oracle", "shield")
+STORED_LABEL_EXPERTS = ("memplan", "oracle", "shield")
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 
 
@@ -118,8 +118,10 @@ class TrainConfig:
         "demonstrator of the bc term: gap = the ray-gap baseline on the replayed observation "
         "(labels at update time); memplan = the planner on the UAV's own remembered ray hits "
         "(mardpg_sim.baselines.memplan, deployable); oracle = the privileged planner on the true "
-        "map (mardpg_sim.baselines.oracle); memplan and oracle labels are computed by the "
-        "collector and stored in the replay",
+        "map (mardpg_sim.baselines.oracle); shield = the actor's own action where memplan's "
+        "safety shield passes it and the shield's choice where it vetoes (learning from "
+        "interventions); memplan, oracle and shield labels are computed by the collector and "
+        "stored in the replay",
         choices=EXPERTS,
     )
     bc_q_filter: bool = _f(

@@ -174,7 +174,43 @@ def test_learner_trains_on_the_stored_labels():
         ln.update(b._replace(expert=None))
 
 
-@pytest.mark.parametrize("expert", ["oracle", "memplan"])
+def test_shield_labels_are_the_shielded_clean_actor_action():
+    """--expert shield: each label is memplan's shield applied to the actor's own action without
+    the exploration noise (its proposal where it passes, memplan's choice where it vetoes)."""
+    import torch
+
+    from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
+    from mardpg_train.collect import CollectorCore
+    from mardpg_train.config import TrainConfig
+
+    cfg = TrainConfig(uavs=2, density=0.2, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
+                      critic_hidden=8, bc_weight=1.0, expert="shield", buffer_capacity=600)  # fmt: skip
+    sc = cfg.sim_config()
+    core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
+    try:
+        eps, _, _ = core.collect(65, 0.3, None)
+        ep = eps[0]
+        sim, shield = MultiUAVSim(sc), MemoryPlannerPolicy(sc.spec, **SHIELD_PLANNER)
+        obs = sim.reset(core.seed_of(0, episode=0))
+        shield.reset(sim)
+        st, vetoed = None, 0
+        for t in range(len(ep.act)):
+            with torch.inference_mode():
+                a, st = core.policy.step(torch.from_numpy(obs[None].astype(np.float32)), st)
+            clean = a.numpy()[0].astype(np.float64)
+            want, veto = shield.shield(clean, obs, sim.pos, sim.goal, sim.active,
+                                       sim.world.bounds_m, sc.arrival_radius_m)  # fmt: skip
+            vetoed += int(veto.sum())
+            np.testing.assert_allclose(ep.expert[t], want * ep.active[t][:, None], atol=1e-5)
+            obs, *_ = sim.step(ep.act[t].astype(np.float64))
+        sim.close()
+    finally:
+        core.close()
+    assert vetoed > 0  # the shield did intervene: labels are not just the actor's actions
+    assert np.abs(ep.expert - ep.act).max() > 0.1  # nor the noisy flown actions
+
+
+@pytest.mark.parametrize("expert", ["oracle", "memplan", "shield"])
 def test_expert_labels_survive_a_collector_resume(expert):
     """A collector restored mid-episode (seed reset + replayed actions) labels the next states
     exactly as the uninterrupted one (the planner's memory is restored too: the oracle's last
