@@ -112,3 +112,7 @@ def test_fly_bad_input_is_one_line(tmp_path):
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "--range-sigma must be a noise sigma >= 0" in r.stderr
     assert r.stderr.strip().count("\n") == 0
+    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
+                        "--goal", "1,2,-3", "--range-sigma", "0.5"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "it needs --shield" in r.stderr

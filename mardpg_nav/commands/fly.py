@@ -99,6 +99,8 @@ def setup_from_args(args: argparse.Namespace):
     sigma = float(getattr(args, "range_sigma", 0.0))
     if not (math.isfinite(sigma) and sigma >= 0.0):
         raise ValueError(f"--range-sigma must be a noise sigma >= 0 in m, got {sigma}")
+    if sigma > 0.0 and not getattr(args, "shield", False):
+        raise ValueError("--range-sigma tells the shield the sensor noise: it needs --shield")
     check_model_args(args.model, getattr(args, "shield", False))
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
