@@ -88,6 +88,51 @@ def load_signing_key(path: str | os.PathLike) -> bytes:
     )
 
 
+# PX4's companion link (TELEM2, SER_TEL2_BAUD) defaults to 921600 baud; ArduPilot's SERIALn_BAUD
+# must be set to match (its TELEM2 default, 57600, is too slow for 25 rays at 10 Hz: serial_budget).
+DEFAULT_SERIAL_BAUD = 921600
+
+
+def parse_serial(url: str) -> tuple[str, int] | None:
+    """``/dev/ttyAMA0``, ``/dev/ttyAMA0,921600`` or ``serial:/dev/ttyAMA0:921600`` -> (device, baud).
+
+    None for any other (network) URL. The baud defaults to :data:`DEFAULT_SERIAL_BAUD`.
+    """
+    if url.startswith("serial:"):
+        dev, sep, baud = url[len("serial:"):].rpartition(":")
+        if not sep or not baud.isdigit():  # serial:/dev/x without a baud
+            dev, baud = url[len("serial:"):], ""
+    elif url.startswith("/dev/"):
+        dev, _, baud = url.partition(",")
+    else:
+        return None
+    if not dev.startswith("/"):
+        raise ValueError(f"connection {url!r}: serial device must be a path such as /dev/ttyAMA0")
+    if not baud:
+        return dev, DEFAULT_SERIAL_BAUD
+    if not baud.isdigit() or int(baud) <= 0:
+        raise ValueError(f"connection {url!r}: baud rate must be a positive integer, got {baud!r}")
+    return dev, int(baud)
+
+
+def frame_bytes(msg: mavlink.MAVLink_message, signed: bool = False) -> int:
+    """Bytes one MAVLink 2 frame of ``msg`` takes on the wire (zero-truncated payload)."""
+    m = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    return len(msg.pack(m)) + (13 if signed else 0)
+
+
+def serial_budget(n_rays: int, rate_hz: float, signed: bool = False) -> float:
+    """Bytes/s the runtime needs from the autopilot: ``n_rays`` DISTANCE_SENSOR, ATTITUDE and
+    LOCAL_POSITION_NED at ``rate_hz``, HEARTBEAT at 1 Hz (a real autopilot streams more)."""
+    q = [1.0, 0.0, 0.0, 0.0]
+    ds = mavlink.MAVLink_distance_sensor_message(0, 20, 1000, 537, 0, 0, 100, 0, 0.0, 0.0, q, 100)
+    att = mavlink.MAVLink_attitude_message(1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
+    lpn = mavlink.MAVLink_local_position_ned_message(1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    hb = mavlink.MAVLink_heartbeat_message(2, 12, 129, 393216, 4, 3)
+    per_period = n_rays * frame_bytes(ds, signed) + frame_bytes(att, signed) + frame_bytes(lpn, signed)
+    return rate_hz * per_period + frame_bytes(hb, signed)
+
+
 def connect(
     url: str,
     *,
@@ -95,17 +140,32 @@ def connect(
     source_component: int,
     signing_key: bytes | None = None,
 ) -> mavutil.mavfile:
-    """Open a MAVLink 2 link from a pymavlink URL (``udpin:0.0.0.0:14540``, ``udpout:host:port``, serial…).
+    """Open a MAVLink 2 link from a pymavlink URL (``udpin:0.0.0.0:14540``, ``udpout:host:port``)
+    or a serial port (``/dev/ttyAMA0,921600``, ``serial:/dev/ttyUSB0:921600``; :func:`parse_serial`).
 
     With ``signing_key`` outgoing messages are signed and unsigned incoming ones are
     rejected (pymavlink turns them into BAD_DATA, which every reader here ignores).
     """
-    if ":" not in url and not url.startswith("/dev/"):
-        raise ValueError(f"connection {url!r} is not a pymavlink URL such as udpin:0.0.0.0:14540")
-    try:
-        conn = mavutil.mavlink_connection(
-            url, source_system=source_system, source_component=source_component, dialect="common"
+    serial = parse_serial(url)
+    if serial is None and ":" not in url:
+        raise ValueError(
+            f"connection {url!r} is not a pymavlink URL such as udpin:0.0.0.0:14540 "
+            "or a serial port such as /dev/ttyAMA0,921600"
         )
+    try:
+        if serial is not None:
+            mavutil.set_dialect("common")
+            conn = mavutil.mavserial(
+                serial[0], baud=serial[1], source_system=source_system,
+                source_component=source_component,
+            )  # fmt: skip
+        else:
+            conn = mavutil.mavlink_connection(
+                url, source_system=source_system, source_component=source_component,
+                dialect="common",
+            )  # fmt: skip
+    except ImportError as e:
+        raise ValueError(f"connection {url!r}: a serial port needs pyserial ({e})") from None
     except OSError as e:
         raise ValueError(f"cannot open connection {url!r}: {e}") from None
     conn.mav.robust_parsing = True

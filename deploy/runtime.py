@@ -119,6 +119,15 @@ class Runtime:
             signing_key=cfg.signing_key,
         )
         self.conn.first_byte = False  # never let a stray first datagram switch the protocol
+        serial = mio.parse_serial(cfg.connect)
+        if serial is not None:
+            need = mio.serial_budget(self.spec.n_rays, 1 / self.period_s, cfg.signing_key is not None)
+            if serial[1] / 10 < need:  # 8N1: 10 bits a byte
+                log.warning(
+                    "serial link at %d baud carries %.0f B/s; %d rays at %.0f Hz need %.0f B/s: "
+                    "readings will go stale and the runtime will hold (use 921600 baud)",
+                    serial[1], serial[1] / 10, self.spec.n_rays, 1 / self.period_s, need,
+                )  # fmt: skip
         self.mav = self.conn.mav
         self.flog = FlightLog(cfg.log_dir, cfg.log_stem)
         self.dispatch = {

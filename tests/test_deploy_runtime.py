@@ -44,34 +44,15 @@ def wait_until(pred, timeout_s: float, poll_s: float = 0.01):
     return pred()
 
 
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    torch = pytest.importorskip("torch")  # noqa: F841 - export needs torch; the runtime does not
-    from mardpg_train.export import GoalSeekingActor, export_actor
-
-    d = tmp_path_factory.mktemp("models")
-    kw = dict(
-        algo="crafted",
-        agent_index=0,
-        sharing="all",
-        train_config={},
-        metrics=None,
-        spec=DEFAULT_SPEC,
-    )
-    return {
-        "greedy": export_actor(GoalSeekingActor(DEFAULT_SPEC), d / "greedy.onnx", **kw),
-        "nan": export_actor(GoalSeekingActor(DEFAULT_SPEC, nan_below_m=3.0), d / "nan.onnx", **kw),
-    }
-
-
 class Fly:
     """A ``mardpg fly`` subprocess and its log files."""
 
-    def __init__(self, tmp: Path, port: int, model: Path, goal: str, *extra: str):
+    def __init__(self, tmp: Path, port: int, model: Path, goal: str, *extra: str,
+                 connect: str | None = None):  # fmt: skip
         self.log_dir = tmp / "flight"
         self.stderr_path = tmp / f"fly_{port}.stderr"
         cmd = [
-            sys.executable, "-m", "mardpg_nav.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}",
+            sys.executable, "-m", "mardpg_nav.cli", "fly", "--connect", connect or f"udpin:127.0.0.1:{port}",
             "--model", str(model), "--goal", goal, "--start-alt", "2", "--climb-speed", "3",
             "--log-dir", str(self.log_dir), "--log-name", "f", "--duration", "90", "--setup-timeout", "15",
             *extra,

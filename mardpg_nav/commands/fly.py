@@ -8,7 +8,7 @@ import argparse
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", default="udpin:0.0.0.0:14540",
                    help="pymavlink URL of the autopilot link (PX4 SITL offboard port: udpin:0.0.0.0:14540; "
-                        "serial: /dev/ttyACM0,921600)")  # fmt: skip
+                        "serial port: /dev/ttyAMA0,921600 or serial:/dev/ttyUSB0:921600; baud default 921600)")  # fmt: skip
     p.add_argument("--model", required=True,
                    help="exported ONNX actor (.onnx), a folder with actor.onnx / actor_<i>.onnx, or memplan "
                         "(the sensed-memory planner: own readings, local position, goal, --geofence)")  # fmt: skip
