@@ -16,8 +16,15 @@ flight_distance_m   mean flown path length of the agents that arrived, m (``None
 flight_time_s       mean flight time (steps × dt) of the agents that arrived, s (``None`` if none)
 calc_time_ms        median and p99 of one UAV's decision time (the policy call only; a batched
                     call over ``k`` active UAVs counts ``call_time / k`` for each of them), ms
+success_ci95        95 % confidence interval [lo, hi] of success_rate (``None`` for < 2 episodes)
+collision_ci95      the same for collision_rate
 episodes            number of episodes
 =================== =========================================================================
+
+The intervals are a percentile bootstrap that resamples whole *episodes* (the UAVs of one
+episode share a world and meet each other, so their outcomes are not independent), within
+strata of scene and team size, 2 000 resamples from a fixed seed: the same records always give
+the same interval.
 """
 
 from __future__ import annotations
@@ -42,6 +49,8 @@ METRIC_KEYS = (
     "flight_distance_m",
     "flight_time_s",
     "calc_time_ms",
+    "success_ci95",
+    "collision_ci95",
 )
 CONDITION_KEYS = ("policy", "scene", "density", "uavs", "noise")
 
@@ -89,6 +98,34 @@ def _none_if_nan(x: float) -> float | None:
     return None if (x is None or not math.isfinite(x)) else float(x)
 
 
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def bootstrap_ci95(
+    hits: np.ndarray, totals: np.ndarray, strata: Sequence, resamples: int = BOOTSTRAP_RESAMPLES
+) -> list[float] | None:
+    """95 % percentile-bootstrap interval of ``Σ hits / Σ totals`` resampling episodes.
+
+    ``hits``, ``totals``: (E,) per-episode counts (e.g. arrived agents, agents); ``strata``: (E,)
+    labels; each resample draws every stratum's episodes with replacement, keeping its size.
+    """
+    hits = np.asarray(hits, dtype=np.float64)
+    totals = np.asarray(totals, dtype=np.float64)
+    if hits.size < 2:
+        return None
+    rng = np.random.default_rng(0)
+    num = np.zeros(resamples)
+    den = np.zeros(resamples)
+    labels = np.asarray([str(s) for s in strata])
+    for lab in sorted(set(labels.tolist())):
+        idx = np.flatnonzero(labels == lab)
+        draw = idx[rng.integers(0, idx.size, size=(resamples, idx.size))]
+        num += hits[draw].sum(axis=1)
+        den += totals[draw].sum(axis=1)
+    lo, hi = np.percentile(num / den, [2.5, 97.5])
+    return [float(lo), float(hi)]
+
+
 def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     """Metrics of a set of episodes (one condition, or several pooled) — keys :data:`METRIC_KEYS`.
 
@@ -113,6 +150,10 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     calc = np.concatenate([np.asarray(r.calc_ms, dtype=np.float64).ravel() for r in records])
     n = outcome.size
     arrived = outcome == ARRIVED
+    n_agents = np.array([r.n_uavs for r in records])
+    strata = [f"{r.scene}/{r.n_uavs}" for r in records]
+    ep_arrived = np.array([int(np.sum(np.asarray(r.outcome) == ARRIVED)) for r in records])
+    ep_collided = np.array([int(np.sum(np.asarray(r.outcome) == COLLIDED)) for r in records])
     total_path = float(path.sum())
     return {
         "episodes": len(records),
@@ -131,6 +172,8 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
             "median": _none_if_nan(float(np.median(calc)) if calc.size else math.nan),
             "p99": _none_if_nan(float(np.percentile(calc, 99)) if calc.size else math.nan),
         },
+        "success_ci95": bootstrap_ci95(ep_arrived, n_agents, strata),
+        "collision_ci95": bootstrap_ci95(ep_collided, n_agents, strata),
     }
 
 

@@ -47,15 +47,17 @@ SWEEPS = {
 
 # the metrics each sweep's Markdown table shows (the paper's columns), in order
 SWEEP_COLUMNS = {
-    "table1": ("success_rate", "collision_rate", "trapped_rate"),
-    "table2": ("success_rate", "collision_rate", "trapped_rate", "path_efficiency", "calc_time_ms"),
-    "table4": ("flight_distance_m", "flight_time_s", "collision_rate", "calc_time_ms"),
-    "table5": ("success_rate", "collision_rate", "trapped_rate", "path_efficiency"),
-    "fig9": ("success_rate", "trapped_rate", "collision_rate", "path_efficiency"),
-}
+    "table1": ("success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate"),
+    "table2": ("success_rate", "success_ci95", "collision_rate", "trapped_rate", "path_efficiency",
+               "calc_time_ms"),
+    "table4": ("flight_distance_m", "flight_time_s", "collision_rate", "collision_ci95", "calc_time_ms"),
+    "table5": ("success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate",
+               "path_efficiency"),
+    "fig9": ("success_rate", "success_ci95", "trapped_rate", "collision_rate", "path_efficiency"),
+}  # fmt: skip
 ALL_COLUMNS = (
-    "success_rate", "collision_rate", "trapped_rate", "path_efficiency", "mean_reward",
-    "flight_distance_m", "flight_time_s", "calc_time_ms",
+    "success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate",
+    "path_efficiency", "mean_reward", "flight_distance_m", "flight_time_s", "calc_time_ms",
 )  # fmt: skip
 
 
@@ -68,6 +70,8 @@ def sweep_conditions(name: str) -> list[Condition]:
 def _fmt(key: str, v) -> str:
     if v is None:
         return "–"
+    if key.endswith("_ci95"):
+        return f"{100 * v[0]:.1f}–{100 * v[1]:.1f}%"
     if key == "calc_time_ms":
         return f"{v['median']:.2f} / {v['p99']:.2f}" if v.get("median") is not None else "–"
     if key.endswith("_rate") or key == "path_efficiency":
@@ -83,6 +87,7 @@ HEADERS = {
     "success_rate": "success", "collision_rate": "collision", "trapped_rate": "trapped",
     "path_efficiency": "path eff.", "mean_reward": "reward", "flight_distance_m": "flight dist.",
     "flight_time_s": "flight time", "calc_time_ms": "calc ms (med/p99)",
+    "success_ci95": "success 95% CI", "collision_ci95": "collision 95% CI",
 }  # fmt: skip
 
 

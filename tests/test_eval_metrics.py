@@ -101,3 +101,37 @@ def test_event_codes_match_the_simulator():
         COLLIDED,
         TRAPPED,
     )
+
+
+def _outcomes(n_arrived: int, n: int = 5):
+    out = [ARRIVED] * n_arrived + [COLLIDED] * (n - n_arrived)
+    z = np.zeros((n, 3))
+    return _episode(out, z, z + [10, 0, 0], [10.0] * n, [20] * n, [0.0] * n)
+
+
+def test_confidence_interval_brackets_the_rate_and_shrinks_with_episodes():
+    # episodes alternate 5/5 and 3/5 arrived: rate 0.8
+    few = [_outcomes(5), _outcomes(3)] * 5
+    many = few * 10
+    m_few, m_many = compute_metrics(few), compute_metrics(many)
+    for m in (m_few, m_many):
+        lo, hi = m["success_ci95"]
+        assert m["success_rate"] == pytest.approx(0.8)
+        assert lo < m["success_rate"] < hi
+        clo, chi = m["collision_ci95"]
+        assert clo < m["collision_rate"] < chi
+    w_few = m_few["success_ci95"][1] - m_few["success_ci95"][0]
+    w_many = m_many["success_ci95"][1] - m_many["success_ci95"][0]
+    # the half-width falls about as 1/sqrt(episodes): 10x the episodes, ~1/3.2 the width
+    assert 0.2 < w_many / w_few < 0.45
+    # per-episode clustering: the s.d. of an episode's rate is 0.2, so 10 episodes give a
+    # half-width near 1.96 * 0.2 / sqrt(10) = 0.124, wider than 50 independent agents would (0.11)
+    assert w_few / 2 == pytest.approx(1.96 * 0.2 / math.sqrt(10), rel=0.2)
+    # deterministic: the same records give the same interval
+    assert compute_metrics(few)["success_ci95"] == m_few["success_ci95"]
+
+
+def test_confidence_interval_is_degenerate_for_identical_episodes_and_none_for_one():
+    same = [_outcomes(4)] * 6
+    assert compute_metrics(same)["success_ci95"] == pytest.approx([0.8, 0.8])
+    assert compute_metrics([_outcomes(4)])["success_ci95"] is None
