@@ -18,6 +18,7 @@ It is the only metric that is not a function of the seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -31,6 +32,7 @@ from .metrics import (
     EpisodeRecord,
     compute_metrics,
     condition_result,
+    paired_difference,
 )
 
 EVAL_SEED_BASE = 10**6
@@ -267,13 +269,36 @@ def run_sweep(
         condition_result(c.as_dict(name), per_cell[i]) for i, (c, name) in enumerate(cells)
     ]
     overall = {}
-    for name in policies:
+    names = list(policies)
+    for name in names:
         pooled = [r for i, (_c, nm) in enumerate(cells) if nm == name for r in per_cell[i]]
         overall[name] = {"policy": name, **compute_metrics(pooled)}
+    if len(names) > 1:  # every other policy against the first, on the same worlds
+        ref_name = names[0]
+        for i, (c, name) in enumerate(cells):
+            if name != ref_name:
+                ref_i = cells.index((c, ref_name))
+                out_conditions[i]["vs"] = {"policy": ref_name,
+                                           **paired_difference(per_cell[ref_i], per_cell[i])}  # fmt: skip
+        for name in names[1:]:
+            # pool condition by condition: a scene/seed key repeats across densities and noise
+            ref_recs, oth_recs = [], []
+            for i, (c, nm) in enumerate(cells):
+                if nm == name:
+                    ref_i = cells.index((c, ref_name))
+                    tag = f"{c.density:g}/{c.noise:g}/"
+                    ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
+                    oth_recs += [_tagged(r, tag) for r in per_cell[i]]
+            overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}
     return {
         "conditions": out_conditions,
         "overall": overall[next(iter(policies))] if len(policies) == 1 else overall,
     }
+
+
+def _tagged(rec: EpisodeRecord, tag: str) -> EpisodeRecord:
+    """A light copy of ``rec`` whose scene carries ``tag`` (keeps pooled conditions apart)."""
+    return dataclasses.replace(rec.light(), scene=tag + rec.scene)
 
 
 def _run_ray(tasks: list[_Task], address: str, collect) -> None:

@@ -126,6 +126,31 @@ def bootstrap_ci95(
     return [float(lo), float(hi)]
 
 
+def paired_difference(reference: Sequence[EpisodeRecord], other: Sequence[EpisodeRecord]) -> dict:
+    """``other`` minus ``reference`` on the *same* worlds: success and collision rate differences
+    with 95 % intervals from a paired bootstrap (both policies' outcomes of an episode are drawn
+    together, so the worlds' difficulty cancels). Raises ValueError unless both sets hold the same
+    seeds and team sizes."""
+    ref = {(r.scene, r.seed): r for r in reference}
+    oth = {(r.scene, r.seed): r for r in other}
+    if set(ref) != set(oth) or len(ref) != len(reference) or len(oth) != len(other):
+        raise ValueError("a paired difference needs both policies flown on the same seeds")
+    keys = sorted(ref)
+    if any(ref[k].n_uavs != oth[k].n_uavs for k in keys):
+        raise ValueError("a paired difference needs the same team size in every episode")
+    totals = np.array([ref[k].n_uavs for k in keys])
+    strata = [f"{ref[k].scene}/{ref[k].n_uavs}" for k in keys]
+    out: dict = {}
+    for name, code in (("success", ARRIVED), ("collision", COLLIDED)):
+        a = np.array([np.sum(np.asarray(ref[k].outcome) == code) for k in keys], dtype=np.float64)
+        b = np.array([np.sum(np.asarray(oth[k].outcome) == code) for k in keys], dtype=np.float64)
+        out[f"{name}_diff"] = float((b.sum() - a.sum()) / totals.sum())
+        # a ratio of sums with shifted numerators: Σ(b - a + n) / Σn - 1 keeps it non-negative
+        ci = bootstrap_ci95(b - a + totals, totals, strata)
+        out[f"{name}_diff_ci95"] = None if ci is None else [ci[0] - 1.0, ci[1] - 1.0]
+    return out
+
+
 def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     """Metrics of a set of episodes (one condition, or several pooled) — keys :data:`METRIC_KEYS`.
 

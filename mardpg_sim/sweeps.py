@@ -113,4 +113,25 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
             _fmt(c, o[c]) for c in columns
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    paired = [r for r in report["conditions"] if "vs" in r]
+    if paired:
+        lines += ["", "Paired on the same worlds (policy minus the first policy; 95% CI, paired bootstrap):", "",
+                  "| scene | density | UAVs | σ | policy | minus | success diff | 95% CI | collision diff | 95% CI |",
+                  "|" + "---|" * 10]  # fmt: skip
+        rows = [(r["scene"], f"{r['density']:g}", str(r["uavs"]), f"{r['noise']:g}", r) for r in paired]
+        rows += [("**overall**", "", "", "", o) for o in per_policy if "vs" in o]
+        for scene, dens, uavs, noise, r in rows:
+            v = r["vs"]
+            cells = [scene, dens, uavs, noise, r["policy"], v["policy"],
+                     _signed(v["success_diff"]), _ci_pts(v["success_diff_ci95"]),
+                     _signed(v["collision_diff"]), _ci_pts(v["collision_diff_ci95"])]  # fmt: skip
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _signed(v: float) -> str:
+    return f"{100 * v:+.1f} pts"
+
+
+def _ci_pts(v) -> str:
+    return "–" if v is None else f"[{100 * v[0]:+.1f}, {100 * v[1]:+.1f}]"

@@ -75,6 +75,20 @@ def test_same_seed_same_metrics_however_the_work_is_split():
     for r in a["conditions"]:
         assert list(r)[: len(CONDITION_KEYS)] == CONDITION_KEYS
         _check_metrics(r)
+    # the second policy is compared with the first on the same worlds, per condition and pooled
+    for r in a["conditions"]:
+        if r["policy"] == "greedy":
+            assert "vs" not in r
+            continue
+        ref = next(g for g in a["conditions"] if g["policy"] == "greedy" and g["scene"] == r["scene"])
+        assert r["vs"]["policy"] == "greedy"
+        assert r["vs"]["success_diff"] == pytest.approx(r["success_rate"] - ref["success_rate"])
+        lo, hi = r["vs"]["success_diff_ci95"]
+        assert lo <= r["vs"]["success_diff"] <= hi
+    o = a["overall"]
+    assert o["orca3d"]["vs"]["success_diff"] == pytest.approx(
+        o["orca3d"]["success_rate"] - o["greedy"]["success_rate"])  # fmt: skip
+    assert "vs" not in o["greedy"]
 
 
 def test_local_and_ray_sweeps_agree():

@@ -15,6 +15,7 @@ from mardpg_sim.metrics import (
     EpisodeRecord,
     compute_metrics,
     condition_result,
+    paired_difference,
     without_timing,
 )
 
@@ -135,3 +136,33 @@ def test_confidence_interval_is_degenerate_for_identical_episodes_and_none_for_o
     same = [_outcomes(4)] * 6
     assert compute_metrics(same)["success_ci95"] == pytest.approx([0.8, 0.8])
     assert compute_metrics([_outcomes(4)])["success_ci95"] is None
+
+
+def _seeded(rec, seed):
+    rec.seed = seed
+    return rec
+
+
+def test_paired_difference_cancels_world_difficulty():
+    # worlds alternate easy and hard for both policies; B gets one more UAV home in every world
+    a = [_seeded(_outcomes(4 if k % 2 else 1), k) for k in range(10)]
+    b = [_seeded(_outcomes(5 if k % 2 else 2), k) for k in range(10)]
+    d = paired_difference(a, b)
+    assert d["success_diff"] == pytest.approx(0.2)
+    assert d["success_diff_ci95"] == pytest.approx([0.2, 0.2])  # the same +1 in every world
+    assert d["collision_diff"] == pytest.approx(-0.2)
+    # unpaired, the same rates overlap: the worlds' spread swamps the difference
+    ca, cb = compute_metrics(a)["success_ci95"], compute_metrics(b)["success_ci95"]
+    assert cb[0] < ca[1]
+    assert paired_difference(a, a)["success_diff_ci95"] == pytest.approx([0.0, 0.0])
+
+
+def test_paired_difference_needs_the_same_worlds():
+    a = [_seeded(_outcomes(4), k) for k in range(3)]
+    b = [_seeded(_outcomes(4), k + 1) for k in range(3)]
+    with pytest.raises(ValueError, match="same seeds"):
+        paired_difference(a, b)
+    c = [_seeded(_episode([ARRIVED] * 3, np.zeros((3, 3)), np.ones((3, 3)), [1.0] * 3, [5] * 3, [0.0] * 3), k)
+         for k in range(3)]  # fmt: skip
+    with pytest.raises(ValueError, match="same team size"):
+        paired_difference(a, c)
