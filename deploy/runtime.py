@@ -52,6 +52,10 @@ _FLYING_STATES = ("POLICY", "HOLD", "ARRIVED")
 _HB_GAP_S = 1.5
 _RETRY_S = 0.5  # COMMAND_LONG retransmission interval without a COMMAND_ACK (MAVSDK)
 _TRIES = 3
+# the pose messages the runtime asks for at twice its decision rate (MAV_CMD_SET_MESSAGE_INTERVAL):
+# ArduPilot's per-port defaults (SRn_EXTRA1 / SRn_POSITION) and PX4's "Normal" MAVLink mode send
+# them slower than the 10 Hz the policy needs
+_POSE_STREAMS = (30, 32)
 
 
 @dataclass
@@ -154,6 +158,7 @@ class Runtime:
         self.climb_xy: np.ndarray | None = None
         self.pending: dict[int, tuple[float, int, tuple]] = {}
         self.next_cmd_t: dict[int, float] = {}
+        self.streams_to_request = list(_POSE_STREAMS)  # ATTITUDE, LOCAL_POSITION_NED (ids)
         # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale inputs,
         # LINK_LOST, a HEARTBEAT gap) and when a HEARTBEAT last confirmed armed + OFFBOARD/GUIDED
         self.link_suspect_t = -math.inf
@@ -308,6 +313,8 @@ class Runtime:
             )  # MAV_AUTOPILOT_INVALID
             self.next_hb_t = now + 1.0
         self._retry_commands(now)
+        if self.state not in ("FAILED", "LANDED") and s.link_fault(now, self.cfg.link_timeout_s) is None:
+            self._request_streams(now)
         st = self.state
         if st == "WAIT_LINK":
             self._tick_wait_link(now)
@@ -352,6 +359,16 @@ class Runtime:
             return
         self.set_state("STANDBY", f"autopilot left {name} ({mode}); runtime stands by", now)
         self.send_hold(now)
+
+    def _request_streams(self, now: float) -> None:
+        """Ask the autopilot for ATTITUDE and LOCAL_POSITION_NED every half decision period.
+
+        One request in flight at a time: a COMMAND_ACK names the command, not the message. An
+        autopilot that refuses (or never answers) is warned about and flown as it streams."""
+        if not self.streams_to_request or mio.MAV_CMD_SET_MESSAGE_INTERVAL in self.pending:
+            return
+        msg_id = self.streams_to_request.pop(0)
+        self.command(mio.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, round(self.period_s / 2 * 1e6), now=now)
 
     def _tick_wait_link(self, now: float) -> None:
         s = self.sensors

@@ -4,7 +4,8 @@ It behaves like PX4 SITL where a companion runtime or a ground station can tell:
 HEARTBEAT at 1 Hz from component 1 (autopilot 12, quadrotor, base_mode with the
 armed bit, PX4 custom_mode), COMMAND_LONG arm/disarm, DO_SET_MODE, takeoff/land,
 REQUEST_MESSAGE (AUTOPILOT_VERSION, HOME_POSITION) and SET_MESSAGE_INTERVAL with
-COMMAND_ACKs that echo the command and the requester's ids; SYS_STATUS,
+COMMAND_ACKs that echo the command and the requester's ids (SET_MESSAGE_INTERVAL sets the
+ATTITUDE / LOCAL_POSITION_NED rates: ``message_hz`` gives them defaults of their own); SYS_STATUS,
 EXTENDED_SYS_STATE, ATTITUDE, LOCAL_POSITION_NED and 25 DISTANCE_SENSOR streams
 (ids 0–24, orientation 100 with the spec's ray quaternions, cm). OFFBOARD is
 accepted only while setpoints stream; when they stop for 1 s it falls back to
@@ -51,6 +52,7 @@ _CAPABILITIES = (
     2 | 4 | 8 | 128 | 256 | 8192
 )  # PARAM_FLOAT, MISSION_INT, COMMAND_INT, SET_POS_LOCAL, SET_POS_GLOBAL, MAVLINK2
 _REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, 520)  # a repeated request sends the message again
+_RATE_MSGS = (30, 32)  # ATTITUDE, LOCAL_POSITION_NED
 
 
 class MockVehicle:
@@ -71,6 +73,7 @@ class MockVehicle:
         offboard_timeout_s: float | None = None,
         clock: Callable[[], float] = time.monotonic,
         no_return_over_max: bool = True,
+        message_hz: dict[int, float] | None = None,
     ):
         if personality not in ("px4", "ardupilot"):
             raise ValueError(f"personality must be 'px4' or 'ardupilot', got {personality!r}")
@@ -81,6 +84,16 @@ class MockVehicle:
         self.px4 = personality == "px4"
         self.spec = spec
         self.stream_period_s = 1.0 / stream_hz
+        # ATTITUDE (30) / LOCAL_POSITION_NED (32) at their own rate, as an autopilot's per-port
+        # defaults (ArduPilot's SRn_ parameters); None: with the rangefinder frame at stream_hz.
+        # MAV_CMD_SET_MESSAGE_INTERVAL sets them (interval µs; 0 restores the default, -1 stops it).
+        bad = set(message_hz or {}) - set(_RATE_MSGS)
+        if bad:
+            raise ValueError(f"message_hz: only ATTITUDE (30) and LOCAL_POSITION_NED (32) have own rates, got {sorted(bad)}")
+        self._default_period = {m: (1.0 / hz if hz else math.inf) for m, hz in (message_hz or {}).items()}
+        self.msg_period_s: dict[int, float | None] = {m: self._default_period.get(m) for m in _RATE_MSGS}
+        self._next_msg = {m: 0.0 for m in _RATE_MSGS}
+        self.interval_requests: list[tuple[int, float]] = []  # (message id, interval µs) accepted
         self.ranges_provider = ranges_provider or (
             lambda v: np.full(v.spec.n_rays, v.spec.range_max_m)
         )
@@ -239,7 +252,7 @@ class MockVehicle:
         elif cmd == mio.MAV_CMD_REQUEST_MESSAGE:
             r = self._request_message(int(p[0]))
         elif cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
-            r = mio.MAV_RESULT_ACCEPTED
+            r = self._set_interval(int(p[0]), float(p[1]))
         elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (legacy)
             r = self._request_message(148)
         if r == mio.MAV_RESULT_ACCEPTED:
@@ -247,6 +260,19 @@ class MockVehicle:
         else:
             self._last_cmd.pop(key, None)
         self._ack(req, cmd, r)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        if msg_id in _RATE_MSGS:
+            if interval_us > 0:
+                self.msg_period_s[msg_id] = interval_us / 1e6
+            elif interval_us == 0:
+                self.msg_period_s[msg_id] = self._default_period.get(msg_id)
+            elif interval_us == -1:
+                self.msg_period_s[msg_id] = math.inf
+            else:
+                return mio.MAV_RESULT_DENIED
+        self.interval_requests.append((msg_id, interval_us))
+        return mio.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg_id: int) -> int:
         if msg_id == 148:
@@ -313,6 +339,8 @@ class MockVehicle:
             self.custom_mode = mio.PX4_TAKEOFF
         elif self.custom_mode != mio.AP_COPTER_GUIDED:
             return mio.MAV_RESULT_DENIED
+        else:  # ArduCopter: NAV_TAKEOFF puts GUIDED in its takeoff submode, dropping earlier targets
+            self.sp_vel_ned = self.sp_pos_ned = None
         self.hold_pos_ned = np.array([self.pos_ned[0], self.pos_ned[1], self.home_ned[2] - alt])
         self._event(f"TAKEOFF to {alt:.1f} m")
         return mio.MAV_RESULT_ACCEPTED
@@ -428,13 +456,28 @@ class MockVehicle:
                 if self._next_stream < now:
                     self._next_stream = now + self.stream_period_s
             self.send_state()
+        for m, period in self.msg_period_s.items():
+            if period is not None and math.isfinite(period) and (force or now >= self._next_msg[m]):
+                if not force:
+                    nxt = self._next_msg[m] + period
+                    self._next_msg[m] = nxt if nxt >= now else now + period
+                self._send_pose(m)
+
+    def _send_pose(self, msg_id: int) -> None:
+        tb = self._boot_ms()
+        if msg_id == 30:
+            self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
+        else:
+            p, v = self.pos_ned, self.vel_ned
+            self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
 
     def send_state(self) -> None:
-        """ATTITUDE, LOCAL_POSITION_NED and the 25 DISTANCE_SENSOR messages (one sensor frame)."""
+        """ATTITUDE, LOCAL_POSITION_NED (unless they have rates of their own) and the 25
+        DISTANCE_SENSOR messages (one sensor frame)."""
         tb = self._boot_ms()
-        self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
-        p, v = self.pos_ned, self.vel_ned
-        self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
+        for m in _RATE_MSGS:
+            if self.msg_period_s[m] is None:
+                self._send_pose(m)
         ranges = np.asarray(self.ranges_provider(self), dtype=np.float64).reshape(-1)
         dmin = int(round(self.spec.range_min_m * 100))
         dmax = int(round(self.spec.range_max_m * 100))

@@ -156,6 +156,26 @@ def test_flies_straight_to_goal_and_holds(models, tmp_path):
     assert "state CLIMB -> POLICY" in fly.output and "state POLICY -> ARRIVED" in fly.output
 
 
+def test_asks_a_slow_autopilot_for_its_pose_at_twice_the_decision_rate(models, tmp_path):
+    # ArduPilot-like per-port defaults: ATTITUDE 2 Hz, LOCAL_POSITION_NED 1 Hz. At those rates the
+    # pose is always older than 3 periods (0.3 s), so the runtime could never leave WAIT_LINK;
+    # it asks for 20 Hz with MAV_CMD_SET_MESSAGE_INTERVAL and flies
+    port = free_udp_port()
+    goal = np.array([10.0, 3.0, -3.0])
+    with MockThread(f"udpout:127.0.0.1:{port}", ardupilot=True, message_hz={30: 2.0, 32: 1.0}) as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "10,3,-3")
+        try:
+            veh = mock.vehicle
+            assert wait_until(lambda: np.linalg.norm(veh.pos_ned - goal) < 2.3, 25.0), fly.output
+            assert veh.mode_name == "GUIDED"
+        finally:
+            fly.stop()
+    assert veh.interval_requests[:2] == [(30, 50000.0), (32, 50000.0)]
+    assert veh.msg_period_s == {30: 0.05, 32: 0.05}
+    states = [tr["to"] for tr in fly.summary()["transitions"]]
+    assert "POLICY" in states and "FAILED" not in states, states
+
+
 # --------------------------------------------------------------------------- faults
 class Faults:
     def __init__(self):

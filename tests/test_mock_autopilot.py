@@ -180,6 +180,29 @@ def test_ardupilot_personality():
     assert np.linalg.norm(veh.vel_ned) < 0.3 and veh.mode_name == "GUIDED"
 
 
+def test_pose_messages_at_their_own_rates_and_set_message_interval():
+    wire, clock = Wire(), Clock()
+    mav = mavlink.MAVLink(wire, srcSystem=1, srcComponent=1)
+    veh = MockVehicle(mav, sysid=1, personality="ardupilot", clock=clock, message_hz={30: 2.0, 32: 1.0})
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    run_for(veh, clock, 2.0)
+    n_ds = len(wire.of("DISTANCE_SENSOR")) / DEFAULT_SPEC.n_rays
+    assert 38 <= n_ds <= 42  # the rangefinder frame still at 20 Hz
+    assert 3 <= len(wire.of("ATTITUDE")) <= 5 and 1 <= len(wire.of("LOCAL_POSITION_NED")) <= 3
+    cmd(veh, gcs, mio.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 50000)  # 20 Hz
+    cmd(veh, gcs, mio.MAV_CMD_SET_MESSAGE_INTERVAL, 30, -1)  # off
+    acks = [a for a in wire.of("COMMAND_ACK") if a.command == mio.MAV_CMD_SET_MESSAGE_INTERVAL]
+    assert [a.result for a in acks] == [mio.MAV_RESULT_ACCEPTED] * 2
+    wire.msgs.clear()
+    run_for(veh, clock, 1.0)
+    assert 19 <= len(wire.of("LOCAL_POSITION_NED")) <= 21 and not wire.of("ATTITUDE")
+    cmd(veh, gcs, mio.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 0)  # back to its default, 2 Hz
+    wire.msgs.clear()
+    run_for(veh, clock, 2.0)
+    assert 3 <= len(wire.of("ATTITUDE")) <= 5
+    assert veh.interval_requests == [(32, 50000.0), (30, -1.0), (30, 0.0)]
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
