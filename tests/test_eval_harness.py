@@ -117,6 +117,22 @@ def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
     assert out.with_suffix(".md").read_text().count("| pillars |") == 1
 
 
+def test_plus_shield_flies_one_policy_shielded_beside_itself(tmp_path):
+    out = tmp_path / "s.json"
+    rc = main(["eval", "--policy", "greedy", "--policy", "greedy+shield", "--scene", "pillars",
+               "--density", "0.2", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
+               "--json", str(out), "--quiet"])  # fmt: skip
+    assert rc == 0
+    rep = json.loads(out.read_text())
+    plain, shielded = rep["conditions"]
+    assert (plain["policy"], shielded["policy"]) == ("greedy", "greedy+shield")
+    assert rep["meta"]["policies"]["greedy+shield"]["shield"] is True
+    assert rep["meta"]["policies"]["greedy"]["shield"] is False
+    # greedy flies into the pillars; the shield turns it away from them, on the same worlds
+    assert plain["collision_rate"] > 0.5
+    assert shielded["vs"]["collision_diff"] < -0.3
+
+
 @pytest.mark.parametrize(
     "argv, needle",
     [

@@ -24,7 +24,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--policy", action="append", metavar="POLICY",
                    help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | memplan "
                         "(planner on its own remembered ray hits) | oracle (privileged planner on the true map, a reference); "
-                        "repeat (or comma-separate) to compare policies side by side")  # fmt: skip
+                        "repeat (or comma-separate) to compare policies side by side; append +shield to fly "
+                        "one policy under memplan's safety shield (e.g. onnx_models/mardpg+shield, greedy+shield)")  # fmt: skip
     g.add_argument("--shield", action="store_true",
                    help="fly the learned policies (models, checkpoints) under memplan's safety shield: "
                         "a proposal that its remembered hits rate unsafe is replaced by memplan's choice "
@@ -249,12 +250,16 @@ def evaluate_cli(args, names: list[str]) -> int:
     from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
 
     factories = {}
-    described = [(arg, *describe_policy(arg)) for arg in names]
+    suffix = "+shield"
+    described = [
+        (arg, arg.endswith(suffix), *describe_policy(arg[: -len(suffix)] if arg.endswith(suffix) else arg))
+        for arg in names
+    ]
     learned = ("onnx", "checkpoint")
-    if getattr(args, "shield", False) and not any(kind in learned for _, _, kind, _ in described):
+    if getattr(args, "shield", False) and not any(kind in learned for _, _, _, kind, _ in described):
         raise ValueError("--shield needs a learned --policy (a model folder, .onnx or checkpoint)")
-    for arg, label, kind, path in described:
-        shield = bool(getattr(args, "shield", False)) and kind in learned
+    for arg, plus, label, kind, path in described:
+        shield = plus or (bool(getattr(args, "shield", False)) and kind in learned)
         if shield:
             label += "+shield"
         if label in factories:
@@ -302,7 +307,8 @@ def evaluate_cli(args, names: list[str]) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         spec_hash=DEFAULT_SPEC.hash(),
-        policies={label: {"kind": f.args[0], "path": f.args[1]} for label, f in factories.items()},
+        policies={label: {"kind": f.args[0], "path": f.args[1], "shield": bool(f.keywords.get("shield"))}
+                  for label, f in factories.items()},  # fmt: skip
     )
     cols = SWEEP_COLUMNS.get(args.sweep, ALL_COLUMNS) if args.sweep else ALL_COLUMNS
     md = markdown_table(report, cols)
