@@ -36,7 +36,9 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
+    from deploy import mavlink_io as mio
     from hil.mock_autopilot import MockThread
+    from mardpg_sim.spec import DEFAULT_SPEC
 
     if args.n < 1 or args.rate <= 0 or args.seconds <= 0:
         raise ValueError("--n, --rate and --seconds must be positive")
@@ -113,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
         "missed_control_periods": int(missed),
         "max_setpoint_gap_ms": round(max(gaps) * 1000, 1) if gaps else None,
         "period_ms": period_ms, "cpu_count": os.cpu_count(), "logs": str(tmp),
+        # what one runtime needs from its autopilot on a serial link (8N1: baud / 10 bytes/s)
+        "serial_need_B_s": round(mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate)),
+        "serial_need_signed_B_s": round(mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate, signed=True)),
     }  # fmt: skip
     print(f"{args.n} runtimes + {args.n} mock autopilots at {args.rate:.0f} Hz on loopback, "
           f"{flying} flying, {a.size} decisions")  # fmt: skip
@@ -120,6 +125,8 @@ def run(args: argparse.Namespace) -> int:
           f"p99 {res['latency_us']['p99'] / 1000:.3f} ms, max {res['latency_us']['max'] / 1000:.3f} ms")  # fmt: skip
     print(f"  missed control periods: {missed}; largest setpoint gap at a mock: {res['max_setpoint_gap_ms']} ms "
           f"(period {period_ms:.0f} ms)")  # fmt: skip
+    print(f"  serial link per UAV: {res['serial_need_B_s']} B/s from the autopilot "
+          f"({res['serial_need_signed_B_s']} signed), i.e. at least {10 * res['serial_need_B_s']} baud")  # fmt: skip
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
         print(f"wrote {args.json}")
