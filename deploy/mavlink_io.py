@@ -122,14 +122,15 @@ def frame_bytes(msg: mavlink.MAVLink_message, signed: bool = False) -> int:
 
 
 def serial_budget(n_rays: int, rate_hz: float, signed: bool = False) -> float:
-    """Bytes/s the runtime needs from the autopilot: ``n_rays`` DISTANCE_SENSOR, ATTITUDE and
-    LOCAL_POSITION_NED at ``rate_hz``, HEARTBEAT at 1 Hz (a real autopilot streams more)."""
+    """Bytes/s the runtime needs from the autopilot: ``n_rays`` DISTANCE_SENSOR at ``rate_hz``,
+    ATTITUDE and LOCAL_POSITION_NED at twice that (what the runtime asks for), HEARTBEAT at 1 Hz
+    (a real autopilot streams more)."""
     q = [1.0, 0.0, 0.0, 0.0]
     ds = mavlink.MAVLink_distance_sensor_message(0, 20, 1000, 537, 0, 0, 100, 0, 0.0, 0.0, q, 100)
     att = mavlink.MAVLink_attitude_message(1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
     lpn = mavlink.MAVLink_local_position_ned_message(1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     hb = mavlink.MAVLink_heartbeat_message(2, 12, 129, 393216, 4, 3)
-    per_period = n_rays * frame_bytes(ds, signed) + frame_bytes(att, signed) + frame_bytes(lpn, signed)
+    per_period = n_rays * frame_bytes(ds, signed) + 2 * (frame_bytes(att, signed) + frame_bytes(lpn, signed))
     return rate_hz * per_period + frame_bytes(hb, signed)
 
 

@@ -75,12 +75,12 @@ def test_parse_serial_forms_and_errors():
 
 
 def test_link_budget_needs_more_than_57600_baud():
-    # 25 DISTANCE_SENSOR frames (51 bytes each at full length) + ATTITUDE + LOCAL_POSITION_NED
-    # at 10 Hz, HEARTBEAT at 1 Hz; 8N1 carries baud/10 bytes per second
+    # 25 DISTANCE_SENSOR frames (51 bytes each at full length) at 10 Hz, ATTITUDE and
+    # LOCAL_POSITION_NED (40 bytes each) at 20 Hz, HEARTBEAT at 1 Hz; 8N1 carries baud/10 bytes/s
     need = mio.serial_budget(25, 10.0)
-    assert need == 10 * (25 * 51 + 40 + 40) + 21
+    assert need == 10 * (25 * 51 + 2 * (40 + 40)) + 21
     assert 57600 / 10 < 115200 / 10 < need < 921600 / 10
-    assert mio.serial_budget(25, 10.0, signed=True) == need + 13 * (27 * 10 + 1)
+    assert mio.serial_budget(25, 10.0, signed=True) == need + 13 * (29 * 10 + 1)
 
 
 def test_runtime_warns_of_a_slow_serial_link(models, caplog):
@@ -93,7 +93,7 @@ def test_runtime_warns_of_a_slow_serial_link(models, caplog):
         with caplog.at_level(logging.WARNING):
             rt = Runtime(cfg)
         rt.conn.close()
-        assert "serial link at 57600 baud carries 5760 B/s; 25 rays at 10 Hz need 13571 B/s" in caplog.text
+        assert "serial link at 57600 baud carries 5760 B/s; 25 rays at 10 Hz need 14371 B/s" in caplog.text
         caplog.clear()
         cfg.connect = modem.path_b  # default 921600: enough
         with caplog.at_level(logging.WARNING):
