@@ -86,7 +86,8 @@ class MockVehicle:
         self.stream_period_s = 1.0 / stream_hz
         # ATTITUDE (30) / LOCAL_POSITION_NED (32) at their own rate, as an autopilot's per-port
         # defaults (ArduPilot's SRn_ parameters); None: with the rangefinder frame at stream_hz.
-        # MAV_CMD_SET_MESSAGE_INTERVAL sets them (interval µs; 0 restores the default, -1 stops it).
+        # MAV_CMD_SET_MESSAGE_INTERVAL then sets them (interval µs; 0 restores the default, -1 stops
+        # it); without message_hz the request is acknowledged and the pose stays in the frame.
         bad = set(message_hz or {}) - set(_RATE_MSGS)
         if bad:
             raise ValueError(f"message_hz: only ATTITUDE (30) and LOCAL_POSITION_NED (32) have own rates, got {sorted(bad)}")
@@ -262,7 +263,10 @@ class MockVehicle:
         self._ack(req, cmd, r)
 
     def _set_interval(self, msg_id: int, interval_us: float) -> int:
-        if msg_id in _RATE_MSGS:
+        # only a vehicle built with per-message rates (``message_hz``) changes them; the others
+        # keep the pose in each sensor frame (the HIL bridge's lock-step frames stay whole) and,
+        # like an autopilot already streaming faster, just acknowledge
+        if msg_id in _RATE_MSGS and self._default_period:
             if interval_us > 0:
                 self.msg_period_s[msg_id] = interval_us / 1e6
             elif interval_us == 0:

@@ -201,6 +201,13 @@ def test_pose_messages_at_their_own_rates_and_set_message_interval():
     run_for(veh, clock, 2.0)
     assert 3 <= len(wire.of("ATTITUDE")) <= 5
     assert veh.interval_requests == [(32, 50000.0), (30, -1.0), (30, 0.0)]
+    # a vehicle without own rates acknowledges and keeps the pose in every sensor frame
+    veh, wire, clock, gcs = make("px4")
+    cmd(veh, gcs, mio.MAV_CMD_SET_MESSAGE_INTERVAL, 30, 1e6)
+    assert wire.of("COMMAND_ACK")[-1].result == mio.MAV_RESULT_ACCEPTED
+    wire.msgs.clear()
+    run_for(veh, clock, 1.0)
+    assert len(wire.of("ATTITUDE")) == len(wire.of("DISTANCE_SENSOR")) / DEFAULT_SPEC.n_rays >= 19
 
 
 def _free_port() -> int:
