@@ -182,18 +182,21 @@ def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
 )
 def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
     port = _port(80 if sig == signal.SIGINT else 90)
+    # two episodes: on a loaded machine the first may be over before the signal goes out, and
+    # the launcher must still be flying when it does
     cmd = [sys.executable, "-m", "mardpg_nav.cli", "hil", "--model", goal_seeker, "--uavs", "2",
-           "--density", "0", "--realtime", "--base-port", str(port), "--log-dir", str(tmp_path)]  # fmt: skip
+           "--density", "0", "--realtime", "--episodes", "2", "--base-port", str(port),
+           "--log-dir", str(tmp_path)]  # fmt: skip
     p = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         t_end = time.monotonic() + 60
-        csvs = []
-        while time.monotonic() < t_end and len(csvs) < 2:
+        up = False
+        while time.monotonic() < t_end and not up:
             time.sleep(0.2)
-            csvs = list((tmp_path / "flight_logs").glob("*.csv"))
-        assert len(csvs) == 2, "runtimes did not start"
-        assert len(_procs_on_port(port)) == 1 and len(_procs_on_port(port + 1)) == 1
+            up = len(_procs_on_port(port)) == 1 and len(_procs_on_port(port + 1)) == 1
+        assert up, "runtimes did not start"
         time.sleep(1.0)
+        assert p.poll() is None, "the launcher finished before the signal"
         p.send_signal(sig)
         out, _ = p.communicate(timeout=30)
     finally:
@@ -203,7 +206,7 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
     assert p.returncode == code, out.decode(errors="replace")[-2000:]
     assert not _procs_on_port(port) and not _procs_on_port(port + 1)
     logs = sorted((tmp_path / "flight_logs").glob("*.json"))
-    assert len(logs) == 2 and all(json.loads(f.read_text())["counts"]["ticks"] > 0 for f in logs)
+    assert len(logs) in (2, 4) and all(json.loads(f.read_text())["counts"]["ticks"] > 0 for f in logs)
 
 
 def test_cli_bad_input_one_line(goal_seeker, tmp_path):
