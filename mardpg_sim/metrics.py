@@ -16,7 +16,7 @@ flight_distance_m   mean flown path length of the agents that arrived, m (``None
 flight_time_s       mean flight time (steps × dt) of the agents that arrived, s (``None`` if none)
 calc_time_ms        median and p99 of one UAV's decision time (the policy call only; a batched
                     call over ``k`` active UAVs counts ``call_time / k`` for each of them), ms
-success_ci95        95 % confidence interval [lo, hi] of success_rate (``None`` for < 2 episodes)
+success_ci95        95 % confidence interval [lo, hi] of success_rate (``None`` for < 5 episodes)
 collision_ci95      the same for collision_rate
 episodes            number of episodes
 =================== =========================================================================
@@ -99,6 +99,7 @@ def _none_if_nan(x: float) -> float | None:
 
 
 BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_MIN_EPISODES = 5  # fewer worlds than this: no interval (resampling 2 worlds says nothing)
 
 
 def bootstrap_ci95(
@@ -111,7 +112,7 @@ def bootstrap_ci95(
     """
     hits = np.asarray(hits, dtype=np.float64)
     totals = np.asarray(totals, dtype=np.float64)
-    if hits.size < 2:
+    if hits.size < BOOTSTRAP_MIN_EPISODES:
         return None
     rng = np.random.default_rng(0)
     num = np.zeros(resamples)

@@ -83,8 +83,7 @@ def test_same_seed_same_metrics_however_the_work_is_split():
         ref = next(g for g in a["conditions"] if g["policy"] == "greedy" and g["scene"] == r["scene"])
         assert r["vs"]["policy"] == "greedy"
         assert r["vs"]["success_diff"] == pytest.approx(r["success_rate"] - ref["success_rate"])
-        lo, hi = r["vs"]["success_diff_ci95"]
-        assert lo <= r["vs"]["success_diff"] <= hi
+        assert r["vs"]["success_diff_ci95"] is None  # 3 worlds: too few for an interval
     o = a["overall"]
     assert o["orca3d"]["vs"]["success_diff"] == pytest.approx(
         o["orca3d"]["success_rate"] - o["greedy"]["success_rate"])  # fmt: skip

@@ -132,10 +132,12 @@ def test_confidence_interval_brackets_the_rate_and_shrinks_with_episodes():
     assert compute_metrics(few)["success_ci95"] == m_few["success_ci95"]
 
 
-def test_confidence_interval_is_degenerate_for_identical_episodes_and_none_for_one():
+def test_confidence_interval_is_degenerate_for_identical_episodes_and_none_for_few():
     same = [_outcomes(4)] * 6
     assert compute_metrics(same)["success_ci95"] == pytest.approx([0.8, 0.8])
     assert compute_metrics([_outcomes(4)])["success_ci95"] is None
+    assert compute_metrics([_outcomes(4), _outcomes(2)] * 2)["success_ci95"] is None  # 4 worlds
+    assert compute_metrics([_outcomes(4), _outcomes(2)] * 2 + [_outcomes(3)])["success_ci95"] is not None
 
 
 def _seeded(rec, seed):
