@@ -127,6 +127,16 @@ def bootstrap_ci95(
     return [float(lo), float(hi)]
 
 
+def _episode_counts(records: Sequence[EpisodeRecord], code: int) -> np.ndarray:
+    """(E,) how many agents of each episode ended with outcome ``code``."""
+    return np.array([np.count_nonzero(np.asarray(r.outcome) == code) for r in records], dtype=np.float64)
+
+
+def _strata(records: Sequence[EpisodeRecord]) -> list[str]:
+    """The bootstrap strata of the episodes: scene and team size."""
+    return [f"{r.scene}/{r.n_uavs}" for r in records]
+
+
 def paired_difference(reference: Sequence[EpisodeRecord], other: Sequence[EpisodeRecord]) -> dict:
     """``other`` minus ``reference`` on the *same* worlds: success and collision rate differences
     with 95 % intervals from a paired bootstrap (both policies' outcomes of an episode are drawn
@@ -137,14 +147,14 @@ def paired_difference(reference: Sequence[EpisodeRecord], other: Sequence[Episod
     if set(ref) != set(oth) or len(ref) != len(reference) or len(oth) != len(other):
         raise ValueError("a paired difference needs both policies flown on the same seeds")
     keys = sorted(ref)
-    if any(ref[k].n_uavs != oth[k].n_uavs for k in keys):
+    ref_recs, oth_recs = [ref[k] for k in keys], [oth[k] for k in keys]
+    if any(r.n_uavs != o.n_uavs for r, o in zip(ref_recs, oth_recs, strict=True)):
         raise ValueError("a paired difference needs the same team size in every episode")
-    totals = np.array([ref[k].n_uavs for k in keys])
-    strata = [f"{ref[k].scene}/{ref[k].n_uavs}" for k in keys]
+    totals = np.array([r.n_uavs for r in ref_recs])
+    strata = _strata(ref_recs)
     out: dict = {}
     for name, code in (("success", ARRIVED), ("collision", COLLIDED)):
-        a = np.array([np.sum(np.asarray(ref[k].outcome) == code) for k in keys], dtype=np.float64)
-        b = np.array([np.sum(np.asarray(oth[k].outcome) == code) for k in keys], dtype=np.float64)
+        a, b = _episode_counts(ref_recs, code), _episode_counts(oth_recs, code)
         out[f"{name}_diff"] = float((b.sum() - a.sum()) / totals.sum())
         # a ratio of sums with shifted numerators: Σ(b - a + n) / Σn - 1 keeps it non-negative
         ci = bootstrap_ci95(b - a + totals, totals, strata)
@@ -177,9 +187,7 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     n = outcome.size
     arrived = outcome == ARRIVED
     n_agents = np.array([r.n_uavs for r in records])
-    strata = [f"{r.scene}/{r.n_uavs}" for r in records]
-    ep_arrived = np.array([int(np.sum(np.asarray(r.outcome) == ARRIVED)) for r in records])
-    ep_collided = np.array([int(np.sum(np.asarray(r.outcome) == COLLIDED)) for r in records])
+    strata = _strata(records)
     total_path = float(path.sum())
     return {
         "episodes": len(records),
@@ -198,8 +206,8 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
             "median": _none_if_nan(float(np.median(calc)) if calc.size else math.nan),
             "p99": _none_if_nan(float(np.percentile(calc, 99)) if calc.size else math.nan),
         },
-        "success_ci95": bootstrap_ci95(ep_arrived, n_agents, strata),
-        "collision_ci95": bootstrap_ci95(ep_collided, n_agents, strata),
+        "success_ci95": bootstrap_ci95(_episode_counts(records, ARRIVED), n_agents, strata),
+        "collision_ci95": bootstrap_ci95(_episode_counts(records, COLLIDED), n_agents, strata),
     }
 
 
