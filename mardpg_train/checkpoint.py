@@ -21,6 +21,7 @@ import torch
 
 from mardpg_sim.spec import Spec
 
+from .config import drop_retired
 from .networks import ActorGroup
 
 FORMAT = "mardpg-train-checkpoint/1"
@@ -53,7 +54,6 @@ def actors_meta(cfg, spec: Spec, eval_metrics: dict | None, counters: dict) -> d
         "hidden_size": cfg.actor_hidden,
         "conv_channels": cfg.conv_channels,
         "enc_dim": cfg.enc_dim,
-        "actor_base": cfg.actor_base,
         "spec_json": spec.to_json(),
         "spec_hash": spec.hash(),
         "train_config": cfg.to_dict(),
@@ -86,10 +86,12 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def build_group(meta: dict[str, Any]) -> ActorGroup:
+    # checkpoints of older builds record actor_base; only the default (no base) loads
+    drop_retired({k: v for k, v in meta.items() if k == "actor_base"}, "checkpoint")
     spec = Spec.from_json(meta["spec_json"])
     return ActorGroup(
         spec, meta["n_agents"], meta["sharing"], meta["hidden_size"], meta["recurrent"],
-        meta["conv_channels"], meta["enc_dim"], meta.get("actor_base", "none"),
+        meta["conv_channels"], meta["enc_dim"],
     )  # fmt: skip
 
 

@@ -57,7 +57,7 @@ class CollectorCore:
         self.n = cfg.uavs
         self.policy = ActorGroup(
             sim_config.spec, cfg.uavs, cfg.sharing, cfg.actor_hidden, cfg.recurrent,
-            cfg.conv_channels, cfg.enc_dim, cfg.actor_base,
+            cfg.conv_channels, cfg.enc_dim,
         ).requires_grad_(False)  # fmt: skip
         self.recurrent = cfg.recurrent
         self.hs = cfg.actor_hidden if cfg.recurrent else 0
@@ -65,22 +65,6 @@ class CollectorCore:
         self.sims = [MultiUAVSim(sim_config) for _ in self.envs]
         self.ep_idx = np.zeros(self.k, np.int64)
         self.obs = np.stack([s.reset(self.seed_of(i)) for i, s in enumerate(self.sims)])
-        # stored-label expert (--expert memplan|oracle): labels every visited state, stored
-        # with the episode
-        self.labellers = None
-        if cfg.stored_labels:
-            from mardpg_sim.baselines import make_baseline
-
-            if cfg.expert == "shield":  # memplan's shield rates the actor's own clean action
-                from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
-
-                self.labellers = [MemoryPlannerPolicy(sim_config.spec, **SHIELD_PLANNER)
-                                  for _ in self.envs]  # fmt: skip
-            else:
-                self.labellers = [make_baseline(cfg.expert, spec=sim_config.spec)
-                                  for _ in self.envs]  # fmt: skip
-            for o, sim in zip(self.labellers, self.sims, strict=True):
-                o.reset(sim)
         self.h = np.zeros((self.k, self.n, self.hs), np.float32)
         self.c = np.zeros((self.k, self.n, self.hs), np.float32)
         self.active = np.ones((self.k, self.n), bool)
@@ -93,7 +77,7 @@ class CollectorCore:
 
     def _empty(self, i: int) -> dict[str, list]:
         return {"obs": [self.obs[i].copy()], "act": [], "rew": [], "term": [], "active": [],
-                "h": [], "c": [], "event": [], "exp": []}  # fmt: skip
+                "h": [], "c": [], "event": []}  # fmt: skip
 
     def collect(self, vec_steps: int, sigma: float, actor_state: dict | None):
         """Step every world ``vec_steps`` times. Returns (episodes, per-episode stats, env_steps)."""
@@ -111,14 +95,9 @@ class CollectorCore:
                 )
                 a, st = self.policy.step(o, st)
                 a = a.numpy().astype(np.float64)
-            clean = a
             if sigma > 0:
                 a = a + self.rng.normal(0.0, sigma, size=a.shape)
             a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
-            if self.labellers is not None:  # the expert's action at the same states
-                for i, (lab_pol, sim) in enumerate(zip(self.labellers, self.sims, strict=True)):
-                    lab = self._label(lab_pol, i, sim, clean[i]) * self.active[i][:, None]
-                    self.bufs[i]["exp"].append(lab.astype(np.float32))
             if self.recurrent:
                 h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
             for i, sim in enumerate(self.sims):
@@ -143,7 +122,6 @@ class CollectorCore:
                     np.stack(b["term"]), np.stack(b["active"]),
                     np.stack(b["h"]) if self.recurrent else None,
                     np.stack(b["c"]) if self.recurrent else None,
-                    np.stack(b["exp"]) if self.labellers is not None else None,
                 )  # fmt: skip
                 episodes.append(ep)
                 stats.append({"seed": self.seed_of(i), "env": self.envs[i], "length": len(b["act"]),
@@ -151,22 +129,12 @@ class CollectorCore:
                               "outcome": np.stack(b["event"]).max(0)})  # fmt: skip
                 self.ep_idx[i] += 1
                 self.obs[i] = sim.reset(self.seed_of(i))
-                if self.labellers is not None:
-                    self.labellers[i].reset(sim)
                 self.h[i] = 0.0
                 self.c[i] = 0.0
                 self.active[i] = True
                 self.bufs[i] = self._empty(i)
             self.env_steps += self.k
         return episodes, stats, self.env_steps
-
-    def _label(self, lab, i: int, sim, clean: np.ndarray) -> np.ndarray:
-        """The stored expert label of world ``i``'s flying UAVs at this step."""
-        if self.cfg.expert != "shield":
-            return lab.act(self.obs[i], sim)
-        a, _ = lab.shield(clean, self.obs[i], sim.pos, sim.goal, sim.active, sim.world.bounds_m,
-                          sim.config.arrival_radius_m)  # fmt: skip
-        return a
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -188,15 +156,7 @@ class CollectorCore:
         self.bufs = [{k: list(v) for k, v in b.items()} for b in d["bufs"]]
         for i, sim in enumerate(self.sims):
             o = sim.reset(self.seed_of(i))
-            if self.labellers is not None:
-                self.labellers[i].reset(sim)
             for a in self.bufs[i]["act"]:
-                if self.labellers is not None:  # the expert's memory, as labelling left it
-                    lab = self.labellers[i]
-                    if self.cfg.expert == "shield":  # its memory depends on the readings only
-                        lab.observe(o, sim.pos, sim.active)
-                    else:
-                        lab.act(o, sim)
                 o, *_ = sim.step(a)
             self.obs[i] = o
         return bool(np.array_equal(self.obs, d["obs"]))

@@ -25,9 +25,10 @@ ALGOS: dict[str, dict[str, Any]] = {
     "rdpg": {"recurrent": True, "centralized": False},
 }
 SHARING = ("lower", "full", "none")
-ACTOR_BASES = ("none", "gap")
-EXPERTS = ("gap", "memplan", "oracle", "shield")
-STORED_LABEL_EXPERTS = ("memplan", "oracle", "shield")
+# Options that were measured not to help and left the product (docs/notes/training-history.md).
+# A saved config or checkpoint may still name them: at these values they are dropped, at any
+# other value loading stops with one sentence naming the option.
+RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter": False}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 
 
@@ -67,13 +68,6 @@ class TrainConfig:
     critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
     enc_dim: int = _f(8, "width of the [theta, phi] and xi encoders (paper: 8)")
-    actor_base: str = _f(
-        "none",
-        "base controller under the actor (not in the paper): none = a = tanh(head); gap = "
-        "residual policy a = clip(gap(o) + tanh(head)), the ray-gap baseline as fixed torch "
-        "ops inside the network and its ONNX file (see TRAINING.md)",
-        choices=ACTOR_BASES,
-    )
     sharing: str = _f(
         "lower",
         "actor parameter sharing: lower = shared encoder, per-agent LSTM+head (paper); "
@@ -113,22 +107,6 @@ class TrainConfig:
         "(DAgger labels + DDPG, see TRAINING.md)",
     )
     bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
-    expert: str = _f(
-        "gap",
-        "demonstrator of the bc term: gap = the ray-gap baseline on the replayed observation "
-        "(labels at update time); memplan = the planner on the UAV's own remembered ray hits "
-        "(mardpg_sim.baselines.memplan, deployable); oracle = the privileged planner on the true "
-        "map (mardpg_sim.baselines.oracle); shield = the actor's own action where memplan's "
-        "safety shield passes it and the shield's choice where it vetoes (learning from "
-        "interventions); memplan, oracle and shield labels are computed by the collector and "
-        "stored in the replay",
-        choices=EXPERTS,
-    )
-    bc_q_filter: bool = _f(
-        False,
-        "apply the demonstration term only where the critic rates the expert's action above "
-        "the actor's (Q-filter, Nair et al. 2018), so the actor may improve on the expert",
-    )
     bc_decay_updates: int = _f(10_000, "learner updates of the linear bc_weight decay")
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(
@@ -169,11 +147,6 @@ class TrainConfig:
         """The demonstration term is on (at some point of the bc_weight schedule)."""
         return self.bc_weight > 0 or self.bc_weight_end > 0
 
-    @property
-    def stored_labels(self) -> bool:
-        """Expert labels are computed by the collector and stored with the episodes."""
-        return self.guided and self.expert in STORED_LABEL_EXPERTS
-
     def validate(self) -> TrainConfig:
         """Raise ValueError with one sentence on an impossible configuration; return self."""
         if self.algo not in ALGOS:
@@ -182,10 +155,6 @@ class TrainConfig:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
         if self.sharing not in SHARING:
             raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
-        if self.actor_base not in ACTOR_BASES:
-            raise ValueError(f"unknown actor_base {self.actor_base!r}; expected one of {ACTOR_BASES}")
-        if self.expert not in EXPERTS:
-            raise ValueError(f"unknown expert {self.expert!r}; expected one of {EXPERTS}")
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (
@@ -242,6 +211,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        d = drop_retired(d, "train config")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -263,6 +233,18 @@ class TrainConfig:
             max_steps=self.max_steps,
             reward=reward,
         )
+
+
+def drop_retired(d: dict[str, Any], what: str) -> dict[str, Any]:
+    """``d`` without the :data:`RETIRED` options at their old defaults; ValueError naming the
+    first one set to anything else (that config needs the research code it was made with)."""
+    for name, default in RETIRED.items():
+        if name in d and d[name] != default:
+            raise ValueError(
+                f"{what} sets {name}={d[name]!r}: that option was retired from mardpg_train "
+                f"(only {name}={default!r} loads; see docs/notes/training-history.md)"
+            )
+    return {k: v for k, v in d.items() if k not in RETIRED}
 
 
 def train_command(cfg: dict[str, Any]) -> str:

@@ -72,9 +72,11 @@ class _FeedForwardStep(nn.Module):
 
 def code_version() -> str:
     """Package version plus the git commit of the tree (``+dirty`` when modified), if known."""
-    try:
-        from mardpg_nav import __version__ as ver
-    except Exception:  # pragma: no cover - package always present in this repo
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:  # the installed distribution's version (not the CLI package: train sits below it)
+        ver = version("mardpg-nav")
+    except PackageNotFoundError:  # pragma: no cover - a source tree that was never installed
         ver = "unknown"
     root = Path(__file__).resolve().parent.parent
     try:

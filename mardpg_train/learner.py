@@ -17,14 +17,11 @@ One update on a batch of windows:
 
 Stabilisers (``TrainConfig``, measured reasons in docs/TRAINING.md): ``n_step`` targets
 (:func:`n_step_target`), ``action_reg`` (penalty on the pre-tanh actor output against
-saturation), TD3's ``policy_delay`` and ``target_noise``, and the optional demonstration
-guidance ``bc_weight``: the actor loss adds ``bc · |mu(h_t) - expert_t|^2`` with a decaying
-weight. With ``expert="gap"`` the scripted ray-gap expert (:mod:`mardpg_sim.baselines.gap`), a
-function of the observation alone, labels every replayed observation at update time; with
-``expert="oracle"`` (the privileged planner, :mod:`mardpg_sim.baselines.oracle`) or
-``expert="memplan"`` (the planner on each UAV's remembered hits,
-:mod:`mardpg_sim.baselines.memplan`) the collector labelled each visited state and the label comes from the replay (both DAgger-style: the
-states are the learner's own).
+saturation), TD3's ``policy_delay`` and ``target_noise``, and the demonstration guidance
+the shipped models were trained with: ``bc_weight`` adds ``bc · |mu(h_t) - gap(o_t)|^2`` to
+the actor loss with a linearly decaying weight, where ``gap`` is the scripted ray-gap
+expert (:mod:`mardpg_sim.baselines.gap`), a function of the observation alone that labels
+every replayed observation at update time (DAgger-style: the states are the learner's own).
 """
 
 from __future__ import annotations
@@ -95,7 +92,6 @@ class Learner:
             cfg.recurrent,
             cfg.conv_channels,
             cfg.enc_dim,
-            cfg.actor_base,
         )
         self.critic = Critic(
             spec,
@@ -112,10 +108,10 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
-        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0, "bc_kept": 0.0,
+        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0,
                              "pre_tanh_abs": 0.0, "action_saturated": 0.0}  # fmt: skip
         self._expert = None
-        if cfg.guided and not cfg.stored_labels:
+        if cfg.guided:
             from mardpg_sim.baselines.gap import GapPolicy
 
             self._expert = GapPolicy(spec)
@@ -173,7 +169,7 @@ class Learner:
         stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
         if self.n_updates % cfg.policy_delay == 0:
             u_pi, _ = self.actors(batch.obs[:, :w], state, pre=True)
-            a_pi = self.actors.compose(batch.obs[:, :w], u_pi)
+            a_pi = torch.tanh(u_pi)
             self.critic.requires_grad_(False)
             q_pi = self.critic.q_policy(z.detach(), batch.act, a_pi)
             self.critic.requires_grad_(True)
@@ -181,22 +177,10 @@ class Learner:
             if cfg.action_reg > 0:  # keeps the pre-tanh output out of the flat tails of tanh
                 actor_loss = actor_loss + cfg.action_reg * _masked_mean((u_pi**2).mean(-1), valid)
             bc_w = self.bc_weight()
-            bc_loss, bc_kept = torch.zeros(()), 0.0
-            if bc_w > 0:
-                if cfg.stored_labels:
-                    if batch.expert is None:
-                        raise ValueError(f"expert={cfg.expert}: the batch carries no stored expert labels")
-                    a_exp = batch.expert
-                else:
-                    a_exp = self.expert_labels(batch.obs[:, :w])
-                keep = valid
-                if cfg.bc_q_filter:  # only where Q rates the expert's action above the actor's
-                    with torch.no_grad():
-                        q_exp = self.critic.q_policy(z.detach(), batch.act, a_exp)
-                        keep = valid * (q_exp > q_pi.detach()).float()
-                bc_kept = float(keep.sum() / valid.sum().clamp_min(1.0))
-                sq = ((a_pi - a_exp) ** 2).sum(-1)
-                bc_loss = (sq * keep).sum() / valid.sum().clamp_min(1.0)
+            bc_loss = torch.zeros(())
+            if bc_w > 0:  # demonstration guidance: the gap expert's action on the same obs
+                a_exp = self.expert_labels(batch.obs[:, :w])
+                bc_loss = _masked_mean(((a_pi - a_exp) ** 2).sum(-1), valid)
                 actor_loss = actor_loss + bc_w * bc_loss
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
@@ -209,7 +193,6 @@ class Learner:
                     "actor_loss": float(actor_loss.detach()),
                     "bc_loss": float(bc_loss.detach()),
                     "bc_weight": float(bc_w),
-                    "bc_kept": bc_kept,
                     "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
                     "action_saturated": float(
                         _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)
@@ -251,4 +234,5 @@ class Learner:
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.rng.bit_generator.state = d["rng"]
         self.n_updates = int(d["n_updates"])
-        self._actor_stats = dict(d.get("actor_stats", self._actor_stats))
+        saved = d.get("actor_stats", {})  # a checkpoint may log stats of retired options
+        self._actor_stats = {k: saved.get(k, v) for k, v in self._actor_stats.items()}

@@ -17,8 +17,6 @@ from torch import nn
 
 from mardpg_sim.spec import DEFAULT_SPEC, Spec
 
-from .config import ACTOR_BASES
-
 
 class ObsEncoder(nn.Module):
     """obs (..., obs_dim) -> features (..., out_dim). Works on any leading shape."""
@@ -45,81 +43,6 @@ class ObsEncoder(nn.Module):
         return torch.cat([f_rays, f_att, f_goal], dim=-1).reshape(*lead, self.out_dim)
 
 
-class GapBase(nn.Module):
-    """The ray-gap baseline (:func:`mardpg_sim.baselines.gap.expert_actions`) as torch ops.
-
-    obs (..., obs_dim) -> action (..., 2), computed in float64 like the numpy original and
-    exportable to ONNX, so a residual actor (``base="gap"``) carries its base controller
-    inside its ``.onnx`` file. No parameters: the learner cannot change it.
-    """
-
-    def __init__(self, spec: Spec = DEFAULT_SPEC):
-        super().__init__()
-        from mardpg_sim.baselines.gap import GapPolicy
-
-        g = GapPolicy(spec)
-        self.spec = spec
-        self.clear_m, self.min_free_m = g.clear_m, g.min_free_m
-        self.goal_weight, self.margin = g.goal_weight, g.margin
-        self.register_buffer("yaw", torch.as_tensor(g._yaw, dtype=torch.float64), persistent=False)
-        self.register_buffer("pitch", torch.as_tensor(g._pitch, dtype=torch.float64),
-                             persistent=False)  # fmt: skip
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        s = self.spec
-        rows, cols = s.grid_shape
-        lead = obs.shape[:-1]
-        o = obs.reshape(-1, obs.shape[-1]).double()
-        pi = torch.pi
-        climb = o[:, 1] * pi
-        rng = o[:, 2 : 2 + s.n_rays].reshape(-1, rows, cols) * s.range_max_m
-        dist = o[:, -3] * s.goal_dist_scale_m
-        bearing = o[:, -2] * pi
-        goal_pitch = o[:, -1] * pi + climb
-        pad = nn.functional.pad(rng.unsqueeze(1), (1, 1, 1, 1), mode="replicate").squeeze(1)
-        nb = torch.minimum(torch.minimum(pad[:, 1:-1, :-2], pad[:, 1:-1, 2:]),
-                           torch.minimum(pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]))  # fmt: skip
-        free = torch.minimum(rng, nb + self.margin)
-        yaw, pitch = self.yaw, self.pitch
-        gp, gb = goal_pitch[:, None, None], bearing[:, None, None]
-        cosang = (torch.sin(pitch)[None, :, None] * torch.sin(gp)
-                  + torch.cos(pitch)[None, :, None] * torch.cos(gp) * torch.cos(yaw[None, None, :] - gb))  # fmt: skip
-        ang = torch.acos(cosang.clamp(-1.0, 1.0).float()).double()  # onnxruntime: float Acos only
-        score = free / s.range_max_m - self.goal_weight * ang / pi
-        ok = free >= self.min_free_m
-        score = torch.where(ok, score, -10.0 + free / s.range_max_m)
-        best = score.reshape(score.shape[0], -1).argmax(dim=1)
-        tgt_yaw = yaw[best % cols]
-        tgt_pitch = pitch[torch.div(best, cols, rounding_mode="floor")]
-        in_fov = bearing.abs() <= yaw[-1]
-        cj = (yaw[None, :] < bearing[:, None]).sum(dim=1).clamp(1, cols - 1)  # searchsorted
-        ri = (pitch[None, :] - goal_pitch[:, None]).abs().argmin(dim=1)
-        flat = free.reshape(free.shape[0], -1)
-        bracket = torch.minimum(flat.gather(1, (ri * cols + cj - 1)[:, None]),
-                                flat.gather(1, (ri * cols + cj)[:, None]))[:, 0]  # fmt: skip
-        straight = in_fov & (bracket >= torch.clamp(dist, max=self.clear_m))
-        side = torch.where(bearing > 0, cols - 1, 0)
-        side_free = free[:, rows // 2, :].gather(1, side[:, None])[:, 0]
-        go_goal = straight | (~in_fov & (side_free >= self.min_free_m))
-        tgt_yaw = torch.where(go_goal, bearing, tgt_yaw)
-        tgt_pitch = torch.where(go_goal, goal_pitch, tgt_pitch)
-        a = torch.stack([tgt_yaw, tgt_pitch - climb], dim=-1) / s.max_steer_rad
-        return a.clamp(-1.0, 1.0).to(obs.dtype).reshape(*lead, 2)
-
-
-def compose_action(base: nn.Module | None, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Action from the head's pre-tanh output ``u``: ``tanh(u)``, or with a base controller
-    ``clip(base(obs) + tanh(u), -1, 1)`` (residual policy; the clip passes gradients straight
-    through, so the residual still learns where the sum saturates)."""
-    r = torch.tanh(u)
-    if base is None:
-        return r
-    with torch.no_grad():
-        b = base(obs)
-    a = b + r
-    return a + (a.clamp(-1.0, 1.0) - a).detach()
-
-
 class Actor(nn.Module):
     """Deterministic policy a = μ(h). Recurrent (LSTM) or feed-forward (MLP core).
 
@@ -134,13 +57,9 @@ class Actor(nn.Module):
         hidden_size: int = 64,
         recurrent: bool = True,
         encoder: ObsEncoder | None = None,
-        base: str = "none",
     ):
         super().__init__()
-        if base not in ACTOR_BASES:
-            raise ValueError(f"unknown actor base {base!r}; expected one of {ACTOR_BASES}")
         self.spec = spec
-        self.base = GapBase(spec) if base == "gap" else None
         self.recurrent = recurrent
         self.hidden_size = hidden_size
         self.encoder = encoder if encoder is not None else ObsEncoder(spec)
@@ -168,8 +87,8 @@ class Actor(nn.Module):
         state: tuple[torch.Tensor, torch.Tensor] | None = None,
         pre: bool = False,
     ):
-        """``pre=True`` returns the head output before the tanh (the learner penalises it);
-        the action is :func:`compose_action` of it (plus the base controller, if any)."""
+        """``pre=True`` returns the head output ``u`` before the tanh (the learner penalises it);
+        the action is ``tanh(u)``."""
         feat = self.encoder(obs)
         if self.recurrent:
             if state is None:
@@ -178,7 +97,7 @@ class Actor(nn.Module):
         else:
             out = self.core(feat)
         u = self.head(out)
-        return (u if pre else compose_action(self.base, obs, u)), state
+        return (u if pre else torch.tanh(u)), state
 
     def step(self, obs: torch.Tensor, h: torch.Tensor | None = None, c: torch.Tensor | None = None):
         state = None if (h is None or not self.recurrent) else (h, c)
@@ -207,7 +126,6 @@ class ActorGroup(nn.Module):
         recurrent: bool = True,
         conv_channels: int = 8,
         enc_dim: int = 8,
-        base: str = "none",
     ):
         super().__init__()
         if sharing not in ("lower", "full", "none"):
@@ -220,15 +138,9 @@ class ActorGroup(nn.Module):
         k = 1 if sharing == "full" else n_agents
         shared = ObsEncoder(spec, conv_channels, enc_dim) if sharing == "lower" else None
         self.actors = nn.ModuleList(
-            Actor(spec, hidden_size, recurrent, shared or ObsEncoder(spec, conv_channels, enc_dim),
-                  base)
+            Actor(spec, hidden_size, recurrent, shared or ObsEncoder(spec, conv_channels, enc_dim))
             for _ in range(k)
-        )  # fmt: skip
-        self.base = self.actors[0].base
-
-    def compose(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Actions (..., n, 2) from pre-tanh outputs ``u`` of :meth:`forward` with ``pre=True``."""
-        return compose_action(self.base, obs, u)
+        )
 
     @property
     def k(self) -> int:

@@ -30,7 +30,6 @@ class Episode(NamedTuple):
     active: np.ndarray  # (L, n) bool, the agent was flying before step t (valid transition)
     h: np.ndarray | None  # (L, n, H) actor LSTM state before step t (None: feed-forward)
     c: np.ndarray | None
-    expert: np.ndarray | None = None  # (L, n, 2) stored expert action at obs[t] (--expert memplan|oracle)
 
 
 class Batch(NamedTuple):
@@ -46,7 +45,6 @@ class Batch(NamedTuple):
     loss_mask: torch.Tensor  # (B, W) float 1 = trained step (0 = burn-in)
     h0: torch.Tensor | None  # (B, n, H) stored actor state at the window start
     c0: torch.Tensor | None
-    expert: torch.Tensor | None = None  # (B, W, n, 2) stored expert actions (None: not stored)
 
 
 class EpisodeReplay:
@@ -60,7 +58,6 @@ class EpisodeReplay:
         obs_dim: int,
         act_dim: int = 2,
         hidden_size: int = 0,
-        expert: bool = False,
     ):
         if capacity_steps < max_steps:
             raise ValueError(f"replay capacity {capacity_steps} < one episode ({max_steps})")
@@ -75,8 +72,6 @@ class EpisodeReplay:
         # float16 halves the largest arrays; the state only seeds the burn-in
         self.h = np.zeros((s, t, n, hidden_size), np.float16) if hidden_size else None
         self.c = np.zeros((s, t, n, hidden_size), np.float16) if hidden_size else None
-        # expert labels stored at collection time (privileged expert, see TrainConfig.expert)
-        self.expert = np.zeros((s, t, n, act_dim), np.float32) if expert else None
         self.length = np.zeros(s, np.int64)
         self.ptr = 0
         self.size = 0
@@ -111,11 +106,6 @@ class EpisodeReplay:
             self.c[i, :length] = ep.c
             self.h[i, length:] = 0.0
             self.c[i, length:] = 0.0
-        if self.expert is not None:
-            if ep.expert is None or ep.expert.shape != (length, self.n_agents, self.act_dim):
-                raise ValueError("this replay stores expert labels: the episode has none")
-            self.expert[i, :length] = ep.expert
-            self.expert[i, length:] = 0.0
         self.length[i] = length
         self.ptr = (i + 1) % self.n_slots
         self.size = min(self.size + 1, self.n_slots)
@@ -154,16 +144,13 @@ class EpisodeReplay:
         def f(x: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
-        expert = None
-        if self.expert is not None:
-            expert = f(self.expert[e1, t_act] * in_ep[:, :w, None, None])
         return Batch(
             f(obs), f(act), f(prev), f(rew * valid), f(term), f(valid), f(next_active),
-            f(loss_mask), h0, c0, expert,
+            f(loss_mask), h0, c0,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ persistence
-    _ARRAYS = ("obs", "act", "rew", "term", "active", "h", "c", "expert", "length")
+    _ARRAYS = ("obs", "act", "rew", "term", "active", "h", "c", "length")
 
     def save(self, path: str) -> None:
         """Write the filled slots to ``path`` (.npz) atomically (temp file + rename)."""

@@ -100,7 +100,7 @@ class Trainer:
         self.learner = Learner(cfg, spec)
         hs = cfg.actor_hidden if cfg.recurrent else 0
         self.replay = EpisodeReplay(cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim,
-                                    spec.act_dim, hs, expert=cfg.stored_labels)  # fmt: skip
+                                    spec.act_dim, hs)  # fmt: skip
         self.env_steps = 0
         self.episodes = 0
         self.wall_s = 0.0

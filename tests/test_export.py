@@ -158,17 +158,3 @@ def test_cli_export_untrained(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "export", "--checkpoint", str(tmp_path / "nope.pt"),
                         "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "error:" in r.stderr
-
-
-def test_parity_residual_actor_with_the_gap_base_inside(tmp_path):
-    """actor_base='gap': the base controller is part of the graph; ONNX = torch over an episode."""
-    with torch.random.fork_rng():
-        torch.manual_seed(2)
-        actor = Actor(DEFAULT_SPEC, hidden_size=16, recurrent=True, base="gap").eval()
-    with torch.no_grad():
-        actor.head[-1].weight.mul_(30.0)  # a residual big enough to matter
-    path = export_actor(actor, tmp_path / "r.onnx", agent_index=0, metrics=None, **KW)
-    obs = _episode_obs(np.random.default_rng(1), 120, 3)
-    ref = _torch_episode(actor, obs)
-    assert np.max(np.abs(_onnx_episode(path, obs) - ref)) <= 1e-5
-    assert np.abs(ref).max() <= 1.0 and np.mean(np.abs(ref) == 1.0) > 0.05  # clipped sums occur

@@ -1,4 +1,4 @@
-"""Privileged planner (the stored-label expert): cost-to-go, avoidance, and its labels in training."""
+"""Privileged planner (a reference, not deployable): cost-to-go, avoidance, passability."""
 
 from __future__ import annotations
 
@@ -74,43 +74,6 @@ def test_oracle_needs_the_simulator():
         OraclePolicy().act(np.zeros((1, 30)))
 
 
-@pytest.mark.parametrize("expert", ["oracle", "memplan"])
-def test_collector_stores_the_expert_labels_of_the_visited_states(expert):
-    """--expert oracle|memplan: each stored label equals the planner's action at that state,
-    found by replaying the episode's actions in a fresh simulator."""
-    from mardpg_train.collect import CollectorCore
-    from mardpg_train.config import TrainConfig
-    from mardpg_train.replay import EpisodeReplay
-
-    cfg = TrainConfig(uavs=2, density=0.1, max_steps=40, n_envs=1, n_workers=0, actor_hidden=8,
-                      critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=400)  # fmt: skip
-    sc = cfg.sim_config()
-    core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
-    try:
-        eps, _, _ = core.collect(45, 0.3, None)
-    finally:
-        core.close()
-    ep = eps[0]
-    assert ep.expert is not None and ep.expert.shape == ep.act.shape
-    sim, orc = MultiUAVSim(sc), make_baseline(expert, spec=sc.spec)
-    try:
-        obs = sim.reset(core.seed_of(0, episode=0))
-        orc.reset(sim)
-        for t in range(len(ep.act)):
-            want = orc.act(obs, sim) * ep.active[t][:, None]
-            np.testing.assert_allclose(ep.expert[t], want, atol=1e-6)
-            obs, *_ = sim.step(ep.act[t].astype(np.float64))
-    finally:
-        sim.close()
-    assert np.abs(ep.expert - ep.act).max() > 0.1  # labels are the expert's, not the actions
-    rp = EpisodeReplay(400, 40, 2, sc.spec.obs_dim, 2, 8, expert=True)
-    rp.add(ep)
-    b = rp.sample(4, 6, 2, np.random.default_rng(0))
-    assert b.expert is not None and b.expert.shape == b.act.shape
-    with pytest.raises(ValueError, match="expert labels"):
-        rp.add(ep._replace(expert=None))
-
-
 def test_oracle_avoids_a_corner_outside_the_field_of_view_that_gap_turns_into():
     from mardpg_sim.baselines.gap import GapPolicy
 
@@ -142,103 +105,6 @@ def test_oracle_avoids_a_corner_outside_the_field_of_view_that_gap_turns_into():
         assert sim.outcome[0] == ARRIVED
     finally:
         sim.close()
-
-
-def test_learner_trains_on_the_stored_labels():
-    import torch
-
-    from mardpg_train.config import TrainConfig
-    from mardpg_train.learner import Learner
-    from mardpg_train.replay import Episode, EpisodeReplay
-
-    cfg = TrainConfig(uavs=2, actor_hidden=8, critic_hidden=8, batch_size=4, window=6, burn_in=2,
-                      max_steps=20, buffer_capacity=200, bc_weight=3.0, expert="oracle")  # fmt: skip
-    rng = np.random.default_rng(0)
-    rp = EpisodeReplay(200, 20, 2, 30, 2, 8, expert=True)
-    for _ in range(3):
-        L = 15
-        rp.add(Episode(rng.random((L + 1, 2, 30), dtype=np.float32),
-                       rng.uniform(-1, 1, (L, 2, 2)).astype(np.float32),
-                       rng.normal(size=(L, 2)).astype(np.float32), np.zeros((L, 2), bool),
-                       np.ones((L, 2), bool), np.zeros((L, 2, 8), np.float32),
-                       np.zeros((L, 2, 8), np.float32),
-                       rng.uniform(-1, 1, (L, 2, 2)).astype(np.float32)))  # fmt: skip
-    ln = Learner(cfg)
-    b = rp.sample(4, 6, 2, ln.rng)
-    with torch.no_grad():
-        a_pi, _ = ln.actors(b.obs[:, : b.act.shape[1]], (b.h0, b.c0))
-        valid = b.valid * b.loss_mask.unsqueeze(-1)
-        want = float((((a_pi - b.expert) ** 2).sum(-1) * valid).sum() / valid.sum())
-    assert ln.update(b)["bc_loss"] == pytest.approx(want, rel=1e-5)
-    with pytest.raises(ValueError, match="stored expert labels"):
-        ln.update(b._replace(expert=None))
-
-
-def test_shield_labels_are_the_shielded_clean_actor_action():
-    """--expert shield: each label is memplan's shield applied to the actor's own action without
-    the exploration noise (its proposal where it passes, memplan's choice where it vetoes)."""
-    import torch
-
-    from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
-    from mardpg_train.collect import CollectorCore
-    from mardpg_train.config import TrainConfig
-
-    cfg = TrainConfig(uavs=2, density=0.2, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
-                      critic_hidden=8, bc_weight=1.0, expert="shield", buffer_capacity=600)  # fmt: skip
-    sc = cfg.sim_config()
-    core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
-    try:
-        eps, _, _ = core.collect(65, 0.3, None)
-        ep = eps[0]
-        sim, shield = MultiUAVSim(sc), MemoryPlannerPolicy(sc.spec, **SHIELD_PLANNER)
-        obs = sim.reset(core.seed_of(0, episode=0))
-        shield.reset(sim)
-        st, vetoed = None, 0
-        for t in range(len(ep.act)):
-            with torch.inference_mode():
-                a, st = core.policy.step(torch.from_numpy(obs[None].astype(np.float32)), st)
-            clean = a.numpy()[0].astype(np.float64)
-            want, veto = shield.shield(clean, obs, sim.pos, sim.goal, sim.active,
-                                       sim.world.bounds_m, sc.arrival_radius_m)  # fmt: skip
-            vetoed += int(veto.sum())
-            np.testing.assert_allclose(ep.expert[t], want * ep.active[t][:, None], atol=1e-5)
-            obs, *_ = sim.step(ep.act[t].astype(np.float64))
-        sim.close()
-    finally:
-        core.close()
-    assert vetoed > 0  # the shield did intervene: labels are not just the actor's actions
-    assert np.abs(ep.expert - ep.act).max() > 0.1  # nor the noisy flown actions
-
-
-@pytest.mark.parametrize("expert", ["oracle", "memplan", "shield"])
-def test_expert_labels_survive_a_collector_resume(expert):
-    """A collector restored mid-episode (seed reset + replayed actions) labels the next states
-    exactly as the uninterrupted one (the planner's memory is restored too: the oracle's last
-    position, memplan's remembered hits and trail)."""
-    from mardpg_train.collect import CollectorCore
-    from mardpg_train.config import TrainConfig
-
-    cfg = TrainConfig(uavs=3, density=0.1, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
-                      critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=600)  # fmt: skip
-    sc = cfg.sim_config()
-    a = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
-    b = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
-    try:
-        actor = {k: v.clone() for k, v in a.policy.state_dict().items()}
-        a.collect(7, 0.3, actor)
-        assert b.load_state_dict(a.state_dict())
-        for attr in ("prev_pos",) if expert == "oracle" else ("_hits", "_valid", "_trail"):
-            np.testing.assert_array_equal(
-                getattr(b.labellers[0], attr), getattr(a.labellers[0], attr)
-            )
-        a.collect(5, 0.3, actor)
-        b.collect(5, 0.3, actor)
-        la, lb = np.stack(a.bufs[0]["exp"]), np.stack(b.bufs[0]["exp"])
-        assert la.shape == (12, 3, 2)
-        np.testing.assert_array_equal(la, lb)
-    finally:
-        a.close()
-        b.close()
 
 
 def test_eval_cli_knows_the_oracle():

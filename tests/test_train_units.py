@@ -328,56 +328,20 @@ def test_bc_weight_decays_and_pulls_the_actor_to_the_expert():
     assert Learner(_cfg()).bc_weight() == 0.0  # off by default: the paper's MARDPG
 
 
-def test_bc_q_filter_keeps_only_where_the_expert_rates_higher():
-    cfg = _cfg(bc_weight=5.0, bc_q_filter=True)
-    rp = _replay(cfg, np.random.default_rng(2))
-    ln = Learner(cfg)
-    b = rp.sample(8, 6, 3, ln.rng)
-    with torch.no_grad():  # the fraction the filter must keep, computed independently
-        w = b.act.shape[1]
-        z = ln.critic.trunk(b.obs[:, :w], b.prev_act[:, :w])
-        a_pi, _ = ln.actors(b.obs[:, :w], (b.h0, b.c0))
-        q_pi = ln.critic.q_policy(z, b.act, a_pi)
-        q_exp = ln.critic.q_policy(z, b.act, ln.expert_labels(b.obs[:, :w]))
-        valid = b.valid * b.loss_mask.unsqueeze(-1)
-        want = float(((q_exp > q_pi).float() * valid).sum() / valid.sum())
-    out = ln.update(b)
-    assert out["bc_kept"] == pytest.approx(want, abs=1e-6) and 0.0 < want < 1.0
+def test_retired_options_load_at_their_old_default_and_are_refused_otherwise():
+    """Configs and checkpoints of older builds name options that left the product (the stored-
+    label experts, the gap base under the actor, the Q-filter): at their old defaults they are
+    dropped; set to anything else, loading stops with one sentence naming the option."""
+    from mardpg_train.checkpoint import build_group
+    from mardpg_train.config import RETIRED
 
-
-def test_gap_base_in_torch_equals_the_numpy_gap_and_the_residual_starts_at_it():
-    """actor_base='gap': the torch copy of the ray-gap baseline matches the numpy one on real
-    observations; an untrained residual actor flies (almost) gap; gradients reach the head
-    even where the summed action is clipped (straight-through)."""
-    pytest.importorskip("pybullet")
-    from mardpg_sim.baselines.gap import GapPolicy
-    from mardpg_sim.core import MultiUAVSim, SimConfig
-    from mardpg_train.networks import GapBase, compose_action
-
-    sim = MultiUAVSim(SimConfig(scene="pillars", density=0.2, n_uavs=5))
-    gap, rng, seen = GapPolicy(), np.random.default_rng(0), []
-    try:
-        for s in range(2):
-            obs = sim.reset(s)
-            while not sim.all_done:
-                seen.append(obs.copy())
-                a = np.clip(gap.act(obs) + rng.normal(0, 0.3, (5, 2)), -1, 1)
-                obs, *_ = sim.step(a * sim.active[:, None])
-    finally:
-        sim.close()
-    o = np.concatenate(seen).astype(np.float32)
-    got = GapBase()(torch.from_numpy(o)).numpy()
-    np.testing.assert_allclose(got, gap.act(o.astype(np.float64)), atol=1e-5)
-    torch.manual_seed(0)
-    actor = Actor(DEFAULT_SPEC, 16, True, base="gap")
-    with torch.no_grad():
-        a, _, _ = actor.step(torch.from_numpy(o[:64]))
-    assert np.abs(a.numpy() - gap.act(o[:64].astype(np.float64))).max() < 0.05
-    u = torch.full((4, 2), 0.5, requires_grad=True)
-    x = torch.from_numpy(o[:4])
-    compose_action(GapBase(), x, u).sum().backward()
-    assert torch.all(u.grad > 0)  # tanh'(0.5) > 0 even where base + residual > 1
-    with pytest.raises(ValueError, match="actor base"):
-        Actor(DEFAULT_SPEC, 16, True, base="pid")
-    with pytest.raises(ValueError, match="actor_base"):
-        _cfg(actor_base="pid").validate()
+    old = dict(_cfg().to_dict(), **RETIRED)
+    assert TrainConfig.from_dict(old) == TrainConfig.from_dict(_cfg().to_dict())
+    for name, value in (("expert", "oracle"), ("actor_base", "gap"), ("bc_q_filter", True)):
+        with pytest.raises(ValueError, match=f"sets {name}=.*retired"):
+            TrainConfig.from_dict(dict(old, **{name: value}))
+    meta = {"spec_json": DEFAULT_SPEC.to_json(), "n_agents": 2, "sharing": "lower",
+            "hidden_size": 8, "recurrent": True, "conv_channels": 2, "enc_dim": 2}  # fmt: skip
+    assert build_group(dict(meta, actor_base="none")).k == 2
+    with pytest.raises(ValueError, match="checkpoint sets actor_base='gap'"):
+        build_group(dict(meta, actor_base="gap"))

@@ -4,8 +4,8 @@
 ``orca3d``: ORCA-3D through the real RVO2-3D library (``jt-pyrvo23d``), see :mod:`.orca`.
 ``gap``: a reactive ray-gap planner on the actors' own observation, see :mod:`.gap`; also
 the scripted expert of demonstration-guided training (``mardpg train --bc-weight``).
-``oracle``: a privileged planner on the true map (not deployable), see :mod:`.oracle`; the
-stored-label expert of ``mardpg train --expert oracle`` and an upper reference.
+``oracle``: a privileged planner on the true map (not deployable), see :mod:`.oracle`; an
+upper reference ("can these worlds be flown at all?").
 ``memplan``: motion primitives against the UAV's own remembered ray hits (deployable: own
 sensing, own position, no map), see :mod:`.memplan`.
 """

@@ -1,8 +1,8 @@
 """Privileged planner: short-horizon motion primitives on the true map + a geodesic cost-to-go.
 
 Not a deployable controller — it reads the simulator's exact obstacle geometry and the other
-UAVs' positions — but the teacher of demonstration-guided training (``mardpg train
---expert oracle``, labels stored at collection time) and an upper reference in ``mardpg eval``.
+UAVs' positions — but an upper reference in ``mardpg eval``: it answers whether the worlds
+can be flown at all.
 
 Per episode (:meth:`OraclePolicy.reset`): a coarse voxel grid of the world marks the cells whose
 centre clears every obstacle by ``free_clear_m``; a 26-neighbour wavefront gives every cell its
