@@ -5,7 +5,7 @@ Behind the same interface as :class:`deploy.policy.OnnxPolicy` (``spec``, ``recu
 step's local position and goal (world frame x east, y north, z up, m; from
 ``LOCAL_POSITION_NED``) with the observation. numpy only, like the rest of ``deploy/``.
 
-* ``mardpg fly --model memplan``: :class:`~mardpg_sim.baselines.memplan.MemoryPlannerPolicy`
+* ``mardpg fly --model memplan``: :class:`~mardpg_core.planner.MemoryPlannerPolicy`
   flies the UAV from its own rangefinder readings, position, goal and the geofence.
 * ``mardpg fly --model onnx_models/mardpg --shield``: the ONNX actor proposes, memplan checks the
   proposal against its remembered hits and flies its own choice where the proposal fails.
@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mardpg_sim.baselines.memplan import SHIELD_PLANNER, MemoryPlannerPolicy
-from mardpg_sim.frames import ned_to_sim
-from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_core.frames import ned_to_sim
+from mardpg_core.planner import SHIELD_PLANNER, MemoryPlannerPolicy
+from mardpg_core.spec import DEFAULT_SPEC
 
 PLANNER_NAMES = ("memplan",)
 

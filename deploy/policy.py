@@ -6,7 +6,7 @@ file ``i % k``). The observation/action spec is read from the files' metadata an
 checked against the caller's spec: a model trained on another sensor layout,
 range or speed is refused with one clear ValueError.
 
-Depends on numpy and onnxruntime only (plus the pure-numpy ``mardpg_sim.spec``).
+Depends on numpy and onnxruntime only (plus the pure-numpy ``mardpg_core.spec``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from mardpg_sim.spec import Spec
+from mardpg_core.spec import Spec
 
 
 def _session(path: Path) -> ort.InferenceSession:

@@ -35,6 +35,7 @@ import numpy as np
 from deploy import mavlink_io as mio
 from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
 from hil.mock_autopilot import MockVehicle
+from mardpg_core.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ned_to_heading
 from mardpg_sim.core import (
     EVENT_COLLIDED,
     EVENT_NONE,
@@ -42,7 +43,6 @@ from mardpg_sim.core import (
     MultiUAVSim,
     SimConfig,
 )
-from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ned_to_heading
 from mardpg_sim.metrics import EpisodeRecord
 
 

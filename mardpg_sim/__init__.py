@@ -1,12 +1,13 @@
 """mardpg_sim: PyBullet multi-UAV worlds, rangefinders, kinematics, reward and the PettingZoo env.
 
-Importing the package does not import pybullet: ``mardpg_sim.spec`` and
-``mardpg_sim.frames`` are pure numpy so the onboard runtime can use them.
+Importing the package does not import pybullet. The spec, frames, motion primitives and the
+memplan planner/shield it evaluates live one layer down, in :mod:`mardpg_core`, which the
+onboard runtime (``deploy/``) imports too.
 """
 
 from __future__ import annotations
 
-from .spec import DEFAULT_SPEC, Spec, build_observation
+from mardpg_core.spec import DEFAULT_SPEC, Spec, build_observation
 
 __all__ = ["DEFAULT_SPEC", "Spec", "build_observation", "make_env", "SCENES"]
 

@@ -8,8 +8,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from mardpg_core.spec import DEFAULT_SPEC, Spec
+
 from .core import EVENT_NAMES, EVENT_TRAPPED, MultiUAVSim, RewardConfig, SimConfig
-from .spec import DEFAULT_SPEC, Spec
 
 
 class MultiUAVEnv(ParallelEnv):

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from mardpg_sim.spec import Spec
+from mardpg_core.spec import Spec
 
 from .config import drop_retired
 from .networks import ActorGroup

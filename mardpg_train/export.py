@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mardpg_sim.spec import Spec
+from mardpg_core.spec import Spec
 
 OPSET = 17
 FORMAT_VERSION = 1
@@ -307,39 +307,3 @@ def export_actors(
                        training=training, notes=notes)  # fmt: skip
     _atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
     return paths
-
-
-class GoalSeekingActor(nn.Module):
-    """A crafted, untrained "actor" that steers straight at the goal (plumbing tests, HIL demos).
-
-    Action = clip(gain · bearing / max_steer, gain · elevation / max_steer) from obs[-2:], so in
-    free space it flies a straight line to the goal; it ignores the rangefinders. With
-    ``nan_below_m`` the action is NaN whenever the centre ray reads less than that many metres
-    (a fault-injection model). ``recurrent=True`` exports it like an LSTM actor (the state
-    passes through unchanged); ``recurrent=False`` like a feed-forward one (no state inputs).
-    """
-
-    def __init__(
-        self,
-        spec: Spec,
-        nan_below_m: float | None = None,
-        hidden_size: int = 4,
-        recurrent: bool = True,
-        gain: float = 1.0,
-    ):
-        super().__init__()
-        self.spec = spec
-        self.recurrent = recurrent
-        self.hidden_size = hidden_size if recurrent else 0
-        self.gain = float(gain * torch.pi / spec.max_steer_rad)
-        self.centre = 2 + spec.n_rays // 2
-        self.nan_below = None if nan_below_m is None else nan_below_m / spec.range_max_m
-
-    def step(self, obs: torch.Tensor, h: torch.Tensor | None = None, c: torch.Tensor | None = None):
-        a = torch.clamp(obs[:, -2:] * self.gain, -1.0, 1.0)
-        if self.nan_below is not None:
-            close = obs[:, self.centre : self.centre + 1] < self.nan_below
-            a = a + torch.where(close, torch.full_like(a, float("nan")), torch.zeros_like(a))
-        if not self.recurrent:
-            return a, h, c
-        return a, h + 0.0, c + 0.0

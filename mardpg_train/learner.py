@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mardpg_sim.spec import DEFAULT_SPEC, Spec
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 from .config import TrainConfig
 from .networks import ActorGroup, Critic

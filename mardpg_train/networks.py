@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from mardpg_sim.spec import DEFAULT_SPEC, Spec
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 
 class ObsEncoder(nn.Module):

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mardpg_sim.spec import DEFAULT_SPEC, Spec
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector

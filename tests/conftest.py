@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import pytest
 
-from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_core.spec import DEFAULT_SPEC
 
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     torch = pytest.importorskip("torch")  # noqa: F841 - export needs torch; the runtime does not
-    from mardpg_train.export import GoalSeekingActor, export_actor
+    from fixture_models import GoalSeekingActor
+
+    from mardpg_train.export import export_actor
 
     d = tmp_path_factory.mktemp("models")
     kw = dict(

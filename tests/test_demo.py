@@ -28,7 +28,7 @@ def _free_port_block(n: int) -> int:
 
 
 def test_demo_flies_a_model_through_hil(tmp_path, capsys):
-    from hil.models import export_goal_seeker
+    from fixture_models import export_goal_seeker
 
     model = export_goal_seeker(tmp_path / "actor.onnx")
     out = tmp_path / "out"
@@ -44,7 +44,7 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
 
 
 def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
-    from hil.models import export_goal_seeker
+    from fixture_models import export_goal_seeker
 
     model = export_goal_seeker(tmp_path / "actor.onnx")
     out = tmp_path / "out"

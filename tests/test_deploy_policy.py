@@ -13,8 +13,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from deploy import mavlink_io as mio  # noqa: E402
 from deploy.sensors import SensorState  # noqa: E402
-from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+from mardpg_core.frames import ray_quaternions_frd  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -22,7 +22,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from deploy import mavlink_io as mio  # noqa: E402
 from hil.mock_autopilot import MockThread  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC, Spec  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = DEFAULT_SPEC.speed_m_s

@@ -151,8 +151,8 @@ def test_bad_input_is_one_clear_line(argv, needle, capsys):
 
 
 def test_policy_with_another_spec_is_rejected(tmp_path, monkeypatch, capsys):
+    from mardpg_core.spec import Spec
     from mardpg_nav.commands import eval as ev
-    from mardpg_sim.spec import Spec
 
     class Other(GreedyPolicy):
         def __init__(self):

@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
 from deploy.policy import OnnxPolicy  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC, Spec  # noqa: E402
 from mardpg_train.export import OPSET, export_actor, export_actors  # noqa: E402
 from mardpg_train.networks import Actor  # noqa: E402
 

@@ -7,11 +7,11 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 from mardpg_sim.baselines import GapPolicy, GreedyPolicy, make_baseline  # noqa: E402
 from mardpg_sim.core import SimConfig  # noqa: E402
 from mardpg_sim.evaluation import eval_seeds, evaluate, evaluate_records  # noqa: E402
 from mardpg_sim.metrics import ARRIVED, COLLIDED  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
 
 
 def _wall_config():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
-from mardpg_sim.spec import step_kinematics
+from mardpg_core.spec import step_kinematics
 
 pytest.importorskip("pybullet")
 

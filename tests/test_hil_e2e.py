@@ -30,7 +30,7 @@ def _port(offset: int) -> int:
 
 @pytest.fixture(scope="module")
 def goal_seeker(tmp_path_factory) -> str:
-    from hil.models import export_goal_seeker
+    from fixture_models import export_goal_seeker
 
     return str(export_goal_seeker(tmp_path_factory.mktemp("gs") / "actor.onnx"))
 
@@ -39,7 +39,7 @@ def goal_seeker(tmp_path_factory) -> str:
 def lstm_actor(tmp_path_factory) -> str:
     import torch
 
-    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_core.spec import DEFAULT_SPEC
     from mardpg_train.export import export_actors
     from mardpg_train.networks import Actor
 

@@ -7,8 +7,8 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from mardpg_core.planner import MemoryPlannerPolicy  # noqa: E402
 from mardpg_sim.baselines import make_baseline  # noqa: E402
-from mardpg_sim.baselines.memplan import MemoryPlannerPolicy  # noqa: E402
 from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
 from mardpg_sim.evaluation import eval_seeds, evaluate  # noqa: E402
 

@@ -18,8 +18,8 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 
 from deploy import mavlink_io as mio  # noqa: E402
 from hil.mock_autopilot import MockVehicle  # noqa: E402
-from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+from mardpg_core.frames import ray_quaternions_frd  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -8,13 +8,13 @@ import pytest
 pytest.importorskip("rvo23d")
 pytest.importorskip("pybullet")
 
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 from mardpg_sim.baselines.orca import Orca3DPolicy, steer_towards  # noqa: E402
 from mardpg_sim.baselines.surface_points import SurfacePoints  # noqa: E402
 from mardpg_sim.core import SimConfig  # noqa: E402
 from mardpg_sim.evaluation import evaluate_records  # noqa: E402
 from mardpg_sim.geometry import obstacle_sdf  # noqa: E402
 from mardpg_sim.metrics import ARRIVED, COLLIDED  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
 
 
 def _random_obstacles(rng):

@@ -15,15 +15,15 @@ pytest.importorskip("onnxruntime")
 
 from deploy.planner import OnboardPlanner, load_runtime_policy, parse_geofence  # noqa: E402
 from deploy.policy import OnnxPolicy  # noqa: E402
-from mardpg_sim.baselines.greedy import GreedyPolicy  # noqa: E402
-from mardpg_sim.baselines.memplan import (  # noqa: E402
+from mardpg_core.frames import sim_to_ned  # noqa: E402
+from mardpg_core.planner import (  # noqa: E402
     SHIELD_PLANNER,
     MemoryPlannerPolicy,
     ShieldedPolicy,
 )
+from mardpg_sim.baselines.greedy import GreedyPolicy  # noqa: E402
 from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
 from mardpg_sim.evaluation import evaluate_records  # noqa: E402
-from mardpg_sim.frames import sim_to_ned  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 SHIPPED = REPO / "onnx_models" / "mardpg"
@@ -253,8 +253,9 @@ def test_geofence_and_model_arguments_are_checked():
 )
 def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, offset):
     """memplan alone, and the shield round a goal seeker that would fly into the wall."""
+    from fixture_models import export_goal_seeker
+
     from hil.launcher import HilConfig, run_hil
-    from hil.models import export_goal_seeker
 
     w = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
     wi = int(w[2:]) if w.startswith("gw") and w[2:].isdigit() else 0

@@ -13,7 +13,7 @@ pytest.importorskip("onnxruntime")
 torch = pytest.importorskip("torch")
 
 from deploy.policy import OnnxPolicy, model_files  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "onnx_models"

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
+from mardpg_core.spec import DEFAULT_SPEC, add_range_noise, build_observation, step_kinematics
 from mardpg_sim import make_env
 from mardpg_sim.collector import ProcVecSim, VecSim
 from mardpg_sim.core import (
@@ -18,7 +19,6 @@ from mardpg_sim.core import (
     RewardConfig,
     SimConfig,
 )
-from mardpg_sim.spec import DEFAULT_SPEC, add_range_noise, build_observation, step_kinematics
 from mardpg_sim.world import SCENES
 
 SPEC = DEFAULT_SPEC
@@ -158,7 +158,7 @@ def test_observation_builder_rejects_bad_input():
 
 
 def test_observation_builder_imports_without_pybullet():
-    code = ("import sys, mardpg_sim, mardpg_sim.spec, mardpg_sim.frames;"
+    code = ("import sys, mardpg_sim, mardpg_core.spec, mardpg_core.frames;"
             "print('pybullet' in sys.modules, 'torch' in sys.modules)")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]

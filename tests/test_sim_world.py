@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
+from mardpg_core.spec import DEFAULT_SPEC
 from mardpg_sim.core import MultiUAVSim, SimConfig
-from mardpg_sim.spec import DEFAULT_SPEC
 from mardpg_sim.world import SCENES, World
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_core.spec import DEFAULT_SPEC
 from mardpg_train.config import TrainConfig
 from mardpg_train.learner import Learner
 from mardpg_train.networks import Actor, ActorGroup, Critic

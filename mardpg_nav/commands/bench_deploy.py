@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
 
     from deploy import mavlink_io as mio
     from hil.mock_autopilot import MockThread
-    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_core.spec import DEFAULT_SPEC
 
     if args.n < 1 or args.rate <= 0 or args.seconds <= 0:
         raise ValueError("--n, --rate and --seconds must be positive")

@@ -22,8 +22,8 @@ def configure(p: argparse.ArgumentParser) -> None:
 def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dict:
     import numpy as np
 
+    from mardpg_core.spec import ray_directions_world
     from mardpg_sim.core import MultiUAVSim, SimConfig
-    from mardpg_sim.spec import ray_directions_world
 
     # A long time limit and UAVs that circle in place keep every agent flying: steady-state load.
     sim = MultiUAVSim(SimConfig(scene=scene, density=density, n_uavs=n, max_steps=10**9))

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import torch
 
-    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_core.spec import DEFAULT_SPEC
     from mardpg_train.collect import Collector
     from mardpg_train.config import ALGOS, TrainConfig
     from mardpg_train.learner import Learner

@@ -77,9 +77,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def make_policy(kind: str, path: str | None = None, shield: bool = False):
     """Build a policy from its picklable description (runs inside worker processes).
 
-    ``shield``: fly it under memplan's safety shield (:class:`~mardpg_sim.baselines.memplan.ShieldedPolicy`)."""
+    ``shield``: fly it under memplan's safety shield (:class:`~mardpg_core.planner.ShieldedPolicy`)."""
     if shield:
-        from mardpg_sim.baselines.memplan import ShieldedPolicy
+        from mardpg_core.planner import ShieldedPolicy
 
         return ShieldedPolicy(make_policy(kind, path))
     if kind in BASELINE_NAMES:
@@ -238,6 +238,7 @@ def run(args) -> int:
 def evaluate_cli(args, names: list[str]) -> int:
     import functools
 
+    from mardpg_core.spec import DEFAULT_SPEC
     from mardpg_sim.evaluation import (
         Condition,
         check_policy_spec,
@@ -246,7 +247,6 @@ def evaluate_cli(args, names: list[str]) -> int:
         run_sweep,
         sweep_meta,
     )
-    from mardpg_sim.spec import DEFAULT_SPEC
     from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
 
     factories = {}

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from mardpg_sim.spec import DEFAULT_SPEC
+    from mardpg_core.spec import DEFAULT_SPEC
     from mardpg_train.export import export_actors
 
     metrics = None

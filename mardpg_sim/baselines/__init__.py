@@ -7,7 +7,8 @@ the scripted expert of demonstration-guided training (``mardpg train --bc-weight
 ``oracle``: a privileged planner on the true map (not deployable), see :mod:`.oracle`; an
 upper reference ("can these worlds be flown at all?").
 ``memplan``: motion primitives against the UAV's own remembered ray hits (deployable: own
-sensing, own position, no map), see :mod:`.memplan`.
+sensing, own position, no map), see :mod:`mardpg_core.planner` (it flies on the aircraft too,
+so it lives in the bottom layer).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def make_baseline(name: str, **kwargs):
     if name == "gap":
         return GapPolicy(**kwargs)
     if name == "memplan":
-        from .memplan import MemoryPlannerPolicy
+        from mardpg_core.planner import MemoryPlannerPolicy
 
         return MemoryPlannerPolicy(**kwargs)
     if name == "oracle":

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..spec import DEFAULT_SPEC, Spec
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 
 class GapPolicy:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..spec import DEFAULT_SPEC, Spec
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 
 class GreedyPolicy:

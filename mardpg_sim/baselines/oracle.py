@@ -22,9 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from mardpg_core.primitives import primitive_grid, primitive_outcomes, rollout_primitives
+from mardpg_core.spec import DEFAULT_SPEC, Spec
+
 from ..passability import free_grid
-from ..primitives import primitive_grid, primitive_outcomes, rollout_primitives
-from ..spec import DEFAULT_SPEC, Spec
 
 __all__ = [
     "OraclePolicy",

@@ -46,7 +46,8 @@ import zlib
 
 import numpy as np
 
-from ..spec import DEFAULT_SPEC, Spec, wrap_angle
+from mardpg_core.spec import DEFAULT_SPEC, Spec, wrap_angle
+
 from .surface_points import SurfacePoints
 
 

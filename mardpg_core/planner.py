@@ -1,7 +1,7 @@
-"""Sensed-memory planner: motion primitives checked against the UAV's own remembered ray hits.
+"""memplan and the safety shield: motion primitives checked against the UAV's own ray hits.
 
-A deployable local planner (unlike :mod:`.oracle`): each UAV uses only what it could have on
-board — its own rangefinder readings (from the observation, noise included), its heading and
+A deployable local planner (unlike :mod:`mardpg_sim.baselines.oracle`): each UAV uses only what
+it could have on board — its own rangefinder readings (from the observation, noise included), its heading and
 climb (observation), its position (the autopilot's local position estimate) and its goal, plus
 the world box as a geofence. It knows nothing of the map or the other UAVs beyond what its
 rays have hit.
@@ -12,7 +12,7 @@ Per step, per flying UAV:
    last ``memory_steps`` steps (a point cloud of what it has seen; other UAVs show up in it
    as they are hit);
 2. the oracle's ``n_yaw × len(pitch_deg)`` primitives are rolled out ``horizon`` steps with
-   equation (1) (:func:`mardpg_sim.primitives.rollout_primitives`); a primitive is safe when every point
+   equation (1) (:func:`.primitives.rollout_primitives`); a primitive is safe when every point
    keeps ``margin_m`` + R from every remembered hit and stays in the world box, or reaches
    the goal first;
 3. space never hit counts as free, but a point outside the current fan's view costs
@@ -43,8 +43,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..primitives import in_box, primitive_grid, primitive_outcomes, rollout_primitives
-from ..spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
+from .primitives import in_box, primitive_grid, primitive_outcomes, rollout_primitives
+from .spec import DEFAULT_SPEC, Spec, ray_directions_world, step_kinematics
 
 SHIELD_PLANNER = {"seen_frac": 0.75, "seen_voxel_m": 1.5, "noise_band": 3.0}
 """memplan's settings as the safety shield (:class:`ShieldedPolicy`, ``mardpg fly --shield``):
