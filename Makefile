@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 TORCH_PIN := torch==2.13.0
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install demo test test-unit test-integration test-all lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -25,8 +25,15 @@ demo: install
 lint: install
 	$(BIN)/ruff check .
 
+# Test tiers (tests/conftest.py): unit, integration (subprocesses, UDP, wall clock), slow.
 test: install lint
-	$(BIN)/python -m pytest -n 2 tests
+	$(BIN)/python -m pytest -n 2 -m "(unit or integration) and not slow" tests
+
+test-unit: install
+	$(BIN)/python -m pytest -n 2 -m "unit and not slow" tests
+
+test-integration: install
+	$(BIN)/python -m pytest -n 2 -m "integration and not slow" tests
 
 test-all: install
 	$(BIN)/python -m pytest -n 2 -m "" tests

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -19,6 +20,7 @@ from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.integration
 def test_deploy_imports_neither_torch_nor_pybullet():
     code = (
         "import pkgutil, importlib, sys, deploy\n"
@@ -99,6 +101,7 @@ def test_sensor_layout_checked():
     assert s.layout_error is None and s.ignored_ids == {30}
 
 
+@pytest.mark.integration
 def test_fly_bad_input_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
                         "--goal", "1,2"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip

@@ -59,6 +59,7 @@ def test_seed_scheme_is_disjoint_from_training_seeds():
         eval_seeds(0, 0)
 
 
+@pytest.mark.integration
 def test_same_seed_same_metrics_however_the_work_is_split():
     pols = {
         "greedy": functools.partial(make_policy, "greedy"),
@@ -90,6 +91,7 @@ def test_same_seed_same_metrics_however_the_work_is_split():
     assert "vs" not in o["greedy"]
 
 
+@pytest.mark.integration
 def test_local_and_ray_sweeps_agree():
     pytest.importorskip("ray")
     pols = {"greedy": functools.partial(make_policy, "greedy")}

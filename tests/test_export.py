@@ -142,6 +142,7 @@ def test_spec_mismatch_refused(tmp_path):
         OnnxPolicy(tmp_path / "bad.onnx")
 
 
+@pytest.mark.integration
 def test_cli_export_untrained(tmp_path):
     out = tmp_path / "m"
     r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "export", "--untrained", "--algo", "mardpg",

@@ -131,6 +131,7 @@ def test_the_contract_check_fails_on_a_planted_upward_import(tmp_path):
     assert ("hil.bad", "mardpg_nav.cli") in upward
 
 
+@pytest.mark.integration
 def test_the_onboard_layers_import_without_torch_or_pybullet():
     """What the aircraft installs (mardpg_core, deploy) runs without the training stack."""
     import subprocess

@@ -39,6 +39,7 @@ def _wall_world(n=1):
                      max_steps=300)  # fmt: skip
 
 
+@pytest.mark.integration
 def test_deploy_planner_imports_without_pybullet():
     code = "import sys, deploy.planner, deploy.runtime; print('pybullet' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
@@ -248,6 +249,7 @@ def test_geofence_and_model_arguments_are_checked():
     assert sh.metadata["planner"] == "memplan-shield" and sh.recurrent
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     "model,shield,offset", [("memplan", False, 400), ("goal_seeker", True, 420)]
 )

@@ -157,6 +157,7 @@ def test_observation_builder_rejects_bad_input():
         build_observation(**{**ok, "ranges_m": np.full((1, 25), 11.0)})
 
 
+@pytest.mark.integration
 def test_observation_builder_imports_without_pybullet():
     code = ("import sys, mardpg_sim, mardpg_core.spec, mardpg_core.frames;"
             "print('pybullet' in sys.modules, 'torch' in sys.modules)")  # fmt: skip
@@ -219,6 +220,7 @@ def test_env_deterministic_per_seed():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.integration
 def test_vec_and_process_collectors_agree():
     cfg = SimConfig(scene="pillars", density=0.1, n_uavs=3, max_steps=25)
     v = VecSim(cfg, 3, seed=0)
