@@ -4,6 +4,7 @@ import json
 import socket
 
 import pytest
+from pngcheck import assert_colours, pixels_of, read_png
 
 from mardpg_nav.cli import main
 
@@ -40,7 +41,8 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
     report = json.loads((out / "demo.json").read_text())
     assert report["overall"]["success_rate"] == pytest.approx(1.0)  # free space: both arrive
     assert report["hil"]["runtime_ticks"] > 0
-    assert (out / "demo_trajectories.png").stat().st_size > 10_000
+    img = read_png(out / "demo_trajectories.png", (12, 5.5))
+    assert pixels_of(img, "tab:green") > 200  # both paths drawn as arrived, not just the legend
 
 
 def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
@@ -67,7 +69,8 @@ def test_demo_without_model_runs_the_baselines(tmp_path, capsys):
     assert rc == 0
     table = capsys.readouterr().out
     assert "greedy" in table and "orca3d" in table
-    assert (out / "demo_trajectories.png").stat().st_size > 10_000
+    img = read_png(out / "demo_trajectories.png", (12, 5.5))
+    assert_colours(img, ["tab:blue", "gold", "0.75"])  # starts, goals, pillars
 
 
 def test_demo_rejects_a_bad_model_path(tmp_path, capsys):

@@ -1,4 +1,4 @@
-"""Plots are produced headless and are non-empty PNGs."""
+"""Plots are produced headless; each PNG is decoded and its size and content checked."""
 
 from __future__ import annotations
 
@@ -8,16 +8,15 @@ import pytest
 pytest.importorskip("matplotlib")
 pytest.importorskip("pybullet")
 
+from pngcheck import assert_colours, pixels_of, read_png  # noqa: E402
+
 from mardpg_sim import plots  # noqa: E402
 from mardpg_sim.baselines import GreedyPolicy  # noqa: E402
 from mardpg_sim.core import SimConfig  # noqa: E402
 from mardpg_sim.evaluation import eval_seeds, evaluate_records  # noqa: E402
+from mardpg_sim.metrics import ARRIVED, COLLIDED, TRAPPED  # noqa: E402
 
-PNG = b"\x89PNG"
-
-
-def _is_png(path) -> bool:
-    return path.exists() and path.stat().st_size > 5000 and path.read_bytes()[:4] == PNG
+LEGEND_LINE_PX = 84  # pixels of one outcome's line in the trajectory legend (measured)
 
 
 @pytest.mark.parametrize("scene", ["pillars", "rings", "forest"])
@@ -25,7 +24,14 @@ def test_trajectory_plot(tmp_path, scene):
     cfg = SimConfig(scene=scene, density=0.1, n_uavs=3, max_steps=40)
     rec = evaluate_records(GreedyPolicy(), cfg, eval_seeds(0, 1), keep_trajectories=True)[0]
     assert rec.trajectory_m.shape == (int(rec.steps.max()) + 1, 3, 3)
-    assert _is_png(plots.plot_trajectories(rec, tmp_path / f"{scene}.png"))
+    img = read_png(plots.plot_trajectories(rec, tmp_path / f"{scene}.png"), (12, 5.5))
+    # each UAV's path in its outcome's colour: an outcome no UAV had is only in the legend
+    for k in (ARRIVED, COLLIDED, TRAPPED):
+        n = pixels_of(img, plots.OUTCOME_COLOURS[k])
+        assert (n > 2 * LEGEND_LINE_PX) == (k in rec.outcome), (k, n, rec.outcome)
+    assert_colours(img, ["tab:blue", "gold"])  # starts, goals
+    # the obstacles: filled footprints (pillars, trees) or drawn tubes (rings)
+    assert pixels_of(img, "0.75" if scene != "rings" else "0.45") > 5000
 
 
 def test_trajectory_plot_needs_a_trajectory(tmp_path):
@@ -41,7 +47,9 @@ def test_metrics_vs_density_plot(tmp_path):
         for d in (0.1, 0.3, 0.5):
             rows.append({"policy": pol, "scene": "pillars", "density": d, "success_rate": 1 - d,
                          "trapped_rate": d / 2, "collision_rate": d / 2, "path_efficiency": None if d == 0.5 else 0.8})  # fmt: skip
-    assert _is_png(plots.plot_metrics_vs_density({"conditions": rows}, tmp_path / "fig9.png"))
+    img = read_png(plots.plot_metrics_vs_density({"conditions": rows}, tmp_path / "fig9.png"),
+                   (10, 7.5))  # fmt: skip
+    assert_colours(img, ["C0"], min_pixels=500)  # one scene: every line in its colour
 
 
 def test_training_curves_from_csv_and_tensorboard(tmp_path):
@@ -70,7 +78,8 @@ def test_training_curves_from_csv_and_tensorboard(tmp_path):
         runs = [run, tb]
     else:
         runs = [run]
-    assert _is_png(plots.plot_training_curves(runs, tmp_path / "fig8.png"))
+    img = read_png(plots.plot_training_curves(runs, tmp_path / "fig8.png"), (8, 4.5))
+    assert_colours(img, [f"C{i}" for i in range(len(runs))], min_pixels=200)
     with pytest.raises(ValueError, match="no scalar"):
         plots.plot_training_curves([run], tmp_path / "none.png", tag_filter="nothing")
 
@@ -82,7 +91,8 @@ def test_eval_curves_from_eval_csv(tmp_path):
             "path_efficiency,mean_reward"]  # fmt: skip
     rows += [f"{60 * i},{i},{i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)]
     (run / "eval.csv").write_text("\n".join(rows) + "\n")
-    assert _is_png(plots.plot_eval_curves([run], tmp_path / "eval.png"))
+    img = read_png(plots.plot_eval_curves([run], tmp_path / "eval.png"), (8, 4.5))
+    assert_colours(img, ["C0"], min_pixels=200)
     with pytest.raises(ValueError, match="no eval.csv"):
         plots.plot_eval_curves([tmp_path / "missing"], tmp_path / "none.png")
 
@@ -115,6 +125,7 @@ def test_convergence_summary_and_fig10(tmp_path, capsys):
     assert cli_main(["eval", "--convergence", str(a), str(b), "--plot", str(tmp_path / "p")]) == 0
     out = capsys.readouterr().out
     assert "| a | mardpg | 2 | 1.000 | 3.0 / 30 / 300 | 10.0 |" in out
-    assert _is_png(tmp_path / "p" / "fig10.png")
+    img = read_png(tmp_path / "p" / "fig10.png", (7, 4.5))
+    assert_colours(img, ["C0"], min_pixels=200)
     with pytest.raises(ValueError, match="not a finished training run"):
         plots.convergence_summary(tmp_path / "missing")

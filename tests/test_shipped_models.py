@@ -1,5 +1,5 @@
 """The shipped models in onnx_models/: they load, match the spec, pass export parity against
-their training checkpoint, and still fly (a regression guard on a small fixed evaluation)."""
+their training checkpoint, and fly a small fixed evaluation exactly as when they shipped."""
 
 from __future__ import annotations
 
@@ -18,18 +18,14 @@ from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 ROOT = Path(__file__).resolve().parent.parent
 MODELS = ROOT / "onnx_models"
 SHIPPED = sorted(p.name for p in MODELS.iterdir() if p.is_dir() and any(p.glob("*.onnx")))
-# success floor of each model on the fixed evaluation below (measured value minus a margin;
-# the measured figures are in each MODEL_CARD.md and docs/RESULTS.md)
-FLOOR = (
-    json.loads((MODELS / "regression.json").read_text())
-    if (MODELS / "regression.json").exists()
-    else {}
-)
+# the pinned figures of each model on the fixed evaluation below (deterministic: the same
+# worlds, the same ONNX inference); the larger evaluations are in MODEL_CARD.md / RESULTS.md
+PINNED = json.loads((MODELS / "regression.json").read_text())
 
 
 def test_mardpg_is_shipped():
     assert "mardpg" in SHIPPED, f"onnx_models/mardpg/ has no ONNX actor (shipped: {SHIPPED})"
-    assert set(SHIPPED) <= set(FLOOR), "every shipped model needs a floor in regression.json"
+    assert set(SHIPPED) <= set(PINNED), "every shipped model needs its figures in regression.json"
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -69,14 +65,18 @@ def test_export_parity_with_the_training_checkpoint(name):
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_success_floor_on_a_fixed_evaluation(name):
+def test_pinned_figures_on_a_fixed_evaluation(name):
     pytest.importorskip("pybullet")
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import eval_seeds, evaluate
 
-    floor = FLOOR[name]
-    cfg = SimConfig(scene=floor["scene"], density=floor["density"], n_uavs=floor["uavs"])
-    res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(floor["seed"], floor["episodes"]))
-    assert res["success_rate"] >= floor["min_success"], (
-        f"{name}: success {res['success_rate']:.2f} < floor {floor['min_success']} on {floor}"
-    )
+    pin = PINNED[name]
+    cfg = SimConfig(scene=pin["scene"], density=pin["density"], n_uavs=pin["uavs"])
+    res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(pin["seed"], pin["episodes"]))
+    flights = pin["episodes"] * pin["uavs"]
+    want = pin["expected"]
+    got = {k: round(res[f"{r}_rate"] * flights) for k, r in
+           (("arrived", "success"), ("collided", "collision"), ("trapped", "trapped"))}  # fmt: skip
+    assert got == {k: want[k] for k in got}, f"{name} on {pin}"
+    assert res["path_efficiency"] == pytest.approx(want["path_efficiency"], rel=1e-9, abs=0)
+    assert res["mean_reward"] == pytest.approx(want["mean_reward"], rel=1e-9, abs=0)
