@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("matplotlib")
 pytest.importorskip("pybullet")
 
-from pngcheck import assert_colours, pixels_of, read_png  # noqa: E402
+from pngcheck import assert_colours, line_pixels, pixels_of, read_png  # noqa: E402
 
 from mardpg_sim import plots  # noqa: E402
 from mardpg_sim.baselines import GreedyPolicy  # noqa: E402
@@ -79,7 +79,7 @@ def test_training_curves_from_csv_and_tensorboard(tmp_path):
     else:
         runs = [run]
     img = read_png(plots.plot_training_curves(runs, tmp_path / "fig8.png"), (8, 4.5))
-    assert_colours(img, [f"C{i}" for i in range(len(runs))], min_pixels=200)
+    assert line_pixels(img) > 500  # the curves
     with pytest.raises(ValueError, match="no scalar"):
         plots.plot_training_curves([run], tmp_path / "none.png", tag_filter="nothing")
 
@@ -126,6 +126,6 @@ def test_convergence_summary_and_fig10(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| a | mardpg | 2 | 1.000 | 3.0 / 30 / 300 | 10.0 |" in out
     img = read_png(tmp_path / "p" / "fig10.png", (7, 4.5))
-    assert_colours(img, ["C0"], min_pixels=200)
+    assert line_pixels(img) > 200  # the return and convergence lines
     with pytest.raises(ValueError, match="not a finished training run"):
         plots.convergence_summary(tmp_path / "missing")

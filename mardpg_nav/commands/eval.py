@@ -39,7 +39,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--density", type=float, default=None, help="obstacle volume fraction in [0, 0.5]"
     )
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
-    c.add_argument("--noise", type=float, default=None, help="rangefinder noise σ, m")
+    c.add_argument("--range-sigma", "--noise", dest="noise", type=float, default=None,
+                   help="rangefinder noise σ, m (the name `mardpg fly` and `mardpg train` use too)")  # fmt: skip
     r = parser.add_argument_group("episodes and execution")
     r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
     r.add_argument("--seed", type=int, default=0,
@@ -157,7 +158,7 @@ def _validate(args) -> None:
     if args.uavs is not None and args.uavs < 1:
         raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
     if args.noise is not None and args.noise < 0:
-        raise ValueError(f"--noise must be >= 0, got {args.noise}")
+        raise ValueError(f"--range-sigma must be >= 0, got {args.noise}")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.ray is not None and args.workers is not None:

@@ -23,7 +23,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="pillars", help="pillars | cylinders | forest | rings | all")
     p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5]")
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
-    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+    p.add_argument("--range-sigma", "--noise", dest="noise", type=float, default=0.0, metavar="SIGMA",
                    help="Gaussian rangefinder noise sigma, m, on the bridge's readings (with --shield "
                         "the runtimes are told it: `mardpg fly --range-sigma`)")  # fmt: skip
     p.add_argument(

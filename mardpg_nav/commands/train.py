@@ -11,6 +11,10 @@ import dataclasses
 import json
 import sys
 
+# one flag name per concept across the commands: the rangefinder noise is --range-sigma in
+# eval, hil, fly and train (the config field keeps its saved name, noise_sigma)
+FLAG_ALIASES = {"noise_sigma": "--range-sigma"}
+
 
 def _fields():
     # the config module imports nothing heavy at top level (stdlib only)
@@ -27,7 +31,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] 
         if f.name in skip:
             continue
         default = getattr(defaults, f.name)
-        flag = "--" + f.name.replace("_", "-")
+        flags = ["--" + f.name.replace("_", "-")]
+        if f.name in FLAG_ALIASES:  # the name the other commands use goes first
+            flags.insert(0, FLAG_ALIASES[f.name])
         help_ = f"{help_of(f)} (default: {default!r})"
         kw: dict = {"dest": f.name, "default": argparse.SUPPRESS, "help": help_}
         if isinstance(default, bool):
@@ -37,7 +43,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] 
             if "choices" in f.metadata:
                 kw["choices"] = f.metadata["choices"]
             kw["metavar"] = f.name.upper() if "choices" not in f.metadata else None
-        parser.add_argument(flag, **kw)
+        parser.add_argument(*flags, **kw)
 
 
 def given(args: argparse.Namespace) -> dict:
