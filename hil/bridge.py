@@ -70,7 +70,12 @@ class BridgeConfig:
     setup_timeout_s: float = 30.0
     """Episode-clock s allowed for take-off/mode/arming before the episode starts anyway."""
     tau_s: float = 0.05
-    """Real-time mode: velocity lag of the mock vehicles, s."""
+    """Real-time mode: velocity lag of the mock vehicles, s (``response`` ideal)."""
+    response: str = "ideal"
+    """Vehicle response of the mock vehicles (:data:`mardpg_sim.vehicle.PRESETS`): ideal = the
+    lag-free eq. (1) vehicle in lock-step, ``tau_s`` lag in real time."""
+    physics_substeps: int = 10
+    """Lock-step with a non-ideal response: physics steps per tick (ideal: one, eq. (1) exactly)."""
 
 
 class Endpoint:
@@ -90,7 +95,7 @@ class Endpoint:
             stream_hz=1e-3 if cfg.lockstep else cfg.sensor_hz,  # lock-step: frames sent per tick by the bridge
             ranges_provider=lambda _v, i=i: bridge.sim.ranges_m[i], start_ned=start_ned,
             yaw_rad=float(heading_to_yaw_ned(sim.heading[i])), tau_s=0.0 if cfg.lockstep else cfg.tau_s,
-            offboard_timeout_s=cfg.offboard_timeout_s, clock=bridge.clock,
+            offboard_timeout_s=cfg.offboard_timeout_s, clock=bridge.clock, response=cfg.response,
         )  # fmt: skip
         self.veh.home_ned = np.array(
             [start_ned[0], start_ned[1], 0.0]
@@ -258,8 +263,10 @@ class Bridge:
                 for ep in self.endpoints:
                     if ep.faults is not None:
                         ep.faults.episode_t0 = now
+            n_sub = 1 if cfg.response == "ideal" else max(1, int(cfg.physics_substeps))
             for ep in self.endpoints:
-                ep.veh.step_physics(dt)
+                for _ in range(n_sub):
+                    ep.veh.step_physics(dt / n_sub)  # x / 1 == x: ideal stays eq. (1) exactly
             if tail > 0:
                 tail -= 1
             elif started:

@@ -65,6 +65,8 @@ class HilConfig:
     runtime_log_level: str = "WARNING"
     shield: bool = False
     """Fly the ONNX model under memplan's safety shield (``mardpg fly --shield``)."""
+    response: str = "ideal"
+    """Mock vehicle response (``mardpg_sim.vehicle.PRESETS``): ideal | px4 | arducopter | lag03."""
 
     @property
     def is_planner(self) -> bool:
@@ -79,6 +81,9 @@ class HilConfig:
             raise ValueError(
                 f"--base-port must leave room for {self.uavs} ports below 65536, got {self.base_port}"
             )
+        from mardpg_sim.vehicle import preset
+
+        preset(self.response)  # ValueError naming the choices
         if self.autopilot not in ("px4", "ardupilot"):
             raise ValueError(f"--autopilot must be px4 or ardupilot, got {self.autopilot!r}")
         if not (math.isfinite(self.sensor_hz) and 1.0 <= self.sensor_hz <= 200.0):
@@ -263,7 +268,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     bcfg = BridgeConfig(sim=sim_cfg, lockstep=not cfg.realtime, base_port=cfg.base_port,
                         sensor_hz=cfg.sensor_hz, autopilot=cfg.autopilot,
                         offboard_timeout_s=cfg.offboard_timeout_s, faults=cfg.faults,
-                        fault_seed=cfg.fault_seed)  # fmt: skip
+                        fault_seed=cfg.fault_seed, response=cfg.response)  # fmt: skip
     log_root = Path(cfg.log_dir)
     flight_dir = log_root / "flight_logs"
     old_term = _install_signal_handlers()
@@ -338,6 +343,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
             seeds=[int(s) for s in seeds],
             mode="realtime" if cfg.realtime else "lockstep",
             autopilot=cfg.autopilot,
+            response=cfg.response,
             faults=cfg.faults.as_dict(),
             fault_seed=cfg.fault_seed,
             sensor_hz=cfg.sensor_hz if cfg.realtime else 1 / spec.step_dt_s,

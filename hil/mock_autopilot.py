@@ -23,9 +23,13 @@ out-of-bounds reading of a driver with no quality) and 0 (unknown) on ArduPilot 
 drivers report max + 1 m); ``no_return_over_max=False`` sends ``max_distance`` instead.
 :func:`serve` runs any number of vehicles on their links in one thread.
 
-Motion: the velocity follows the setpoint with a first-order lag ``tau_s``, its
-norm limited to ``spec.speed_m_s``; yaw follows the yaw setpoint with the same lag;
-the ground is at D = 0 (home). Roll and pitch are reported level.
+Motion: :mod:`mardpg_sim.vehicle` moves the vehicle toward the setpoint (its norm limited
+to ``spec.speed_m_s``). ``response`` picks the vehicle: ``None`` / ``"ideal"`` is a
+first-order lag ``tau_s`` on velocity and yaw with no limits (roll and pitch reported
+level); ``"px4"``, ``"arducopter"`` (or any :class:`~mardpg_sim.vehicle.VehicleResponse`)
+add acceleration, climb/descent and yaw-rate limits with their own lags, and ATTITUDE
+then reports the tilt the acceleration needs. ATTITUDE yaw is always the vehicle's own
+yaw, never the commanded one. The ground is at D = 0 (home).
 """
 
 from __future__ import annotations
@@ -41,6 +45,14 @@ import numpy as np
 from deploy import mavlink_io as mio
 from mardpg_sim.frames import ray_quaternions_frd
 from mardpg_sim.spec import DEFAULT_SPEC, Spec, wrap_angle
+from mardpg_sim.vehicle import (
+    ResponseParams,
+    VehicleResponse,
+    first_order,
+    preset,
+    response_step,
+    tilt_rad,
+)
 
 log = logging.getLogger("mardpg.mock")
 
@@ -74,6 +86,7 @@ class MockVehicle:
         clock: Callable[[], float] = time.monotonic,
         no_return_over_max: bool = True,
         message_hz: dict[int, float] | None = None,
+        response: VehicleResponse | str | None = None,
     ):
         if personality not in ("px4", "ardupilot"):
             raise ValueError(f"personality must be 'px4' or 'ardupilot', got {personality!r}")
@@ -101,6 +114,12 @@ class MockVehicle:
         self.no_return_over_max = bool(no_return_over_max)
         self.outgoing_hook: OutgoingHook | None = None
         self.tau_s = tau_s
+        if isinstance(response, str):
+            response = None if response == "ideal" else preset(response)
+        self.response = response if response is not None else first_order(tau_s)
+        self._rp = ResponseParams(self.response)
+        self._report_tilt = not self.response.is_ideal
+        self.roll_rad = self.pitch_rad = 0.0
         self.offboard_timeout_s = offboard_timeout_s or (1.0 if self.px4 else 3.0)
         self.clock = clock
         self.t0 = clock()
@@ -413,8 +432,14 @@ class MockVehicle:
         speed = float(np.linalg.norm(v_t))
         if speed > self.spec.speed_m_s:
             v_t = v_t * (self.spec.speed_m_s / speed)
-        a = 1.0 - math.exp(-dt / self.tau_s) if self.tau_s > 0 else 1.0
-        self.vel_ned = self.vel_ned + a * (v_t - self.vel_ned)
+        old = self.yaw_rad
+        yaw_sp = math.nan if yaw_t is None else float(yaw_t)
+        rate_sp = math.nan if yaw_rate_t is None else float(yaw_rate_t)
+        vel, yaw, _rate, acc = response_step(
+            self._rp, self.vel_ned[None, :], np.array([old]), np.array([self.yaw_rate]),
+            v_t[None, :], np.array([yaw_sp]), dt, np.array([rate_sp]),
+        )  # fmt: skip
+        self.vel_ned = vel[0]
         if not self.armed:
             self.vel_ned[:] = 0.0
         self.pos_ned = self.pos_ned + self.vel_ned * dt
@@ -426,12 +451,11 @@ class MockVehicle:
         if self.armed and self.on_ground and self.custom_mode == self.land_mode:
             self.armed = False
             self._event("landed: DISARMED")
-        old = self.yaw_rad
-        if yaw_t is not None:
-            self.yaw_rad = float(wrap_angle(old + a * float(wrap_angle(yaw_t - old))))
-        elif yaw_rate_t is not None:
-            self.yaw_rad = float(wrap_angle(old + yaw_rate_t * dt))
+        self.yaw_rad = float(yaw[0])
         self.yaw_rate = float(wrap_angle(self.yaw_rad - old)) / dt
+        if self._report_tilt:
+            roll, pitch = tilt_rad(acc if self.armed else np.zeros((1, 3)), yaw, self._rp)
+            self.roll_rad, self.pitch_rad = float(roll[0]), float(pitch[0])
 
     # ------------------------------------------------------------------ outbound
     def tick(self, now: float | None = None) -> None:
@@ -470,7 +494,8 @@ class MockVehicle:
     def _send_pose(self, msg_id: int) -> None:
         tb = self._boot_ms()
         if msg_id == 30:
-            self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
+            self._send(self.mav.attitude_encode(tb, self.roll_rad, self.pitch_rad, self.yaw_rad,
+                                                0.0, 0.0, self.yaw_rate))  # fmt: skip
         else:
             p, v = self.pos_ned, self.vel_ned
             self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
@@ -577,13 +602,15 @@ def main(
     start_ned: Sequence[float] = (0.0, 0.0, 0.0),
     yaw_rad: float = 0.0,
     spec: Spec = DEFAULT_SPEC,
+    response: VehicleResponse | str | None = None,
 ) -> int:
     """The ``mardpg mock-autopilot`` process: one vehicle on one link until interrupted."""
     conn, veh = open_vehicle(link, sysid=sysid, ardupilot=ardupilot, signing_key=signing_key,
-                             stream_hz=stream_hz, start_ned=start_ned, yaw_rad=yaw_rad, spec=spec)  # fmt: skip
+                             stream_hz=stream_hz, start_ned=start_ned, yaw_rad=yaw_rad, spec=spec,
+                             response=response)  # fmt: skip
     log.info(
-        "mock %s autopilot sysid %d on %s (streams %.0f Hz, offboard timeout %.1f s)",
-        veh.personality, sysid, link, stream_hz, veh.offboard_timeout_s,
+        "mock %s autopilot sysid %d on %s (streams %.0f Hz, offboard timeout %.1f s, response %s)",
+        veh.personality, sysid, link, stream_hz, veh.offboard_timeout_s, veh.response.name,
     )  # fmt: skip
     try:
         serve([(conn, veh)], duration_s=duration_s)

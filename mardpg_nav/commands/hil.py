@@ -54,6 +54,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         default="px4",
         help="mock autopilot personality",
     )
+    p.add_argument("--response", default="ideal", choices=("ideal", "px4", "arducopter", "lag03"),
+                   help="mock vehicle response: ideal (eq. (1) in lock-step), px4 / arducopter (lags and "
+                        "limits from the autopilots' parameter defaults, docs/HIL.md), lag03 (0.3 s lag, 200 deg/s yaw)")  # fmt: skip
     p.add_argument(
         "--offboard-timeout",
         type=float,
@@ -104,11 +107,11 @@ def run(args: argparse.Namespace) -> int:
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
                     offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
-                    shield=args.shield, noise=args.noise)  # fmt: skip
+                    shield=args.shield, noise=args.noise, response=args.response)  # fmt: skip
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(
-        f"hil {rep['meta']['mode']}: {args.uavs} UAVs x {o['episodes']} episodes: success {o['success_rate']:.3f} "
+        f"hil {rep['meta']['mode']}{'' if args.response == 'ideal' else ' ' + args.response}: {args.uavs} UAVs x {o['episodes']} episodes: success {o['success_rate']:.3f} "
         f"collision {o['collision_rate']:.3f} trapped {o['trapped_rate']:.3f} | runtime missed periods "
         f"{h['runtime_missed_periods']}/{h['runtime_ticks']} | CPU {100 * h['cpu_util_of_machine']:.0f}% of "
         f"machine | wall {h['wall_s']:.1f} s"

@@ -16,6 +16,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="rate of ATTITUDE, LOCAL_POSITION_NED and the 25 DISTANCE_SENSOR messages, Hz")  # fmt: skip
     p.add_argument("--start", default="0,0,0", help="start position N,E,D in the local frame, m")
     p.add_argument("--yaw-deg", type=float, default=0.0, help="initial yaw, deg from north (NED)")
+    p.add_argument("--response", default="ideal", choices=("ideal", "px4", "arducopter", "lag03"),
+                   help="vehicle response: ideal (50 ms lag, no limits), px4 / arducopter (lags and limits "
+                        "from the autopilots' parameter defaults, docs/HIL.md), lag03 (0.3 s lag, 200 deg/s yaw)")  # fmt: skip
     p.add_argument("--signing-key", default=None,
                    help="file with the MAVLink 2 signing key (32 raw bytes or 64 hex digits); "
                         "unsigned traffic is then rejected")  # fmt: skip
@@ -61,4 +64,5 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration or None,
         start_ned=_triple(args.start, "--start"),
         yaw_rad=math.radians(args.yaw_deg),
+        response=args.response,
     )
