@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "train": ("bench_train", "learner updates/s and collector agent-steps/s"),
     "policy": ("bench_policy", "one UAV decision in onnxruntime vs torch, µs"),
     "deploy": ("bench_deploy", "sensor frame in -> setpoint out latency with N runtimes"),
+    "wall": ("bench_wall", "HIL flights at a wall across the path against a slow vehicle: wall touches"),
 }
 
 

@@ -15,6 +15,15 @@ by the PettingZoo env. Per step, for the agents still flying:
 
 Finished UAVs are removed from the world (their bodies parked out of reach): an
 arrived UAV lands, a collided one is down.
+
+Vehicle response (``SimConfig.response``, default ``"none"`` = equation (1) exactly): with a
+:mod:`mardpg_sim.vehicle` preset, or ``"random"`` (parameters drawn per episode and UAV from
+:data:`mardpg_sim.vehicle.RANDOM_RANGES`), step 1 becomes what an autopilot does with the
+runtime's setpoint. The action turns the vehicle's *measured* heading and flight-path climb
+(ϑ_cmd = ϑ + ρ, φ_cmd = clip(φ + τ)), the setpoint v·dir(ϑ_cmd, φ_cmd) with yaw ϑ_cmd reaches
+the vehicle ``latency_s`` after the decision, and the vehicle flies it through the response
+model for one decision period (``response_substeps`` steps; it starts hovering). Heading in
+the observation and the rays then follow the vehicle's actual yaw, climb its flight path.
 """
 
 from __future__ import annotations
@@ -31,8 +40,12 @@ from .spec import (
     build_observation,
     ray_directions_world,
     step_kinematics,
+    wrap_angle,
 )
+from .vehicle import RESPONSE_NAMES
 from .world import SCENES, World, WorldConfig, resolve_scene
+
+RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
 
 EVENT_NONE, EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED = 0, 1, 2, 3
 EVENT_NAMES = (None, "arrived", "collided", "trapped")
@@ -79,6 +92,13 @@ class SimConfig:
     """Custom world: obstacle dicts (with ``starts`` and ``goals``) instead of a generated one."""
     starts: tuple | None = None
     goals: tuple | None = None
+    response: str = "none"
+    """Vehicle response: none (equation (1)) | random (per episode and UAV) | a preset of
+    :data:`mardpg_sim.vehicle.PRESETS` (ideal, px4, arducopter, lag03)."""
+    action_latency_s: float = 0.0
+    """With a fixed preset: setpoint latency, s, in [0, step_dt_s] (random draws its own)."""
+    response_substeps: int = 5
+    """Physics steps of the response model per decision period."""
 
     def __post_init__(self) -> None:
         if self.scene not in SCENES + ("all", "custom"):
@@ -95,6 +115,15 @@ class SimConfig:
             self.goals is None
         ):
             raise ValueError("a custom world needs obstacles, starts and goals together")
+        if self.response not in RESPONSE_CHOICES:
+            raise ValueError(f"response must be one of {', '.join(RESPONSE_CHOICES)}, got {self.response!r}")
+        if not (np.isfinite(self.action_latency_s) and 0.0 <= self.action_latency_s <= self.spec.step_dt_s):
+            raise ValueError(
+                f"action_latency_s must be in [0, {self.spec.step_dt_s}] s (one decision period), "
+                f"got {self.action_latency_s!r}"
+            )
+        if not isinstance(self.response_substeps, (int, np.integer)) or self.response_substeps < 1:
+            raise ValueError(f"response_substeps must be an integer >= 1, got {self.response_substeps!r}")
         if self.starts is not None and len(self.starts) != self.n_uavs:
             raise ValueError(
                 f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}"
@@ -115,6 +144,7 @@ class MultiUAVSim:
         self._rng = np.random.default_rng(0)
         self._noise_rng = np.random.default_rng(0)
         self._fwd_ray = self._forward_ray_index()
+        self.response = None  # vehicle response parameters of the episode (SimConfig.response)
 
     def _forward_ray_index(self) -> int:
         s = self.spec
@@ -153,9 +183,62 @@ class MultiUAVSim:
         self.t = 0
         self.dist_goal = np.linalg.norm(self.goal - self.pos, axis=1)
         self.world.set_uav_positions(self.pos, self.active)
+        self._reset_response(seed)
         self._sense(self.active)
         self.obs = self._observe()
         return self.obs.copy()
+
+    def _reset_response(self, seed: int) -> None:
+        """Vehicle state and this episode's response parameters (``response`` != none)."""
+        cfg = self.config
+        self.response = None
+        if cfg.response == "none":
+            return
+        from .frames import heading_to_yaw_ned
+        from .vehicle import ResponseParams, preset
+
+        n = self.n_uavs
+        if cfg.response == "random":
+            # its own stream: the same worlds with and without randomised vehicles
+            self.response = ResponseParams.sample(np.random.default_rng([seed, 2]), n)
+        else:
+            self.response = ResponseParams(preset(cfg.response).replace(latency_s=cfg.action_latency_s), n)
+        self.vel_ned = np.zeros((n, 3))  # hovering at the start
+        self.yaw_ned = np.asarray(heading_to_yaw_ned(self.heading), dtype=np.float64).reshape(n)
+        self.yaw_rate = np.zeros(n)
+        self.sp_vel_ned = np.zeros((n, 3))
+        self.sp_yaw_ned = self.yaw_ned.copy()
+
+    def _respond(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One decision period through the vehicle response: (pos', heading', climb')."""
+        from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
+        from .spec import validate_action
+        from .vehicle import climb_rad, response_step
+
+        s, p = self.spec, self.response
+        a = validate_action(action)
+        h_cmd = wrap_angle(self.heading + a[:, 0] * s.max_steer_rad)
+        c_cmd = np.clip(self.climb + a[:, 1] * s.max_steer_rad, -s.max_climb_rad, s.max_climb_rad)
+        new_sp = velocity_ned(h_cmd, c_cmd, s.speed_m_s)
+        new_yaw_sp = np.asarray(heading_to_yaw_ned(h_cmd), dtype=np.float64)
+        k = int(self.config.response_substeps)
+        dt = s.step_dt_s / k
+        pos = self.pos.copy()
+        flying = self.active
+        for j in range(k):
+            late = (j * dt) < p.latency_s - 1e-12  # the new setpoint has not arrived yet
+            sp = np.where(late[:, None], self.sp_vel_ned, new_sp)
+            ysp = np.where(late, self.sp_yaw_ned, new_yaw_sp)
+            vel, yaw, rate, _acc = response_step(p, self.vel_ned, self.yaw_ned, self.yaw_rate, sp, ysp, dt)
+            self.vel_ned = np.where(flying[:, None], vel, self.vel_ned)
+            self.yaw_ned = np.where(flying, yaw, self.yaw_ned)
+            self.yaw_rate = np.where(flying, rate, self.yaw_rate)
+            pos = pos + np.where(flying[:, None], ned_to_sim(self.vel_ned) * dt, 0.0)
+        self.sp_vel_ned = np.where(flying[:, None], new_sp, self.sp_vel_ned)
+        self.sp_yaw_ned = np.where(flying, new_yaw_sp, self.sp_yaw_ned)
+        heading = np.asarray(yaw_ned_to_heading(self.yaw_ned), dtype=np.float64)
+        climb = np.where(np.linalg.norm(self.vel_ned, axis=1) > 1e-6, climb_rad(self.vel_ned), self.climb)
+        return pos, heading, climb
 
     @property
     def all_done(self) -> bool:
@@ -201,7 +284,10 @@ class MultiUAVSim:
         if a.shape != (self.n_uavs, 2):
             raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
         a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
-        new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
+        if self.response is None:
+            new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
+        else:
+            new_pos, new_h, new_c = self._respond(a)
         reward, event = self.advance(new_pos, new_h, new_c)
         return self.obs.copy(), reward, event, ~self.active
 

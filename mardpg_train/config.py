@@ -29,6 +29,8 @@ ACTOR_BASES = ("none", "gap")
 EXPERTS = ("gap", "memplan", "oracle", "shield")
 STORED_LABEL_EXPERTS = ("memplan", "oracle", "shield")
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
+# mardpg_sim.core.RESPONSE_CHOICES (stdlib-only module: repeated here, a test keeps them equal)
+RESPONSES = ("none", "random", "ideal", "px4", "arducopter", "lag03")
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:  # noqa: A002 - mirrors argparse
@@ -46,6 +48,14 @@ class TrainConfig:
     density: float = _f(0.2, "obstacle density (occupied volume fraction)")
     max_steps: int = _f(400, "episode time limit, steps (remaining agents become trapped)")
     noise_sigma: float = _f(0.0, "rangefinder noise sigma, m")
+    response: str = _f(
+        "none",
+        "vehicle response (docs/SIMULATOR.md): none = equation (1); random = lags, acceleration, "
+        "climb and yaw-rate limits and setpoint latency drawn per episode and UAV; or a fixed "
+        "preset (ideal, px4, arducopter, lag03)",
+        choices=RESPONSES,
+    )
+    action_latency_s: float = _f(0.0, "setpoint latency with a fixed response preset, s (<= 0.1)")
     arrival_bonus: float = _f(
         10.0, "terminal reward on arrival (RewardConfig extra, paper: none; see TRAINING.md)"
     )
@@ -229,6 +239,8 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.response not in RESPONSES:
+            raise ValueError(f"unknown response {self.response!r}; expected one of {list(RESPONSES)}")
         if self.collision_penalty > 0:
             raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")
         return self
@@ -262,6 +274,8 @@ class TrainConfig:
             noise_sigma=self.noise_sigma,
             max_steps=self.max_steps,
             reward=reward,
+            response=self.response,
+            action_latency_s=self.action_latency_s,
         )
 
 

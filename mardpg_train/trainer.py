@@ -175,7 +175,8 @@ class Trainer:
         cfg = self.cfg
         # paper reward for eval so mean_reward compares across runs with different extras
         sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, n_uavs=cfg.uavs,
-                            noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps, spec=self.spec)  # fmt: skip
+                            noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps, spec=self.spec,
+                            response=cfg.response, action_latency_s=cfg.action_latency_s)  # fmt: skip
         policy = TorchPolicy(list(self.learner.actors.actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():

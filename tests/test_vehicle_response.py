@@ -219,3 +219,144 @@ def test_mock_reports_the_vehicles_yaw_and_tilt_not_the_command():
     assert 0.5 < veh.vel_ned[1] < 2.0  # 0.3 s lag: about 28 % of 5 m/s after 0.1 s
     ideal = MockVehicle(mavlink.MAVLink(Wire(), srcSystem=1, srcComponent=1), clock=lambda: 0.0)
     assert ideal.response.is_ideal and ideal.response.vel_tau_s == 0.05
+
+
+# ---------------------------------------------------------------- the simulator option
+def _free_world(n=2):
+    starts = tuple((5.0 + 3 * i, 5.0, 5.0) for i in range(n))
+    goals = tuple((5.0 + 3 * i, 45.0, 5.0) for i in range(n))
+    return dict(scene="custom", obstacles=(), starts=starts, goals=goals, n_uavs=n, max_steps=60)
+
+
+def _fly(cfg, actions, seed=0):
+    from mardpg_sim.core import MultiUAVSim
+
+    sim = MultiUAVSim(cfg)
+    out = [sim.reset(seed)]
+    hs = [sim.heading.copy()]
+    for a in actions:
+        obs, *_ = sim.step(a)
+        out.append(obs)
+        hs.append(sim.heading.copy())
+        if sim.all_done:
+            break
+    pos = sim.pos.copy()
+    sim.close()
+    return np.array(out), np.array(hs), pos
+
+
+def test_sim_default_response_is_equation_1_bit_for_bit():
+    from mardpg_sim.core import SimConfig
+
+    rng = np.random.default_rng(0)
+    acts = [rng.uniform(-1, 1, size=(2, 2)) for _ in range(30)]
+    base = SimConfig(**_free_world())
+    o1, h1, p1 = _fly(base, acts)
+    o2, h2, p2 = _fly(base.replace(response="none"), acts)
+    assert np.array_equal(o1, o2) and np.array_equal(p1, p2)
+    # a lagging vehicle turns more slowly than it is told to: the heading trails eq. (1)
+    o3, h3, _ = _fly(base.replace(response="lag03"), [np.array([[1.0, 0.0], [1.0, 0.0]])] * 6)
+    o4, h4, _ = _fly(base, [np.array([[1.0, 0.0], [1.0, 0.0]])] * 6)
+    turned_lag = wrap_angle(h3[-1] - h3[0])
+    turned_eq1 = wrap_angle(h4[-1] - h4[0])
+    assert np.all(turned_lag > 0) and np.all(turned_lag < turned_eq1 - 0.1)
+    # the observation's heading is the vehicle's (measured) one
+    assert np.allclose(o3[-1][:, 0], wrap_angle(h3[-1]) / np.pi, atol=1e-6)
+
+
+def test_sim_response_starts_hovering_and_honours_latency():
+    from mardpg_sim.core import SimConfig
+
+    cfg = SimConfig(**_free_world(1), response="lag03", action_latency_s=0.1)
+    fwd = [np.zeros((1, 2))] * 3
+    from mardpg_sim.core import MultiUAVSim
+
+    sim = MultiUAVSim(cfg)
+    sim.reset(0)
+    y0 = sim.pos[0, 1]
+    sim.step(fwd[0])  # the first setpoint arrives 0.1 s late: the vehicle still hovers
+    assert sim.pos[0, 1] == pytest.approx(y0, abs=1e-12)
+    sim.step(fwd[1])
+    moved = sim.pos[0, 1] - y0
+    assert 0.0 < moved < 0.5 * 5.0 * 0.1  # lagging: well short of v·dt
+    sim.close()
+    with pytest.raises(ValueError, match="action_latency_s must be in"):
+        SimConfig(action_latency_s=0.5)
+    with pytest.raises(ValueError, match="response must be one of"):
+        SimConfig(response="jet")
+
+
+def test_sim_random_response_is_drawn_per_episode_from_the_seed():
+    from mardpg_sim.core import MultiUAVSim, SimConfig
+
+    cfg = SimConfig(**_free_world(3), response="random")
+    sim = MultiUAVSim(cfg)
+    sim.reset(5)
+    a = sim.response.vel_tau_s.copy()
+    sim.reset(6)
+    b = sim.response.vel_tau_s.copy()
+    sim.reset(5)
+    assert np.array_equal(a, sim.response.vel_tau_s) and not np.array_equal(a, b)
+    assert len(set(a.tolist())) == 3  # per UAV
+    sim.close()
+
+
+def test_train_config_response_choices_match_the_simulator():
+    from mardpg_sim.core import RESPONSE_CHOICES
+    from mardpg_sim.vehicle import RESPONSE_NAMES
+    from mardpg_train.config import RESPONSES, TrainConfig
+
+    assert RESPONSES == RESPONSE_CHOICES == ("none", "random") + RESPONSE_NAMES
+    sc = TrainConfig(response="random", action_latency_s=0.05).validate().sim_config()
+    assert sc.response == "random" and sc.action_latency_s == 0.05
+    with pytest.raises(ValueError, match="unknown response"):
+        TrainConfig(response="jet").validate()
+
+
+# ---------------------------------------------------------------- through the HIL chain
+def _hil_port(offset: int) -> int:
+    w = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    wi = int(w[2:]) if w.startswith("gw") and w[2:].isdigit() else 0
+    return 27000 + 100 * wi + offset
+
+
+def test_hil_lockstep_with_a_slow_vehicle_flies_its_response(tmp_path):
+    """A straight flight in free space: the px4 vehicle starts from a hover and lags, so it
+    takes longer than eq. (1); ideal stays eq. (1) (the same steps as the simulator)."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("torch")
+    from hil.launcher import HilConfig, run_hil
+    from hil.models import export_goal_seeker
+
+    model = str(export_goal_seeker(tmp_path / "gs.onnx"))
+    w = dict(obstacles=(), starts=((20.0, 20.0, 30.0),), goals=((20.0, 45.0, 30.0),), scene="custom")
+    steps = {}
+    for k, resp in enumerate(("ideal", "px4")):
+        rep = run_hil(HilConfig(model=model, uavs=1, density=0.0, base_port=_hil_port(k), response=resp,
+                                log_dir=str(tmp_path / resp), max_steps=200, **w))  # fmt: skip
+        assert rep["overall"]["success_rate"] == 1.0 and rep["meta"]["response"] == resp
+        steps[resp] = int(rep["_records"][0].steps[0])
+    assert steps["ideal"] == math.ceil((25.0 - 2.0) / 0.5)  # v·dt = 0.5 m per step to the 2 m radius
+    assert steps["px4"] > steps["ideal"]
+
+
+@pytest.mark.slow
+def test_bench_wall_counts_touches_from_the_flights(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    out = tmp_path / "wall.json"
+    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "bench", "wall", "--flights", "2",
+                        "--base-port", str(_hil_port(10)), "--log-dir", str(tmp_path / "logs"),
+                        "--json", str(out)], cwd=root, capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(out.read_text())
+    assert len(rep["flights"]) == 2 and rep["touched"] == sum(f["touched_wall"] for f in rep["flights"])
+    for f in rep["flights"]:
+        assert f["touched_wall"] == (f["outcome"] == "collided" and f["min_wall_clearance_m"] < 0.05)
+        assert f["max_heading_minus_yaw_deg"] is not None
+    assert f"wall touched in {rep['touched']}/2 flights" in r.stdout
