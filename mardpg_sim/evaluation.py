@@ -62,25 +62,31 @@ class Condition:
     uavs: int = 5
     noise: float = 0.0
     max_steps: int = 400
+    response: str = "none"
+    """Vehicle response of the simulator (``SimConfig.response``; none = equation (1))."""
 
     def sim_config(self, spec=None, **overrides):
         from .core import SimConfig
 
         kw = dict(scene=self.scene, density=float(self.density), n_uavs=int(self.uavs),
-                  noise_sigma=float(self.noise), max_steps=int(self.max_steps))  # fmt: skip
+                  noise_sigma=float(self.noise), max_steps=int(self.max_steps), response=self.response)  # fmt: skip
         if spec is not None:
             kw["spec"] = spec
         kw.update(overrides)
         return SimConfig(**kw)
 
     def as_dict(self, policy: str) -> dict:
-        return {"policy": policy, "scene": self.scene, "density": float(self.density),
-                "uavs": int(self.uavs), "noise": float(self.noise)}  # fmt: skip
+        d = {"policy": policy, "scene": self.scene, "density": float(self.density),
+             "uavs": int(self.uavs), "noise": float(self.noise)}  # fmt: skip
+        if self.response != "none":
+            d["response"] = self.response
+        return d
 
     @classmethod
     def from_sim_config(cls, config) -> Condition:
         return cls(scene=config.scene, density=float(config.density), uavs=int(config.n_uavs),
-                   noise=float(config.noise_sigma), max_steps=int(config.max_steps))  # fmt: skip
+                   noise=float(config.noise_sigma), max_steps=int(config.max_steps),
+                   response=getattr(config, "response", "none"))  # fmt: skip
 
 
 def check_policy_spec(policy, spec) -> None:

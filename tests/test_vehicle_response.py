@@ -360,3 +360,27 @@ def test_bench_wall_counts_touches_from_the_flights(tmp_path):
         assert f["touched_wall"] == (f["outcome"] == "collided" and f["min_wall_clearance_m"] < 0.05)
         assert f["max_heading_minus_yaw_deg"] is not None
     assert f"wall touched in {rep['touched']}/2 flights" in r.stdout
+
+
+def test_cli_response_flags_parse_and_refuse_unknown_names(capsys):
+    from mardpg_nav.cli import build_parser
+
+    p = build_parser()
+    assert p.parse_args(["mock-autopilot", "--response", "arducopter"]).response == "arducopter"
+    assert p.parse_args(["hil", "--model", "m", "--response", "px4"]).response == "px4"
+    assert p.parse_args(["hil", "--model", "m"]).response == "ideal"
+    assert p.parse_args(["train", "--response", "random"]).response == "random"
+    assert p.parse_args(["bench", "wall"]).response == "lag03"
+    for argv in (["mock-autopilot", "--response", "jet"], ["train", "--response", "jet"]):
+        with pytest.raises(SystemExit):
+            p.parse_args(argv)
+        assert "invalid choice: 'jet'" in capsys.readouterr().err
+
+
+def test_eval_condition_carries_the_response():
+    from mardpg_sim.evaluation import Condition
+
+    c = Condition(response="px4")
+    assert c.sim_config().response == "px4" and c.as_dict("p")["response"] == "px4"
+    assert Condition.from_sim_config(c.sim_config()) == c
+    assert "response" not in Condition().as_dict("p")  # default rows keep their shape

@@ -40,6 +40,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
     c.add_argument("--noise", type=float, default=None, help="rangefinder noise σ, m")
+    c.add_argument("--response", default="none",
+                   choices=("none", "random", "ideal", "px4", "arducopter", "lag03"),
+                   help="simulated vehicle response (docs/SIMULATOR.md; none = equation (1))")  # fmt: skip
     r = parser.add_argument_group("episodes and execution")
     r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
     r.add_argument("--seed", type=int, default=0,
@@ -273,7 +276,7 @@ def evaluate_cli(args, names: list[str]) -> int:
 
     if args.sweep:
         conditions = [
-            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps)
+            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps, response=args.response)
             for c in sweep_conditions(args.sweep)
         ]
     else:
@@ -284,6 +287,7 @@ def evaluate_cli(args, names: list[str]) -> int:
                 uavs=5 if args.uavs is None else args.uavs,
                 noise=0.0 if args.noise is None else args.noise,
                 max_steps=args.max_steps,
+                response=args.response,
             )
         ]
     seeds = eval_seeds(args.seed, args.episodes)
