@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
 from .spec import (
     DEFAULT_SPEC,
     Spec,
@@ -40,9 +41,10 @@ from .spec import (
     build_observation,
     ray_directions_world,
     step_kinematics,
+    validate_action,
     wrap_angle,
 )
-from .vehicle import RESPONSE_NAMES
+from .vehicle import RESPONSE_NAMES, ResponseParams, climb_rad, preset, response_step
 from .world import SCENES, World, WorldConfig, resolve_scene
 
 RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
@@ -194,9 +196,6 @@ class MultiUAVSim:
         self.response = None
         if cfg.response == "none":
             return
-        from .frames import heading_to_yaw_ned
-        from .vehicle import ResponseParams, preset
-
         n = self.n_uavs
         if cfg.response == "random":
             # its own stream: the same worlds with and without randomised vehicles
@@ -211,10 +210,6 @@ class MultiUAVSim:
 
     def _respond(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One decision period through the vehicle response: (pos', heading', climb')."""
-        from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
-        from .spec import validate_action
-        from .vehicle import climb_rad, response_step
-
         s, p = self.spec, self.response
         a = validate_action(action)
         h_cmd = wrap_angle(self.heading + a[:, 0] * s.max_steer_rad)
@@ -223,19 +218,25 @@ class MultiUAVSim:
         new_yaw_sp = np.asarray(heading_to_yaw_ned(h_cmd), dtype=np.float64)
         k = int(self.config.response_substeps)
         dt = s.step_dt_s / k
-        pos = self.pos.copy()
-        flying = self.active
+        # finished UAVs keep their state: step only the flying ones
+        idx = np.flatnonzero(self.active)
+        pk = p if idx.size == self.n_uavs else p.subset(idx)
+        vel, yaw, rate = self.vel_ned[idx], self.yaw_ned[idx], self.yaw_rate[idx]
+        old_sp, old_ysp = self.sp_vel_ned[idx], self.sp_yaw_ned[idx]
+        sp_new, ysp_new = new_sp[idx], new_yaw_sp[idx]
+        disp_ned = np.zeros((idx.size, 3))
         for j in range(k):
-            late = (j * dt) < p.latency_s - 1e-12  # the new setpoint has not arrived yet
-            sp = np.where(late[:, None], self.sp_vel_ned, new_sp)
-            ysp = np.where(late, self.sp_yaw_ned, new_yaw_sp)
-            vel, yaw, rate, _acc = response_step(p, self.vel_ned, self.yaw_ned, self.yaw_rate, sp, ysp, dt)
-            self.vel_ned = np.where(flying[:, None], vel, self.vel_ned)
-            self.yaw_ned = np.where(flying, yaw, self.yaw_ned)
-            self.yaw_rate = np.where(flying, rate, self.yaw_rate)
-            pos = pos + np.where(flying[:, None], ned_to_sim(self.vel_ned) * dt, 0.0)
-        self.sp_vel_ned = np.where(flying[:, None], new_sp, self.sp_vel_ned)
-        self.sp_yaw_ned = np.where(flying, new_yaw_sp, self.sp_yaw_ned)
+            late = (j * dt) < pk.latency_s - 1e-12  # the new setpoint has not arrived yet
+            if late.any():
+                sp, ysp = np.where(late[:, None], old_sp, sp_new), np.where(late, old_ysp, ysp_new)
+            else:
+                sp, ysp = sp_new, ysp_new
+            vel, yaw, rate, _acc = response_step(pk, vel, yaw, rate, sp, ysp, dt)
+            disp_ned += vel * dt
+        self.vel_ned[idx], self.yaw_ned[idx], self.yaw_rate[idx] = vel, yaw, rate
+        self.sp_vel_ned[idx], self.sp_yaw_ned[idx] = sp_new, ysp_new
+        pos = self.pos.copy()
+        pos[idx] += ned_to_sim(disp_ned)
         heading = np.asarray(yaw_ned_to_heading(self.yaw_ned), dtype=np.float64)
         climb = np.where(np.linalg.norm(self.vel_ned, axis=1) > 1e-6, climb_rad(self.vel_ned), self.climb)
         return pos, heading, climb

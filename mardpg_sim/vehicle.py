@@ -215,6 +215,24 @@ class ResponseParams:
         for f in _FIELDS:
             setattr(self, f, np.array([getattr(r, f) for r in rs], dtype=np.float64))
         self.acc_xy_limit_m_s2 = np.array([r.acc_xy_limit_m_s2 for r in rs], dtype=np.float64)
+        self._lag_dt: float | None = None  # the last step's lag factors, reused while dt repeats
+
+    def subset(self, idx: np.ndarray) -> ResponseParams:
+        """The parameters of vehicles ``idx`` (cached: the flying set changes rarely)."""
+        key = tuple(int(i) for i in idx)
+        cache = self.__dict__.setdefault("_subsets", {})
+        if key not in cache:
+            cache[key] = ResponseParams([self.responses[i] for i in key])
+        return cache[key]
+
+    def lag_factors(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """((n, 3) velocity factors [xy, xy, z], (n,) yaw factor) for a step of ``dt`` s."""
+        if dt != self._lag_dt:
+            a_xy, a_z = _lag_factor(dt, self.vel_tau_s), _lag_factor(dt, self.vel_z_tau_s)
+            self._lag_v = np.stack([a_xy, a_xy, a_z], axis=-1)
+            self._lag_y = _lag_factor(dt, self.yaw_tau_s)
+            self._lag_dt = dt
+        return self._lag_v, self._lag_y
 
     @classmethod
     def sample(cls, rng: np.random.Generator, n: int, base: VehicleResponse | None = None,
@@ -253,33 +271,36 @@ def response_step(
     """
     vel = np.asarray(vel_ned, dtype=np.float64)
     sp = np.array(vel_sp_ned, dtype=np.float64)
-    sp[:, 2] = np.clip(sp[:, 2], -p.vel_up_max_m_s, p.vel_down_max_m_s)
-    a_xy = _lag_factor(dt, p.vel_tau_s)
-    a_z = _lag_factor(dt, p.vel_z_tau_s)
-    dv = np.stack([a_xy, a_xy, a_z], axis=-1) * (sp - vel)
+    # np.minimum/np.maximum, not np.clip: the same values, a fraction of the call overhead
+    sp[:, 2] = np.minimum(np.maximum(sp[:, 2], -p.vel_up_max_m_s), p.vel_down_max_m_s)
+    lag_v, lag_y = p.lag_factors(dt)
+    dv = lag_v * (sp - vel)
     # acceleration limits: horizontal norm, vertical up (−z) / down (+z)
     lim = p.acc_xy_limit_m_s2 * dt
     h = np.hypot(dv[:, 0], dv[:, 1])
     over = h > lim
     if over.any():
         dv[over, :2] *= (lim[over] / h[over])[:, None]
-    dv[:, 2] = np.clip(dv[:, 2], -p.acc_up_max_m_s2 * dt, p.acc_down_max_m_s2 * dt)
+    dv[:, 2] = np.minimum(np.maximum(dv[:, 2], -p.acc_up_max_m_s2 * dt), p.acc_down_max_m_s2 * dt)
     new_vel = vel + dv
 
     yaw = np.asarray(yaw_rad, dtype=np.float64)
     ysp = np.asarray(yaw_sp_rad, dtype=np.float64)
     has_yaw = np.isfinite(ysp)
-    step = np.zeros_like(yaw)
-    a_y = _lag_factor(dt, p.yaw_tau_s)
-    step[has_yaw] = a_y[has_yaw] * wrap_angle(ysp[has_yaw] - yaw[has_yaw])
-    if yaw_rate_sp_rad_s is not None:
-        rsp = np.asarray(yaw_rate_sp_rad_s, dtype=np.float64)
-        use = ~has_yaw & np.isfinite(rsp)
-        step[use] = rsp[use] * dt
+    if has_yaw.all():
+        step = lag_y * wrap_angle(ysp - yaw)
+    else:
+        step = np.zeros_like(yaw)
+        step[has_yaw] = lag_y[has_yaw] * wrap_angle(ysp[has_yaw] - yaw[has_yaw])
+        if yaw_rate_sp_rad_s is not None:
+            rsp = np.asarray(yaw_rate_sp_rad_s, dtype=np.float64)
+            use = ~has_yaw & np.isfinite(rsp)
+            step[use] = rsp[use] * dt
     rate0 = np.asarray(yaw_rate_rad_s, dtype=np.float64)
-    step = np.clip(step, -p.yaw_rate_max_rad_s * dt, p.yaw_rate_max_rad_s * dt)
+    rmax = p.yaw_rate_max_rad_s * dt
+    step = np.minimum(np.maximum(step, -rmax), rmax)
     dr = p.yaw_acc_max_rad_s2 * dt
-    step = np.clip(step, (rate0 - dr) * dt, (rate0 + dr) * dt)
+    step = np.minimum(np.maximum(step, (rate0 - dr) * dt), (rate0 + dr) * dt)
     new_yaw = wrap_angle(yaw + step)
     return new_vel, new_yaw, step / dt, dv / dt
 
