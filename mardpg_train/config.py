@@ -158,6 +158,12 @@ class TrainConfig:
     torch_threads: int = _f(
         1, "torch intra-op threads of the learner (1: the collector has the other core)"
     )
+    init_actors: str = _f(
+        "",
+        "fine-tune: start the actors (and their targets) from this checkpoint (a .pt file, a run "
+        "folder, or a model folder's actors.pt); the critic starts fresh. Network shape, sharing "
+        "and spec must match",
+    )
     run_dir: str = _f("", "run folder (default runs/<algo>-<scene>-<seed>-<time>)")
 
     # ------------------------------------------------------------------ derived

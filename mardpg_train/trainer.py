@@ -118,6 +118,8 @@ class Trainer:
                 raise ValueError(f"run folder {self.run_dir} already holds a run; use --resume")
             self.run_dir.mkdir(parents=True, exist_ok=True)
             (self.run_dir / "config.json").write_text(cfg.to_json())
+        if cfg.init_actors and ckpt is None:
+            self._init_actors(cfg.init_actors)
         self.collector = Collector(cfg, cfg.sim_config())
         if ckpt is not None:
             self._apply_checkpoint(ckpt)
@@ -284,6 +286,25 @@ class Trainer:
                 f"--resume: settings differ from the saved run: {', '.join(sorted(diff))}"
             )
         return ckpt
+
+    def _init_actors(self, path: str) -> None:
+        """Load a checkpoint's actors into the learner's actors and target actors (fine-tuning)."""
+        from .checkpoint import _load, resolve
+
+        p = Path(path)
+        if p.is_dir() and (p / "actors.pt").is_file():
+            p = p / "actors.pt"
+        d = _load(resolve(p))
+        m, cfg = d["meta"], self.cfg
+        want = {"sharing": cfg.sharing, "n_agents": cfg.uavs, "hidden_size": cfg.actor_hidden,
+                "recurrent": cfg.recurrent, "conv_channels": cfg.conv_channels, "enc_dim": cfg.enc_dim,
+                "actor_base": cfg.actor_base, "spec_hash": self.spec.hash()}  # fmt: skip
+        have = dict(m, actor_base=m.get("actor_base") or "none")
+        bad = [f"{k} {have.get(k)!r} (run: {v!r})" for k, v in want.items() if have.get(k) != v]
+        if bad:
+            raise ValueError(f"--init-actors {path}: the checkpoint's actors do not fit this run: {', '.join(bad)}")
+        self.learner.actors.load_state_dict(d["actors"])
+        self.learner.actors_targ.load_state_dict(d["actors"])
 
     def _apply_checkpoint(self, ckpt: dict) -> None:
         self.learner.load_state_dict(ckpt["learner"])

@@ -384,3 +384,28 @@ def test_eval_condition_carries_the_response():
     assert c.sim_config().response == "px4" and c.as_dict("p")["response"] == "px4"
     assert Condition.from_sim_config(c.sim_config()) == c
     assert "response" not in Condition().as_dict("p")  # default rows keep their shape
+
+
+def test_trainer_fine_tunes_from_the_shipped_actors(tmp_path):
+    pytest.importorskip("pybullet")
+    torch = pytest.importorskip("torch")
+    from pathlib import Path
+
+    from mardpg_train.config import TrainConfig
+    from mardpg_train.trainer import Trainer
+
+    shipped = Path(__file__).resolve().parent.parent / "onnx_models" / "mardpg"
+    kw = dict(uavs=5, density=0.0, max_steps=30, n_envs=1, n_workers=0, total_steps=60, learning_starts=60,
+              batch_size=4, window=6, burn_in=2, eval_every=0, wall_minutes=0, buffer_capacity=600,
+              response="random", init_actors=str(shipped))  # fmt: skip
+    with Trainer(TrainConfig(**kw).validate(), str(tmp_path / "run"), progress=False, tensorboard=False) as tr:
+        want = torch.load(shipped / "actors.pt", map_location="cpu", weights_only=False)["actors"]
+        for k, v in tr.learner.actors.state_dict().items():
+            assert torch.equal(v, want[k]), k
+        for k, v in tr.learner.actors_targ.state_dict().items():
+            assert torch.equal(v, want[k]), k
+        tr.train()  # collects with the randomised vehicle
+        assert tr.env_steps >= 60
+    with pytest.raises(ValueError, match="do not fit this run: hidden_size 64"):
+        Trainer(TrainConfig(**dict(kw, actor_hidden=32)).validate(), str(tmp_path / "run2"),
+                progress=False, tensorboard=False)  # fmt: skip
