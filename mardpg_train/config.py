@@ -30,6 +30,8 @@ SHARING = ("lower", "full", "none")
 # other value loading stops with one sentence naming the option.
 RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter": False}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
+# mardpg_sim.core.RESPONSE_CHOICES (stdlib-only module: repeated here, a test keeps them equal)
+RESPONSES = ("none", "random", "ideal", "px4", "arducopter", "lag03")
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:  # noqa: A002 - mirrors argparse
@@ -47,6 +49,14 @@ class TrainConfig:
     density: float = _f(0.2, "obstacle density (occupied volume fraction)")
     max_steps: int = _f(400, "episode time limit, steps (remaining agents become trapped)")
     noise_sigma: float = _f(0.0, "rangefinder noise sigma, m")
+    response: str = _f(
+        "none",
+        "vehicle response (docs/SIMULATOR.md): none = equation (1); random = lags, acceleration, "
+        "climb and yaw-rate limits and setpoint latency drawn per episode and UAV; or a fixed "
+        "preset (ideal, px4, arducopter, lag03)",
+        choices=RESPONSES,
+    )
+    action_latency_s: float = _f(0.0, "setpoint latency with a fixed response preset, s (<= 0.1)")
     arrival_bonus: float = _f(
         10.0, "terminal reward on arrival (RewardConfig extra, paper: none; see TRAINING.md)"
     )
@@ -126,6 +136,12 @@ class TrainConfig:
     torch_threads: int = _f(
         1, "torch intra-op threads of the learner (1: the collector has the other core)"
     )
+    init_actors: str = _f(
+        "",
+        "fine-tune: start the actors (and their targets) from this checkpoint (a .pt file, a run "
+        "folder, or a model folder's actors.pt); the critic starts fresh. Network shape, sharing "
+        "and spec must match",
+    )
     run_dir: str = _f("", "run folder (default runs/<algo>-<scene>-<seed>-<time>)")
 
     # ------------------------------------------------------------------ derived
@@ -198,6 +214,8 @@ class TrainConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.response not in RESPONSES:
+            raise ValueError(f"unknown response {self.response!r}; expected one of {list(RESPONSES)}")
         if self.collision_penalty > 0:
             raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")
         return self
@@ -232,6 +250,8 @@ class TrainConfig:
             noise_sigma=self.noise_sigma,
             max_steps=self.max_steps,
             reward=reward,
+            response=self.response,
+            action_latency_s=self.action_latency_s,
         )
 
 
