@@ -11,8 +11,8 @@ Scene families:
 - ``forest``    trunks (cylinders, radius 0.3–1 m, 10–50 m tall) with canopies
                 (spheres, radius 2–6 m) at the top; irregular sizes
 - ``rings``     tori in the air, random orientation, major radius 3–7.5 m,
-                tube radius 0.75–1.75 m (PyBullet has no torus primitive: each is
-                a concave triangle mesh, 32 × 12 segments, vertices on the surface)
+                tube radius 0.75–1.75 m (PyBullet has no torus primitive: tori are
+                not Bullet bodies; rays meet the analytic torus, :mod:`mardpg_sim.torus`)
 
 Collision shapes: boxes are exact 12-triangle meshes and cylinders 64-gon prisms
 circumscribing the true cylinder (≤ 5 mm off at r = 4 m): Bullet's ray test
@@ -45,6 +45,7 @@ from pybullet_utils import bullet_client
 from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
 from .primitives import in_box
 from .spec import DEFAULT_SPEC, Spec
+from .torus import TorusSet
 
 SCENES = ("pillars", "cylinders", "forest", "rings")
 MAX_RAYS_PER_BATCH = 16383
@@ -108,25 +109,6 @@ def _sample_obstacle(scene: str, rng: np.random.Generator, cfg: WorldConfig) -> 
 # Torus sizes are drawn from a few classes so each PyBullet client builds only a few meshes.
 TORUS_MAJOR = (3.0, 4.5, 6.0, 7.5)
 TORUS_MINOR = (0.75, 1.25, 1.75)
-
-
-def torus_mesh(major: float, minor: float, n_major: int = 32, n_minor: int = 12):
-    u = np.arange(n_major) * 2 * np.pi / n_major
-    v = np.arange(n_minor) * 2 * np.pi / n_minor
-    uu, vv = np.meshgrid(u, v, indexing="ij")
-    verts = np.stack(
-        [(major + minor * np.cos(vv)) * np.cos(uu), (major + minor * np.cos(vv)) * np.sin(uu), minor * np.sin(vv)],
-        axis=-1,
-    ).reshape(-1, 3)  # fmt: skip
-    idx = []
-    for i in range(n_major):
-        for j in range(n_minor):
-            a = i * n_minor + j
-            b = ((i + 1) % n_major) * n_minor + j
-            c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
-            d = i * n_minor + (j + 1) % n_minor
-            idx += [a, b, c, a, c, d]
-    return verts.tolist(), idx
 
 
 def box_mesh(half_extents) -> tuple[list, list]:
@@ -265,6 +247,7 @@ class World:
         self.n_uavs = len(self.starts)
         self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
         self.obstacle_set = ObstacleSet(obstacles)
+        self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
         self.client = _quiet_client()
         self._build()
 
@@ -294,11 +277,12 @@ class World:
         mid = [cfg.size_x_m / 2, cfg.size_y_m / 2]
         self.floor_id = c.createMultiBody(0, slab, basePosition=[*mid, -0.5])
         self.ceiling_id = c.createMultiBody(0, slab, basePosition=[*mid, cfg.height_m + 0.5])
-        torus_shapes: dict[tuple[float, float], int] = {}
         concave = p.GEOM_FORCE_CONCAVE_TRIMESH
-        self.obstacle_ids = []
+        self.obstacle_ids = []  # Bullet bodies of the non-torus obstacles, in list order
         for o in self.obstacles:
             s = o["shape"]
+            if s == "torus":
+                continue  # cast analytically (self.tori)
             if s == "box":
                 v, idx = box_mesh(o["half_extents"])
                 cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
@@ -307,14 +291,6 @@ class World:
                 cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
             elif s == "sphere":
                 cs = c.createCollisionShape(p.GEOM_SPHERE, radius=o["radius"])
-            elif s == "torus":
-                key = (o["major_radius"], o["minor_radius"])
-                if key not in torus_shapes:
-                    v, idx = torus_mesh(*key)
-                    torus_shapes[key] = c.createCollisionShape(
-                        p.GEOM_MESH, vertices=v, indices=idx, flags=p.GEOM_FORCE_CONCAVE_TRIMESH
-                    )
-                cs = torus_shapes[key]
             else:
                 raise ValueError(
                     f"obstacle shape must be one of box/cylinder/sphere/torus, got {s!r}"
@@ -347,7 +323,8 @@ class World:
 
         origins (m, 3) UAV centres, dirs (m, 3) unit directions, owner (m,) UAV index per ray.
         Rays start just outside the caster's own sphere (so its body cannot block them); a
-        hit on the caster's own body is masked as no hit. No hit reads range_max_m.
+        hit on the caster's own body is masked as no hit. No hit reads range_max_m. Tori are
+        cast analytically (:class:`mardpg_sim.torus.TorusSet`) and the nearer hit is kept.
         """
         rmax = self.spec.range_max_m
         r0 = self.spec.uav_radius_m * 1.02
@@ -367,7 +344,20 @@ class World:
         masked = hit_ids == self.uav_ids[owner]
         masked |= hit_ids < 0
         ranges[masked] = rmax
+        if self.tori.n:
+            np.minimum(ranges, self._torus_ranges(origins, dirs, r0, rmax), out=ranges)
         return ranges
+
+    def _torus_ranges(self, origins, dirs, r0, rmax) -> np.ndarray:
+        """(m,) exact ranges to the tori (inf: none); rays in runs of n_rays from one origin
+        (as MultiUAVSim casts them) share the per-origin cull."""
+        k = self.spec.n_rays
+        m = len(origins)
+        if m % k == 0:
+            o3 = origins.reshape(-1, k, 3)
+            if np.array_equal(o3, np.broadcast_to(o3[:, :1], o3.shape)):
+                return self.tori.first_hit(o3[:, 0], dirs.reshape(-1, k, 3), r0, rmax).reshape(m)
+        return self.tori.first_hit(origins, dirs.reshape(m, 1, 3), r0, rmax).reshape(m)
 
     def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
         """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative inside).

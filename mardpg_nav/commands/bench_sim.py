@@ -1,4 +1,7 @@
-"""``mardpg bench sim``: simulator agent-steps/s and env step time over a bare rayTestBatch."""
+"""``mardpg bench sim``: simulator agent-steps/s and env step time over a bare rayTestBatch.
+
+``cast µs`` / ``rays/s`` time ``World.cast_rays`` on the same rays: the bare Bullet test plus
+the exact torus pass (rings) and the range read-back, i.e. what a step's rays cost."""
 
 from __future__ import annotations
 
@@ -53,6 +56,12 @@ def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dic
     for _ in range(reps):
         w.client.rayTestBatch(s, e, numThreads=1)
     bare = (time.perf_counter() - t0) / reps
+    # World.cast_rays: everything the step's rays cost (Bullet + the exact torus pass + masks)
+    owner = np.repeat(np.arange(n), sim.spec.n_rays)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        w.cast_rays(org, dirs, owner)
+    cast = (time.perf_counter() - t0) / reps
     mean_agents = agent_steps / done_steps
     step_time = env_t / done_steps
     bare_scaled = bare * mean_agents / n  # bare time for the mean number of flying UAVs
@@ -65,6 +74,8 @@ def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dic
         "env_step_us": step_time * 1e6,
         "bare_ray_us": bare_scaled * 1e6,
         "env_over_bare_ray_ratio": step_time / bare_scaled,
+        "cast_rays_us": cast * mean_agents / n * 1e6,
+        "rays_per_s": n * sim.spec.n_rays / cast,
         "rays_per_step": mean_agents * sim.spec.n_rays,
     }
 
@@ -81,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--uavs and --densities must be comma-separated numbers") from None
     results = []
     print(f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
-          f"{'bare ray µs':>11s} {'env/bare':>8s}")  # fmt: skip
+          f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s}")  # fmt: skip
     for sc in scenes:
         for d in dens:
             for n in uavs:
@@ -89,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
                 results.append(r)
                 print(f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
                       f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "
-                      f"{r['env_over_bare_ray_ratio']:8.2f}", flush=True)  # fmt: skip
+                      f"{r['env_over_bare_ray_ratio']:8.2f} {r['cast_rays_us']:8.0f} "
+                      f"{r['rays_per_s']:9.0f}", flush=True)  # fmt: skip
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
