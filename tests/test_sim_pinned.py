@@ -4,8 +4,9 @@ The worlds (tests/data/pinned_worlds.json) are generated worlds stored as custom
 lists, so these digests pin the simulator's step (kinematics, clearance, rays, reward,
 observation) independently of the world generator. The digests of the pillars, cylinders
 and forest worlds were computed with the simulator as it stood before its per-step cost was
-reduced and before ring rays became analytic: any change to what such a world returns, a
-reordered floating-point operation included, changes them.
+reduced and before ring rays became analytic, the rings digest with the analytic ring rays
+before the per-step cost was reduced: any change to what such a world returns, a reordered
+floating-point operation included, changes them.
 """
 
 import hashlib
@@ -49,6 +50,8 @@ PINNED = {
     ("pillars-10-6-0.3", 6, 0.0): "8ff397d2b467abe5e1cc9af5b0d913e34fc65cb6243141764d06d96603dd9a5c",
     ("cylinders-5-3-0.05", 3, 0.0): "9a2bc95fd92107ce5563855906745981726f5fe3203ec9cd89d6ae7a41bba71f",
     ("forest-10-4-0.1", 4, 0.1): "ec92a257a3ff46876eb05e64fb70530d47ea80521f2179942416f3d12d59580b",
+    # rings: pinned once ring rays were analytic (the mesh gave other readings)
+    ("rings-5-5-0.1", 5, 0.0): "b5607788c0436f73edc78accf8216c76b09686dfdeac53ff48c722f5538ce846",
 }
 
 
