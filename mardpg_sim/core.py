@@ -28,7 +28,7 @@ from .spec import (
     DEFAULT_SPEC,
     Spec,
     add_range_noise,
-    build_observation,
+    observation_unchecked,
     ray_directions_world,
     step_kinematics,
 )
@@ -115,6 +115,7 @@ class MultiUAVSim:
         self._rng = np.random.default_rng(0)
         self._noise_rng = np.random.default_rng(0)
         self._fwd_ray = self._forward_ray_index()
+        self._owner_all = np.repeat(np.arange(self.n_uavs), self.spec.n_rays)
 
     def _forward_ray_index(self) -> int:
         s = self.spec
@@ -169,17 +170,25 @@ class MultiUAVSim:
         idx = np.flatnonzero(who)
         if idx.size == 0:
             return
+        r = self.spec.n_rays
+        if idx.size == self.n_uavs:  # everyone: no gathers
+            dirs = ray_directions_world(self.heading, self.spec)  # (n, 25, 3)
+            origins = np.repeat(self.pos, r, axis=0)
+            self.ray_dirs = dirs
+            ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), self._owner_all)
+            self.ranges_m = ranges.reshape(self.n_uavs, r)
+            return
         dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
-        k, r = dirs.shape[:2]
-        origins = np.broadcast_to(self.pos[idx][:, None, :], dirs.shape).reshape(-1, 3)
-        owner = np.broadcast_to(idx[:, None], (k, r)).reshape(-1)
-        ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(k, r)
-        self.ranges_m[idx] = ranges
+        origins = np.repeat(self.pos[idx], r, axis=0)
+        ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), np.repeat(idx, r))
+        self.ranges_m[idx] = ranges.reshape(idx.size, r)
         self.ray_dirs[idx] = dirs
 
     def _observe(self) -> np.ndarray:
         ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)
-        return build_observation(self.heading, self.climb, ranges, self.pos, self.goal, self.spec)
+        # build_observation's arithmetic; its checks hold by construction (finite state from
+        # validated actions, ranges from cast_rays or clipped noise)
+        return observation_unchecked(self.heading, self.climb, ranges, self.pos, self.goal, self.spec)
 
     def clearance(self) -> np.ndarray:
         """(n,) d_min of each UAV: obstacles, floor/ceiling and other flying UAVs, minus radii."""
@@ -221,13 +230,20 @@ class MultiUAVSim:
         """
         cfg, rc = self.config, self.config.reward
         was = self.active.copy()
+        everyone = bool(was.all())
         m = was[:, None]
         new_pos = np.asarray(new_pos, dtype=np.float64)
         moved = np.linalg.norm(new_pos - self.pos, axis=1)
-        self.pos = np.where(m, new_pos, self.pos)
-        self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
-        self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
-        self.path_length_m += np.where(was, moved, 0.0)
+        if everyone:  # the np.where below would copy every row
+            self.pos = new_pos.copy()
+            self.heading = np.array(new_heading, dtype=np.float64)
+            self.climb = np.array(new_climb, dtype=np.float64)
+            self.path_length_m += moved
+        else:
+            self.pos = np.where(m, new_pos, self.pos)
+            self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
+            self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
+            self.path_length_m += np.where(was, moved, 0.0)
         self.t += 1
 
         dmin = self.clearance()
@@ -248,8 +264,10 @@ class MultiUAVSim:
         r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
         r_free = rc.r_free * (self.ranges_m[:, self._fwd_ray] >= self.spec.range_max_m)
         reward = d1 * r_trans + d2 * r_col + d3 * r_free + d4 * rc.r_step
-        reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
-        reward = np.where(was, reward, 0.0)
+        if rc.arrival_bonus or rc.collision_penalty:
+            reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
+        if not everyone:
+            reward = np.where(was, reward, 0.0)
         self.dist_goal = new_dist
 
         finished = event != EVENT_NONE
@@ -258,7 +276,7 @@ class MultiUAVSim:
         # finished bodies are parked by the next call's set_uav_positions; until then only
         # clearance() reads positions, and it ignores inactive UAVs.
         obs = self._observe()
-        self.obs = np.where(m, obs, self.obs)
+        self.obs = obs if everyone else np.where(m, obs, self.obs)
         return reward, event
 
     def close(self) -> None:

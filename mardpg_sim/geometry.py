@@ -150,11 +150,24 @@ class ObstacleSet:
         outside = (ij[:, 0] < 0) | (ij[:, 0] >= nx) | (ij[:, 1] < 0) | (ij[:, 1] >= ny)
         cell[outside] = nx * ny  # the empty row
         best = np.full(p.shape[0], cutoff)
-        for shape, g in self.groups.items():
-            cand = tables[shape][cell]  # (m, width), padded with the sentinel
-            d = p[:, None, :] - g["c"][cand]
-            np.minimum(best, self._exact(shape, g, d, cand).min(axis=1), out=best)
+        for shape, cg in self._cell_groups(cutoff).items():
+            cand = cell  # the per-cell tables are gathered already: (cells, width, ...)
+            d = p[:, None, :] - cg["c"][cand]
+            np.minimum(best, self._exact(shape, cg, d, cand).min(axis=1), out=best)
         return best
+
+    def _cell_groups(self, cutoff: float) -> dict[str, dict[str, np.ndarray]]:
+        """Each group's arrays gathered through the grid's candidate table: (cells + 1, width, …),
+        so a point's candidates are one gather by cell."""
+        key = ("cells", cutoff)
+        if key not in self._grids:
+            tables = self._grid(cutoff)[3]
+            self._grids[key] = {
+                shape: {name: (a[tables[shape]] if isinstance(a, np.ndarray) else a)
+                        for name, a in g.items() if name not in ("lo", "hi", "K")}
+                for shape, g in self.groups.items()
+            }  # fmt: skip
+        return self._grids[key]
 
     @staticmethod
     def _exact(shape: str, g: dict, d: np.ndarray, k: np.ndarray) -> np.ndarray:

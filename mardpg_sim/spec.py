@@ -176,6 +176,8 @@ def validate_action(action: np.ndarray, name: str = "action") -> np.ndarray:
     a = np.asarray(action, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 2:
         raise ValueError(f"{name} must have shape (n_uavs, 2), got {a.shape}")
+    if a.size == 0 or (a.min() >= -1.0 - 1e-6 and a.max() <= 1.0 + 1e-6):  # NaN, inf fail here
+        return np.clip(a, -1.0, 1.0)
     if not np.all(np.isfinite(a)):
         raise ValueError(
             f"{name} contains NaN or inf: {a[~np.isfinite(a).all(axis=1)][:3].tolist()}"
@@ -206,7 +208,10 @@ def step_kinematics(
     )
     step = spec.step_length_m
     cp = np.cos(climb)
-    d = np.stack([np.cos(heading) * cp, np.sin(heading) * cp, np.sin(climb)], axis=-1)
+    d = np.empty((heading.shape[0], 3))
+    d[:, 0] = np.cos(heading) * cp
+    d[:, 1] = np.sin(heading) * cp
+    d[:, 2] = np.sin(climb)
     return np.asarray(pos_m, dtype=np.float64) + step * d, heading, climb
 
 
@@ -245,18 +250,32 @@ def build_observation(
         raise ValueError(f"ranges_m must have shape ({n}, {spec.n_rays}), got {ranges.shape}")
     pos = np.asarray(pos_m, dtype=np.float64).reshape(n, 3)
     goal = np.asarray(goal_m, dtype=np.float64).reshape(n, 3)
-    if not (np.isfinite(heading).all() and np.isfinite(climb).all() and np.isfinite(ranges).all()
-            and np.isfinite(pos).all() and np.isfinite(goal).all()):  # fmt: skip
+    # one finite test on the sum (NaN and inf propagate into it); the per-array test only if it fails
+    if not math.isfinite(heading.sum() + climb.sum() + ranges.sum() + pos.sum() + goal.sum()):
         bad = [nm for nm, arr in (("heading_rad", heading), ("climb_rad", climb),
                ("ranges_m", ranges), ("pos_m", pos), ("goal_m", goal)) if not np.isfinite(arr).all()]  # fmt: skip
-        raise ValueError(f"{', '.join(bad)} contains NaN or inf")
+        if bad:  # else the sum merely overflowed
+            raise ValueError(f"{', '.join(bad)} contains NaN or inf")
     if ranges.min() < spec.range_min_m - 1e-9 or ranges.max() > spec.range_max_m + 1e-9:
         raise ValueError(
             f"ranges_m must lie in [{spec.range_min_m}, {spec.range_max_m}] m, "
             f"got [{ranges.min():.4g}, {ranges.max():.4g}]"
         )
+    return observation_unchecked(heading, climb, ranges, pos, goal, spec)
+
+
+def observation_unchecked(
+    heading: np.ndarray,
+    climb: np.ndarray,
+    ranges: np.ndarray,
+    pos: np.ndarray,
+    goal: np.ndarray,
+    spec: Spec = DEFAULT_SPEC,
+) -> np.ndarray:
+    """:func:`build_observation`'s arithmetic without its checks, for callers whose inputs are
+    float64 arrays of the right shapes known to be valid (the simulator's own state)."""
     dist, bearing, elev = goal_geometry(pos, goal, heading, climb)
-    obs = np.empty((n, spec.obs_dim), dtype=np.float32)
+    obs = np.empty((heading.shape[0], spec.obs_dim), dtype=np.float32)
     obs[:, 0] = wrap_angle(heading) / np.pi
     obs[:, 1] = climb / np.pi
     obs[:, 2 : 2 + spec.n_rays] = ranges / spec.range_max_m

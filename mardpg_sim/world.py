@@ -35,8 +35,10 @@ in [15, 45] m; goals differ from starts by at most ±10 m in altitude.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 import pybullet as p
@@ -50,6 +52,8 @@ from .torus import TorusSet
 SCENES = ("pillars", "cylinders", "forest", "rings")
 MAX_RAYS_PER_BATCH = 16383
 PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
+_IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
+_HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
 
 
 @dataclass(frozen=True)
@@ -246,6 +250,7 @@ class World:
         self.goals = np.asarray(goals, dtype=np.float64)
         self.n_uavs = len(self.starts)
         self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
+        self._bounds_arrays = tuple(np.asarray(b, dtype=np.float64) for b in self.bounds_m)
         self.obstacle_set = ObstacleSet(obstacles)
         self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
         self.client = _quiet_client()
@@ -306,16 +311,22 @@ class World:
         self.uav_ids = np.array(
             [c.createMultiBody(0, uav_shape, basePosition=p.tolist()) for p in self._park_pos]
         )
+        self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
+        # the per-step Bullet calls, bound once (BulletClient builds a partial on every lookup)
+        cid = c._client
+        self._ray_test_batch = functools.partial(p.rayTestBatch, physicsClientId=cid)
+        self._reset_pose = functools.partial(p.resetBasePositionAndOrientation, physicsClientId=cid)
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
-        """Move the UAV bodies; inactive UAVs are parked out of every ray's reach."""
+        """Move the UAV bodies that moved; inactive UAVs are parked out of every ray's reach."""
         target = np.where(active[:, None], pos_m, self._park_pos)
-        reset = self.client.resetBasePositionAndOrientation
-        q = (0.0, 0.0, 0.0, 1.0)
-        for i in np.flatnonzero(np.any(target != self._uav_pos, axis=1)):
-            reset(int(self.uav_ids[i]), target[i].tolist(), q)
+        moved = np.flatnonzero((target != self._uav_pos).any(axis=1))
+        if moved.size:
+            reset, ids, rows, q = self._reset_pose, self._uav_id_list, target.tolist(), _IDENTITY_Q
+            for i in moved.tolist():
+                reset(ids[i], rows[i], q)
         self._uav_pos = target
 
     def cast_rays(self, origins: np.ndarray, dirs: np.ndarray, owner: np.ndarray) -> np.ndarray:
@@ -332,14 +343,14 @@ class World:
         end = origins + dirs * rmax
         m = len(origins)
         if m <= MAX_RAYS_PER_BATCH:
-            res = self.client.rayTestBatch(start, end, numThreads=1)
+            res = self._ray_test_batch(start, end, numThreads=1)
         else:
             res = []
             for k in range(0, m, MAX_RAYS_PER_BATCH):
                 sl = slice(k, k + MAX_RAYS_PER_BATCH)
-                res += self.client.rayTestBatch(start[sl], end[sl], numThreads=1)
-        hit_ids = np.fromiter((r[0] for r in res), dtype=np.int64, count=m)
-        frac = np.fromiter((r[2] for r in res), dtype=np.float64, count=m)
+                res += self._ray_test_batch(start[sl], end[sl], numThreads=1)
+        hit_ids = np.fromiter(map(_HIT_ID, res), dtype=np.int64, count=m)
+        frac = np.fromiter(map(_HIT_FRACTION, res), dtype=np.float64, count=m)
         ranges = r0 + frac * (rmax - r0)
         masked = hit_ids == self.uav_ids[owner]
         masked |= hit_ids < 0
@@ -372,7 +383,7 @@ class World:
         return d
 
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
-        return in_box(points, self.bounds_m)
+        return in_box(points, self._bounds_arrays)
 
     def close(self) -> None:
         if self.client is not None:
