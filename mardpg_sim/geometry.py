@@ -112,16 +112,19 @@ class ObstacleSet:
             i1 = np.clip(
                 ((g["hi"][:, :2] + cutoff - lo) // GRID_CELL_M).astype(int), 0, shape_n - 1
             )
-            cells: list[list[int]] = [[] for _ in range(nx * ny)]
-            for k in range(g["K"]):
-                for ix in range(i0[k, 0], i1[k, 0] + 1):
-                    row = ix * ny
-                    for iy in range(i0[k, 1], i1[k, 1] + 1):
-                        cells[row + iy].append(k)
-            width = max(1, max(len(c) for c in cells))
+            # every (cell, obstacle) pair of each obstacle's cell rectangle, obstacles ascending
+            cx = i1[:, 0] - i0[:, 0] + 1
+            cy = i1[:, 1] - i0[:, 1] + 1
+            cnt = cx * cy
+            k_of = np.repeat(np.arange(g["K"]), cnt)
+            local = np.arange(k_of.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            cell = (i0[k_of, 0] + local // cy[k_of]) * ny + i0[k_of, 1] + local % cy[k_of]
+            order = np.argsort(cell, kind="stable")  # by cell, obstacles ascending within one
+            cell, k_of = cell[order], k_of[order]
+            per_cell = np.bincount(cell, minlength=nx * ny)
+            width = max(1, int(per_cell.max(initial=0)))
             table = np.full((nx * ny + 1, width), g["K"], dtype=np.int64)  # last row: no cell
-            for i, c in enumerate(cells):
-                table[i, : len(c)] = c
+            table[cell, np.arange(cell.size) - (np.cumsum(per_cell) - per_cell)[cell]] = k_of
             tables[shape] = table
         self._grids[cutoff] = (lo, nx, ny, tables)
         return self._grids[cutoff]
