@@ -20,9 +20,17 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=300, help="timed steps per condition")
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.add_argument("--json", default=None, help="write the results JSON here")
+    p.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="wall: time.perf_counter; cpu: this process's CPU time (steadier on a shared machine)",
+    )
 
 
-def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dict:
+def _bench_one(
+    scene: str, n: int, density: float, steps: int, seed: int, clock=time.perf_counter
+) -> dict:
     import numpy as np
 
     from mardpg_sim.core import MultiUAVSim, SimConfig
@@ -40,9 +48,9 @@ def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dic
         if sim.all_done or sim.active.sum() < max(1, n // 2):
             sim.reset(seed + 1 + t)
         k = int(sim.active.sum())
-        t0 = time.perf_counter()
+        t0 = clock()
         sim.step(actions[t])
-        env_t += time.perf_counter() - t0
+        env_t += clock() - t0
         agent_steps += k
         done_steps += 1
     # bare ray test: the same number of rays from the same kind of poses, same world
@@ -52,16 +60,16 @@ def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dic
     org = np.repeat(pos, sim.spec.n_rays, axis=0)
     s, e = org + dirs * sim.spec.uav_radius_m * 1.02, org + dirs * sim.spec.range_max_m
     reps = 100
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(reps):
         w.client.rayTestBatch(s, e, numThreads=1)
-    bare = (time.perf_counter() - t0) / reps
+    bare = (clock() - t0) / reps
     # World.cast_rays: everything the step's rays cost (Bullet + the exact torus pass + masks)
     owner = np.repeat(np.arange(n), sim.spec.n_rays)
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(reps):
         w.cast_rays(org, dirs, owner)
-    cast = (time.perf_counter() - t0) / reps
+    cast = (clock() - t0) / reps
     mean_agents = agent_steps / done_steps
     step_time = env_t / done_steps
     bare_scaled = bare * mean_agents / n  # bare time for the mean number of flying UAVs
@@ -90,13 +98,14 @@ def run(args: argparse.Namespace) -> int:
         dens = [float(x) for x in args.densities.split(",")]
     except ValueError:
         raise ValueError("--uavs and --densities must be comma-separated numbers") from None
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
     results = []
     print(f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
           f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s}")  # fmt: skip
     for sc in scenes:
         for d in dens:
             for n in uavs:
-                r = _bench_one(sc, n, d, args.steps, args.seed)
+                r = _bench_one(sc, n, d, args.steps, args.seed, clock)
                 results.append(r)
                 print(f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
                       f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "
@@ -106,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(
-                {"results": results, "threads": 1, "note": "one core, numThreads=1"}, f, indent=2
+                {"results": results, "threads": 1, "clock": args.clock, "note": "one core, numThreads=1"}, f, indent=2
             )
         print(f"wrote {args.json}")
     return 0
