@@ -112,16 +112,19 @@ class ObstacleSet:
             i1 = np.clip(
                 ((g["hi"][:, :2] + cutoff - lo) // GRID_CELL_M).astype(int), 0, shape_n - 1
             )
-            cells: list[list[int]] = [[] for _ in range(nx * ny)]
-            for k in range(g["K"]):
-                for ix in range(i0[k, 0], i1[k, 0] + 1):
-                    row = ix * ny
-                    for iy in range(i0[k, 1], i1[k, 1] + 1):
-                        cells[row + iy].append(k)
-            width = max(1, max(len(c) for c in cells))
+            # every (cell, obstacle) pair of each obstacle's cell rectangle, obstacles ascending
+            cx = i1[:, 0] - i0[:, 0] + 1
+            cy = i1[:, 1] - i0[:, 1] + 1
+            cnt = cx * cy
+            k_of = np.repeat(np.arange(g["K"]), cnt)
+            local = np.arange(k_of.size) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            cell = (i0[k_of, 0] + local // cy[k_of]) * ny + i0[k_of, 1] + local % cy[k_of]
+            order = np.argsort(cell, kind="stable")  # by cell, obstacles ascending within one
+            cell, k_of = cell[order], k_of[order]
+            per_cell = np.bincount(cell, minlength=nx * ny)
+            width = max(1, int(per_cell.max(initial=0)))
             table = np.full((nx * ny + 1, width), g["K"], dtype=np.int64)  # last row: no cell
-            for i, c in enumerate(cells):
-                table[i, : len(c)] = c
+            table[cell, np.arange(cell.size) - (np.cumsum(per_cell) - per_cell)[cell]] = k_of
             tables[shape] = table
         self._grids[cutoff] = (lo, nx, ny, tables)
         return self._grids[cutoff]
@@ -150,11 +153,24 @@ class ObstacleSet:
         outside = (ij[:, 0] < 0) | (ij[:, 0] >= nx) | (ij[:, 1] < 0) | (ij[:, 1] >= ny)
         cell[outside] = nx * ny  # the empty row
         best = np.full(p.shape[0], cutoff)
-        for shape, g in self.groups.items():
-            cand = tables[shape][cell]  # (m, width), padded with the sentinel
-            d = p[:, None, :] - g["c"][cand]
-            np.minimum(best, self._exact(shape, g, d, cand).min(axis=1), out=best)
+        for shape, cg in self._cell_groups(cutoff).items():
+            cand = cell  # the per-cell tables are gathered already: (cells, width, ...)
+            d = p[:, None, :] - cg["c"][cand]
+            np.minimum(best, self._exact(shape, cg, d, cand).min(axis=1), out=best)
         return best
+
+    def _cell_groups(self, cutoff: float) -> dict[str, dict[str, np.ndarray]]:
+        """Each group's arrays gathered through the grid's candidate table: (cells + 1, width, …),
+        so a point's candidates are one gather by cell."""
+        key = ("cells", cutoff)
+        if key not in self._grids:
+            tables = self._grid(cutoff)[3]
+            self._grids[key] = {
+                shape: {name: (a[tables[shape]] if isinstance(a, np.ndarray) else a)
+                        for name, a in g.items() if name not in ("lo", "hi", "K")}
+                for shape, g in self.groups.items()
+            }  # fmt: skip
+        return self._grids[key]
 
     @staticmethod
     def _exact(shape: str, g: dict, d: np.ndarray, k: np.ndarray) -> np.ndarray:

@@ -11,8 +11,8 @@ Scene families:
 - ``forest``    trunks (cylinders, radius 0.3–1 m, 10–50 m tall) with canopies
                 (spheres, radius 2–6 m) at the top; irregular sizes
 - ``rings``     tori in the air, random orientation, major radius 3–7.5 m,
-                tube radius 0.75–1.75 m (PyBullet has no torus primitive: each is
-                a concave triangle mesh, 32 × 12 segments, vertices on the surface)
+                tube radius 0.75–1.75 m (PyBullet has no torus primitive: tori are
+                not Bullet bodies; rays meet the analytic torus, :mod:`mardpg_sim.torus`)
 
 Collision shapes: boxes are exact 12-triangle meshes and cylinders 64-gon prisms
 circumscribing the true cylinder (≤ 5 mm off at r = 4 m): Bullet's ray test
@@ -35,8 +35,10 @@ in [15, 45] m; goals differ from starts by at most ±10 m in altitude.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
+from operator import itemgetter
 
 import numpy as np
 import pybullet as p
@@ -45,10 +47,13 @@ from pybullet_utils import bullet_client
 from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
 from .primitives import in_box
 from .spec import DEFAULT_SPEC, Spec
+from .torus import TorusSet
 
 SCENES = ("pillars", "cylinders", "forest", "rings")
 MAX_RAYS_PER_BATCH = 16383
 PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
+_IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
+_HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
 
 
 @dataclass(frozen=True)
@@ -108,25 +113,6 @@ def _sample_obstacle(scene: str, rng: np.random.Generator, cfg: WorldConfig) -> 
 # Torus sizes are drawn from a few classes so each PyBullet client builds only a few meshes.
 TORUS_MAJOR = (3.0, 4.5, 6.0, 7.5)
 TORUS_MINOR = (0.75, 1.25, 1.75)
-
-
-def torus_mesh(major: float, minor: float, n_major: int = 32, n_minor: int = 12):
-    u = np.arange(n_major) * 2 * np.pi / n_major
-    v = np.arange(n_minor) * 2 * np.pi / n_minor
-    uu, vv = np.meshgrid(u, v, indexing="ij")
-    verts = np.stack(
-        [(major + minor * np.cos(vv)) * np.cos(uu), (major + minor * np.cos(vv)) * np.sin(uu), minor * np.sin(vv)],
-        axis=-1,
-    ).reshape(-1, 3)  # fmt: skip
-    idx = []
-    for i in range(n_major):
-        for j in range(n_minor):
-            a = i * n_minor + j
-            b = ((i + 1) % n_major) * n_minor + j
-            c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
-            d = i * n_minor + (j + 1) % n_minor
-            idx += [a, b, c, a, c, d]
-    return verts.tolist(), idx
 
 
 def box_mesh(half_extents) -> tuple[list, list]:
@@ -264,7 +250,9 @@ class World:
         self.goals = np.asarray(goals, dtype=np.float64)
         self.n_uavs = len(self.starts)
         self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
+        self._bounds_arrays = tuple(np.asarray(b, dtype=np.float64) for b in self.bounds_m)
         self.obstacle_set = ObstacleSet(obstacles)
+        self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
         self.client = _quiet_client()
         self._build()
 
@@ -294,11 +282,12 @@ class World:
         mid = [cfg.size_x_m / 2, cfg.size_y_m / 2]
         self.floor_id = c.createMultiBody(0, slab, basePosition=[*mid, -0.5])
         self.ceiling_id = c.createMultiBody(0, slab, basePosition=[*mid, cfg.height_m + 0.5])
-        torus_shapes: dict[tuple[float, float], int] = {}
         concave = p.GEOM_FORCE_CONCAVE_TRIMESH
-        self.obstacle_ids = []
+        self.obstacle_ids = []  # Bullet bodies of the non-torus obstacles, in list order
         for o in self.obstacles:
             s = o["shape"]
+            if s == "torus":
+                continue  # cast analytically (self.tori)
             if s == "box":
                 v, idx = box_mesh(o["half_extents"])
                 cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
@@ -307,14 +296,6 @@ class World:
                 cs = c.createCollisionShape(p.GEOM_MESH, vertices=v, indices=idx, flags=concave)
             elif s == "sphere":
                 cs = c.createCollisionShape(p.GEOM_SPHERE, radius=o["radius"])
-            elif s == "torus":
-                key = (o["major_radius"], o["minor_radius"])
-                if key not in torus_shapes:
-                    v, idx = torus_mesh(*key)
-                    torus_shapes[key] = c.createCollisionShape(
-                        p.GEOM_MESH, vertices=v, indices=idx, flags=p.GEOM_FORCE_CONCAVE_TRIMESH
-                    )
-                cs = torus_shapes[key]
             else:
                 raise ValueError(
                     f"obstacle shape must be one of box/cylinder/sphere/torus, got {s!r}"
@@ -330,16 +311,22 @@ class World:
         self.uav_ids = np.array(
             [c.createMultiBody(0, uav_shape, basePosition=p.tolist()) for p in self._park_pos]
         )
+        self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
+        # the per-step Bullet calls, bound once (BulletClient builds a partial on every lookup)
+        cid = c._client
+        self._ray_test_batch = functools.partial(p.rayTestBatch, physicsClientId=cid)
+        self._reset_pose = functools.partial(p.resetBasePositionAndOrientation, physicsClientId=cid)
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
-        """Move the UAV bodies; inactive UAVs are parked out of every ray's reach."""
+        """Move the UAV bodies that moved; inactive UAVs are parked out of every ray's reach."""
         target = np.where(active[:, None], pos_m, self._park_pos)
-        reset = self.client.resetBasePositionAndOrientation
-        q = (0.0, 0.0, 0.0, 1.0)
-        for i in np.flatnonzero(np.any(target != self._uav_pos, axis=1)):
-            reset(int(self.uav_ids[i]), target[i].tolist(), q)
+        moved = np.flatnonzero((target != self._uav_pos).any(axis=1))
+        if moved.size:
+            reset, ids, rows, q = self._reset_pose, self._uav_id_list, target.tolist(), _IDENTITY_Q
+            for i in moved.tolist():
+                reset(ids[i], rows[i], q)
         self._uav_pos = target
 
     def cast_rays(self, origins: np.ndarray, dirs: np.ndarray, owner: np.ndarray) -> np.ndarray:
@@ -347,7 +334,8 @@ class World:
 
         origins (m, 3) UAV centres, dirs (m, 3) unit directions, owner (m,) UAV index per ray.
         Rays start just outside the caster's own sphere (so its body cannot block them); a
-        hit on the caster's own body is masked as no hit. No hit reads range_max_m.
+        hit on the caster's own body is masked as no hit. No hit reads range_max_m. Tori are
+        cast analytically (:class:`mardpg_sim.torus.TorusSet`) and the nearer hit is kept.
         """
         rmax = self.spec.range_max_m
         r0 = self.spec.uav_radius_m * 1.02
@@ -355,19 +343,32 @@ class World:
         end = origins + dirs * rmax
         m = len(origins)
         if m <= MAX_RAYS_PER_BATCH:
-            res = self.client.rayTestBatch(start, end, numThreads=1)
+            res = self._ray_test_batch(start, end, numThreads=1)
         else:
             res = []
             for k in range(0, m, MAX_RAYS_PER_BATCH):
                 sl = slice(k, k + MAX_RAYS_PER_BATCH)
-                res += self.client.rayTestBatch(start[sl], end[sl], numThreads=1)
-        hit_ids = np.fromiter((r[0] for r in res), dtype=np.int64, count=m)
-        frac = np.fromiter((r[2] for r in res), dtype=np.float64, count=m)
+                res += self._ray_test_batch(start[sl], end[sl], numThreads=1)
+        hit_ids = np.fromiter(map(_HIT_ID, res), dtype=np.int64, count=m)
+        frac = np.fromiter(map(_HIT_FRACTION, res), dtype=np.float64, count=m)
         ranges = r0 + frac * (rmax - r0)
         masked = hit_ids == self.uav_ids[owner]
         masked |= hit_ids < 0
         ranges[masked] = rmax
+        if self.tori.n:
+            np.minimum(ranges, self._torus_ranges(origins, dirs, r0, rmax), out=ranges)
         return ranges
+
+    def _torus_ranges(self, origins, dirs, r0, rmax) -> np.ndarray:
+        """(m,) exact ranges to the tori (inf: none); rays in runs of n_rays from one origin
+        (as MultiUAVSim casts them) share the per-origin cull."""
+        k = self.spec.n_rays
+        m = len(origins)
+        if m % k == 0:
+            o3 = origins.reshape(-1, k, 3)
+            if np.array_equal(o3, np.broadcast_to(o3[:, :1], o3.shape)):
+                return self.tori.first_hit(o3[:, 0], dirs.reshape(-1, k, 3), r0, rmax).reshape(m)
+        return self.tori.first_hit(origins, dirs.reshape(m, 1, 3), r0, rmax).reshape(m)
 
     def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
         """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative inside).
@@ -382,7 +383,7 @@ class World:
         return d
 
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
-        return in_box(points, self.bounds_m)
+        return in_box(points, self._bounds_arrays)
 
     def close(self) -> None:
         if self.client is not None:
