@@ -298,8 +298,8 @@ class Trainer:
         m, cfg = d["meta"], self.cfg
         want = {"sharing": cfg.sharing, "n_agents": cfg.uavs, "hidden_size": cfg.actor_hidden,
                 "recurrent": cfg.recurrent, "conv_channels": cfg.conv_channels, "enc_dim": cfg.enc_dim,
-                "actor_base": cfg.actor_base, "spec_hash": self.spec.hash()}  # fmt: skip
-        have = dict(m, actor_base=m.get("actor_base") or "none")
+                "actor_base": "none", "spec_hash": self.spec.hash()}  # fmt: skip
+        have = dict(m, actor_base=m.get("actor_base") or "none")  # residual actors are retired
         bad = [f"{k} {have.get(k)!r} (run: {v!r})" for k, v in want.items() if have.get(k) != v]
         if bad:
             raise ValueError(f"--init-actors {path}: the checkpoint's actors do not fit this run: {', '.join(bad)}")

@@ -327,7 +327,7 @@ def test_hil_lockstep_with_a_slow_vehicle_flies_its_response(tmp_path):
     pytest.importorskip("onnxruntime")
     pytest.importorskip("torch")
     from hil.launcher import HilConfig, run_hil
-    from hil.models import export_goal_seeker
+    from fixture_models import export_goal_seeker
 
     model = str(export_goal_seeker(tmp_path / "gs.onnx"))
     w = dict(obstacles=(), starts=((20.0, 20.0, 30.0),), goals=((20.0, 45.0, 30.0),), scene="custom")
