@@ -393,6 +393,7 @@ class Bridge:
             episode_return=ret, calc_ms=np.zeros(0), step_dt_s=float(sim.spec.step_dt_s),
             trajectory_m=np.stack(traj).astype(np.float32), obstacles=list(sim.world.obstacles),
             bounds_m=sim.world.bounds_m,
+            volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
             extra={"setup_s": float(t_start), "wall_s": time.monotonic() - wall0,
                    "links": [ep.counts() for ep in self.endpoints],
                    "vehicle_t_s": np.asarray(times), "vehicle_ned_m": np.stack(vpos),

@@ -43,6 +43,8 @@ class HilConfig:
     uavs: int = 5
     scene: str = "pillars"
     density: float = 0.2
+    density_scale: str = "paper"
+    """paper | volume: the scale of ``density`` (mardpg_sim.density)."""
     episodes: int = 1
     seed: int = 0
     realtime: bool = False
@@ -85,6 +87,10 @@ class HilConfig:
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
         if not (math.isfinite(self.noise) and self.noise >= 0.0):
             raise ValueError(f"--noise must be a sigma >= 0 in m, got {self.noise}")
+        if self.obstacles is None:
+            from mardpg_sim.density import check_density
+
+            check_density(self.density, self.density_scale)
         if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
         from deploy.planner import check_model_args
@@ -256,7 +262,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
         spec = DEFAULT_SPEC
     sim_cfg = SimConfig(
         scene="custom" if cfg.obstacles is not None else cfg.scene, density=float(cfg.density),
-        n_uavs=cfg.uavs, noise_sigma=float(cfg.noise), max_steps=cfg.max_steps,
+        density_scale=cfg.density_scale, n_uavs=cfg.uavs, noise_sigma=float(cfg.noise), max_steps=cfg.max_steps,
         arrival_radius_m=float(cfg.arrival_radius_m), spec=spec, obstacles=cfg.obstacles,
         starts=cfg.starts, goals=cfg.goals,
     )  # fmt: skip
@@ -320,7 +326,8 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
         ru1_child.ru_stime - ru0_child.ru_stime
     )
     cond = Condition(scene=cfg.scene if cfg.obstacles is None else "custom", density=cfg.density,
-                     uavs=cfg.uavs, noise=cfg.noise, max_steps=cfg.max_steps)  # fmt: skip
+                     uavs=cfg.uavs, noise=cfg.noise, max_steps=cfg.max_steps,
+                     density_scale=cfg.density_scale)  # fmt: skip
     name = f"hil:{Path(cfg.model).name}" + ("+shield" if cfg.shield else "")
     result = condition_result(cond.as_dict(name), records)
     missed = [

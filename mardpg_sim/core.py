@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .density import check_density, volume_fraction
 from .spec import (
     DEFAULT_SPEC,
     Spec,
@@ -65,7 +66,9 @@ class SimConfig:
     scene: str = "pillars"
     """pillars | cylinders | forest | rings | all (a random family per episode)."""
     density: float = 0.2
-    """Fraction of the world volume occupied by obstacles, in [0, 0.5]."""
+    """Obstacle density in [0, 0.5] on ``density_scale`` (:mod:`mardpg_sim.density`)."""
+    density_scale: str = "paper"
+    """paper: the paper's density axis (calibrated on ORCA-3D) | volume: occupied volume fraction."""
     n_uavs: int = 5
     noise_sigma: float = 0.0
     """Gaussian rangefinder noise σ, m (clipped to the valid range)."""
@@ -83,8 +86,7 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.scene not in SCENES + ("all", "custom"):
             raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {self.scene!r}")
-        if not (isinstance(self.density, (int, float)) and 0.0 <= self.density <= 0.5):
-            raise ValueError(f"density must be in [0, 0.5], got {self.density!r}")
+        check_density(self.density, self.density_scale)
         if not isinstance(self.n_uavs, (int, np.integer)) or self.n_uavs < 1:
             raise ValueError(f"n_uavs must be an integer >= 1, got {self.n_uavs!r}")
         if not (np.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
@@ -102,6 +104,11 @@ class SimConfig:
 
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
+
+    @property
+    def volume_fraction(self) -> float:
+        """The occupied volume fraction the generator is asked for."""
+        return volume_fraction(self.density, self.density_scale)
 
 
 class MultiUAVSim:
@@ -138,7 +145,7 @@ class MultiUAVSim:
         else:
             self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
-                self.scene, cfg.density, cfg.n_uavs, rng, self.spec, cfg.world
+                self.scene, cfg.volume_fraction, cfg.n_uavs, rng, self.spec, cfg.world
             )
         n = self.n_uavs
         self.start = self.world.starts.copy()

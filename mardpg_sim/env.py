@@ -115,9 +115,13 @@ def make_env(
     max_steps: int = 400,
     spec: Spec = DEFAULT_SPEC,
     reward: RewardConfig = RewardConfig(),
+    density_scale: str = "paper",
     **kw,
 ) -> MultiUAVEnv:
-    """A PettingZoo ParallelEnv. Bad arguments raise ValueError naming the argument."""
-    cfg = SimConfig(scene=scene, density=density, n_uavs=n_uavs, noise_sigma=noise_sigma,
+    """A PettingZoo ParallelEnv. Bad arguments raise ValueError naming the argument.
+
+    ``density`` is on ``density_scale``: ``paper`` (the paper's axis) or ``volume``
+    (occupied volume fraction), see :mod:`mardpg_sim.density`."""
+    cfg = SimConfig(scene=scene, density=density, density_scale=density_scale, n_uavs=n_uavs, noise_sigma=noise_sigma,
                     max_steps=max_steps, spec=spec, reward=reward, **kw)  # fmt: skip
     return MultiUAVEnv(cfg, seed=seed)

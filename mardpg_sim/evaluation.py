@@ -62,12 +62,15 @@ class Condition:
     uavs: int = 5
     noise: float = 0.0
     max_steps: int = 400
+    density_scale: str = "paper"
+    """paper | volume: the scale of ``density`` (:mod:`mardpg_sim.density`)."""
 
     def sim_config(self, spec=None, **overrides):
         from .core import SimConfig
 
         kw = dict(scene=self.scene, density=float(self.density), n_uavs=int(self.uavs),
-                  noise_sigma=float(self.noise), max_steps=int(self.max_steps))  # fmt: skip
+                  noise_sigma=float(self.noise), max_steps=int(self.max_steps),
+                  density_scale=self.density_scale)  # fmt: skip
         if spec is not None:
             kw["spec"] = spec
         kw.update(overrides)
@@ -75,12 +78,14 @@ class Condition:
 
     def as_dict(self, policy: str) -> dict:
         return {"policy": policy, "scene": self.scene, "density": float(self.density),
-                "uavs": int(self.uavs), "noise": float(self.noise)}  # fmt: skip
+                "uavs": int(self.uavs), "noise": float(self.noise),
+                "density_scale": self.density_scale}  # fmt: skip
 
     @classmethod
     def from_sim_config(cls, config) -> Condition:
         return cls(scene=config.scene, density=float(config.density), uavs=int(config.n_uavs),
-                   noise=float(config.noise_sigma), max_steps=int(config.max_steps))  # fmt: skip
+                   noise=float(config.noise_sigma), max_steps=int(config.max_steps),
+                   density_scale=config.density_scale)  # fmt: skip
 
 
 def check_policy_spec(policy, spec) -> None:
@@ -135,6 +140,7 @@ def run_episode(sim, policy, seed: int, keep_trajectory: bool = False) -> Episod
         episode_return=ret,
         calc_ms=np.concatenate(calc) if calc else np.zeros(0),
         step_dt_s=float(sim.spec.step_dt_s),
+        volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
     )
     if keep_trajectory:
         rec.trajectory_m = np.stack(traj).astype(np.float32)

@@ -16,6 +16,8 @@ flight_distance_m   mean flown path length of the agents that arrived, m (``None
 flight_time_s       mean flight time (steps × dt) of the agents that arrived, s (``None`` if none)
 calc_time_ms        median and p99 of one UAV's decision time (the policy call only; a batched
                     call over ``k`` active UAVs counts ``call_time / k`` for each of them), ms
+volume_fraction     mean measured occupied volume fraction of the episodes' worlds (``None`` when
+                    no episode carries one, e.g. custom worlds)
 success_ci95        95 % confidence interval [lo, hi] of success_rate (``None`` for < 5 episodes)
 collision_ci95      the same for collision_rate
 episodes            number of episodes
@@ -49,10 +51,13 @@ METRIC_KEYS = (
     "flight_distance_m",
     "flight_time_s",
     "calc_time_ms",
+    "volume_fraction",
     "success_ci95",
     "collision_ci95",
 )
 CONDITION_KEYS = ("policy", "scene", "density", "uavs", "noise")
+OPTIONAL_CONDITION_KEYS = ("density_scale",)
+"""Written right after CONDITION_KEYS when the condition carries them."""
 
 
 @dataclass
@@ -81,6 +86,8 @@ class EpisodeRecord:
     obstacles: list[dict] | None = None
     bounds_m: tuple | None = None
     extra: dict = field(default_factory=dict)
+    volume_fraction: float | None = None
+    """Measured occupied volume fraction of the episode's world (``None``: not measured)."""
 
     @property
     def n_uavs(self) -> int:
@@ -91,6 +98,7 @@ class EpisodeRecord:
         return EpisodeRecord(
             self.seed, self.scene, self.outcome, self.start_m, self.goal_m, self.path_length_m,
             self.steps, self.episode_return, self.calc_ms, self.step_dt_s,
+            volume_fraction=self.volume_fraction,
         )  # fmt: skip
 
 
@@ -189,6 +197,7 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     n_agents = np.array([r.n_uavs for r in records])
     strata = _strata(records)
     total_path = float(path.sum())
+    vols = [r.volume_fraction for r in records if r.volume_fraction is not None]
     return {
         "episodes": len(records),
         "success_rate": float(arrived.sum() / n),
@@ -206,6 +215,7 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
             "median": _none_if_nan(float(np.median(calc)) if calc.size else math.nan),
             "p99": _none_if_nan(float(np.percentile(calc, 99)) if calc.size else math.nan),
         },
+        "volume_fraction": float(np.mean(vols)) if vols else None,
         "success_ci95": bootstrap_ci95(_episode_counts(records, ARRIVED), n_agents, strata),
         "collision_ci95": bootstrap_ci95(_episode_counts(records, COLLIDED), n_agents, strata),
     }
@@ -214,6 +224,7 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
 def condition_result(condition: dict, records: Sequence[EpisodeRecord]) -> dict:
     """One entry of the JSON ``conditions`` list: the condition's keys, then the metrics."""
     out = {k: condition[k] for k in CONDITION_KEYS}
+    out.update({k: condition[k] for k in OPTIONAL_CONDITION_KEYS if k in condition})
     out.update(compute_metrics(records))
     return out
 

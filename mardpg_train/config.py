@@ -43,7 +43,13 @@ class TrainConfig:
     # --- world
     scene: str = _f("pillars", "scene family (all = random family per episode)", choices=SCENES)
     uavs: int = _f(5, "UAVs per world (= agents of the centralized critic)")
-    density: float = _f(0.2, "obstacle density (occupied volume fraction)")
+    density: float = _f(0.2, "obstacle density in [0, 0.5] on density_scale")
+    density_scale: str = _f(
+        "paper",
+        "paper: the paper's density axis (calibrated on ORCA-3D, docs/SIMULATOR.md); volume: the "
+        "occupied volume fraction (run folders saved without this field are volume)",
+        choices=("paper", "volume"),
+    )
     max_steps: int = _f(400, "episode time limit, steps (remaining agents become trapped)")
     noise_sigma: float = _f(0.0, "rangefinder noise sigma, m")
     arrival_bonus: float = _f(
@@ -202,8 +208,9 @@ class TrainConfig:
                      "bc_decay_updates"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
-        if not 0.0 <= self.density < 1.0:
-            raise ValueError(f"density must lie in [0, 1), got {self.density}")
+        from mardpg_sim.density import check_density  # pure numpy, no pybullet
+
+        check_density(self.density, self.density_scale)
         if not 0.0 < self.gamma <= 1.0 or not 0.0 < self.tau <= 1.0:
             raise ValueError(f"gamma and tau must lie in (0, 1], got {self.gamma}, {self.tau}")
         if self.lr_actor <= 0 or self.lr_critic <= 0:
@@ -246,7 +253,8 @@ class TrainConfig:
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"train config has unknown fields {sorted(unknown)}")
-        return cls(**d)
+        # runs saved before the paper density axis trained on the volume fraction
+        return cls(**{"density_scale": "volume", **d})
 
     def sim_config(self, n_uavs: int | None = None):
         """The simulator's SimConfig for this run (imports pybullet lazily)."""
@@ -258,6 +266,7 @@ class TrainConfig:
         return SimConfig(
             scene=self.scene,
             density=self.density,
+            density_scale=self.density_scale,
             n_uavs=self.uavs if n_uavs is None else n_uavs,
             noise_sigma=self.noise_sigma,
             max_steps=self.max_steps,

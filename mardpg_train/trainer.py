@@ -174,7 +174,7 @@ class Trainer:
 
         cfg = self.cfg
         # paper reward for eval so mean_reward compares across runs with different extras
-        sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, n_uavs=cfg.uavs,
+        sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, density_scale=cfg.density_scale, n_uavs=cfg.uavs,
                             noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps, spec=self.spec)  # fmt: skip
         policy = TorchPolicy(list(self.learner.actors.actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)

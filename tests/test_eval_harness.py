@@ -22,7 +22,7 @@ from mardpg_sim.evaluation import (  # noqa: E402
 )
 from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
 
-CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise"] + list(METRIC_KEYS)
+CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise", "density_scale"] + list(METRIC_KEYS)
 
 
 def _check_metrics(m: dict) -> None:
@@ -119,7 +119,7 @@ def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
 def test_plus_shield_flies_one_policy_shielded_beside_itself(tmp_path):
     out = tmp_path / "s.json"
     rc = main(["eval", "--policy", "greedy", "--policy", "greedy+shield", "--scene", "pillars",
-               "--density", "0.2", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
+               "--density", "0.2", "--density-scale", "volume", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
                "--json", str(out), "--quiet"])  # fmt: skip
     assert rc == 0
     rep = json.loads(out.read_text())

@@ -69,7 +69,7 @@ def test_vectorised_over_uavs_equals_one_at_a_time():
 
 
 def test_gap_beats_greedy_on_pillars():
-    cfg = SimConfig(scene="pillars", density=0.1, n_uavs=3)
+    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", n_uavs=3)
     seeds = eval_seeds(3, 4)
     gap = evaluate(make_baseline("gap"), cfg, seeds)
     greedy = evaluate(make_baseline("greedy"), cfg, seeds)

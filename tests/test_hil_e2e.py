@@ -101,9 +101,9 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
         (3 if model == "goal_seeker" else 2),
         (0.05 if model == "goal_seeker" else 0.2),
     )
-    rep = run_hil(HilConfig(model=path, uavs=n, density=dens, episodes=eps,
+    rep = run_hil(HilConfig(model=path, uavs=n, density=dens, density_scale="volume", episodes=eps,
                             base_port=_port(10 if model == "goal_seeker" else 20), log_dir=str(tmp_path)))  # fmt: skip
-    ref = evaluate_records(OnnxPolicy(path), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps))
+    ref = evaluate_records(OnnxPolicy(path), SimConfig(n_uavs=n, density=dens, density_scale="volume"), eval_seeds(0, eps))
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
     ref_out = np.concatenate([r.outcome for r in ref])
     assert abs(np.mean(hil_out == 1) - np.mean(ref_out == 1)) <= 0.03

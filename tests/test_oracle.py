@@ -64,7 +64,7 @@ def test_oracle_goes_round_a_wall_that_greedy_hits():
 def test_oracle_flies_dense_pillars_without_collisions():
     """The reference the learned actors imitate: measured 100 % on 50 flights (seed 2, 10
     episodes, pillars 0.2, 5 UAVs) where the ray-gap expert gets 88 %."""
-    cfg = SimConfig(scene="pillars", density=0.2, n_uavs=5)
+    cfg = SimConfig(scene="pillars", density=0.2, density_scale="volume", n_uavs=5)
     res = evaluate(make_baseline("oracle"), cfg, eval_seeds(2, 2))
     assert res["success_rate"] >= 0.9 and res["collision_rate"] == 0.0, res
 
@@ -82,7 +82,7 @@ def test_collector_stores_the_expert_labels_of_the_visited_states(expert):
     from mardpg_train.config import TrainConfig
     from mardpg_train.replay import EpisodeReplay
 
-    cfg = TrainConfig(uavs=2, density=0.1, max_steps=40, n_envs=1, n_workers=0, actor_hidden=8,
+    cfg = TrainConfig(uavs=2, density=0.1, density_scale="volume", max_steps=40, n_envs=1, n_workers=0, actor_hidden=8,
                       critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=400)  # fmt: skip
     sc = cfg.sim_config()
     core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
@@ -183,7 +183,7 @@ def test_shield_labels_are_the_shielded_clean_actor_action():
     from mardpg_train.collect import CollectorCore
     from mardpg_train.config import TrainConfig
 
-    cfg = TrainConfig(uavs=2, density=0.2, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
+    cfg = TrainConfig(uavs=2, density=0.2, density_scale="volume", max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
                       critic_hidden=8, bc_weight=1.0, expert="shield", buffer_capacity=600)  # fmt: skip
     sc = cfg.sim_config()
     core = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)
@@ -218,7 +218,7 @@ def test_expert_labels_survive_a_collector_resume(expert):
     from mardpg_train.collect import CollectorCore
     from mardpg_train.config import TrainConfig
 
-    cfg = TrainConfig(uavs=3, density=0.1, max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
+    cfg = TrainConfig(uavs=3, density=0.1, density_scale="volume", max_steps=60, n_envs=1, n_workers=0, actor_hidden=8,
                       critic_hidden=8, bc_weight=1.0, expert=expert, buffer_capacity=600)  # fmt: skip
     sc = cfg.sim_config()
     a = CollectorCore(cfg.to_dict(), sc, [0], 1, 0)

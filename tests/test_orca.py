@@ -111,7 +111,7 @@ def test_orca_avoids_a_wall_that_greedy_hits():
 
 
 def test_rays_obstacle_source_runs_and_bad_source_is_rejected():
-    cfg = SimConfig(scene="pillars", density=0.1, n_uavs=2, max_steps=30)
+    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", n_uavs=2, max_steps=30)
     rec = evaluate_records(Orca3DPolicy(obstacle_source="rays"), cfg, [7])[0]
     assert rec.outcome.shape == (2,)
     with pytest.raises(ValueError, match="obstacle_source"):

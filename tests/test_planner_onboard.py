@@ -49,7 +49,7 @@ def test_deploy_planner_imports_without_pybullet():
 def test_onboard_planner_flies_as_the_simulators_memplan():
     """Fed each step's observation, position and goal (one UAV per runtime), the onboard
     planner gives the simulator policy's actions exactly."""
-    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2)
+    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2, density_scale="volume")
     sim, ref = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
     try:
         obs = sim.reset(11)
@@ -178,7 +178,7 @@ def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
     plain.observe(obs, np.zeros((1, 3)), np.array([True]))
     assert np.flatnonzero(plain._valid[0, 0]).tolist() == [0, 1, 2]
     # the simulator's noise reaches the shield at reset; the onboard one takes --range-sigma
-    sim = MultiUAVSim(SimConfig(scene="pillars", n_uavs=1, density=0.1, noise_sigma=0.3))
+    sim = MultiUAVSim(SimConfig(scene="pillars", n_uavs=1, density=0.1, density_scale="volume", noise_sigma=0.3))
     try:
         sim.reset(3)
         sh = ShieldedPolicy(GreedyPolicy())
@@ -196,7 +196,7 @@ def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
 def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
     """Pillars worlds where the hits-only shield flies a UAV into a dead end: with turning
     circles required in seen-free space (the shipped shield) no UAV collides."""
-    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2)
+    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2, density_scale="volume")
     seeds = [10**6 + k for k in (1, 6, 16)]  # Table I evaluation worlds
     collided = {}
     for name, kw in (("hits-only", {}), ("seen", SHIELD_PLANNER)):
@@ -206,7 +206,7 @@ def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
 
 
 def test_onboard_shield_matches_the_simulator_shield():
-    cfg = SimConfig(scene="pillars", n_uavs=2, density=0.2)
+    cfg = SimConfig(scene="pillars", n_uavs=2, density=0.2, density_scale="volume")
     sim = MultiUAVSim(cfg)
     try:
         obs = sim.reset(4)

@@ -22,7 +22,7 @@ def _is_png(path) -> bool:
 
 @pytest.mark.parametrize("scene", ["pillars", "rings", "forest"])
 def test_trajectory_plot(tmp_path, scene):
-    cfg = SimConfig(scene=scene, density=0.1, n_uavs=3, max_steps=40)
+    cfg = SimConfig(scene=scene, density=0.1, density_scale="volume", n_uavs=3, max_steps=40)
     rec = evaluate_records(GreedyPolicy(), cfg, eval_seeds(0, 1), keep_trajectories=True)[0]
     assert rec.trajectory_m.shape == (int(rec.steps.max()) + 1, 3, 3)
     assert _is_png(plots.plot_trajectories(rec, tmp_path / f"{scene}.png"))

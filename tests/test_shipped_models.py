@@ -75,7 +75,8 @@ def test_success_floor_on_a_fixed_evaluation(name):
     from mardpg_sim.evaluation import eval_seeds, evaluate
 
     floor = FLOOR[name]
-    cfg = SimConfig(scene=floor["scene"], density=floor["density"], n_uavs=floor["uavs"])
+    cfg = SimConfig(scene=floor["scene"], density=floor["density"],
+                    density_scale=floor["density_scale"], n_uavs=floor["uavs"])  # fmt: skip
     res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(floor["seed"], floor["episodes"]))
     assert res["success_rate"] >= floor["min_success"], (
         f"{name}: success {res['success_rate']:.2f} < floor {floor['min_success']} on {floor}"

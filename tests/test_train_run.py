@@ -193,7 +193,7 @@ def test_guided_learning_threshold_real_sim(tmp_path, algo):
     success on 6 held-out worlds within 300 updates. Measured at 300 updates: mardpg 0.92,
     rdpg 0.92; the same run without guidance (bc_weight 0): 0.0."""
     cfg = TrainConfig(algo=algo, sharing="full" if algo == "rdpg" else "lower", scene="pillars",
-                      uavs=2, density=0.1, max_steps=200, n_envs=4, n_workers=0,
+                      uavs=2, density=0.1, density_scale="volume", max_steps=200, n_envs=4, n_workers=0,
                       total_steps=10**6, learning_starts=800, batch_size=16, window=20,
                       burn_in=5, actor_hidden=32, critic_hidden=32, update_every=100,
                       updates_per_round=10, eval_every=150, eval_episodes=6,

@@ -30,7 +30,7 @@ def _episode(rng, length, n, hs, active_until=None):
 
 
 def _cfg(algo="mardpg", **kw):
-    base = dict(algo=algo, uavs=3, sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
+    base = dict(algo=algo, uavs=3, density_scale="volume", sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
                 critic_hidden=16, batch_size=8, window=6, burn_in=3, max_steps=30, buffer_capacity=300)  # fmt: skip
     base.update(kw)
     return TrainConfig(**base)
@@ -354,7 +354,7 @@ def test_gap_base_in_torch_equals_the_numpy_gap_and_the_residual_starts_at_it():
     from mardpg_sim.core import MultiUAVSim, SimConfig
     from mardpg_train.networks import GapBase, compose_action
 
-    sim = MultiUAVSim(SimConfig(scene="pillars", density=0.2, n_uavs=5))
+    sim = MultiUAVSim(SimConfig(scene="pillars", density=0.2, density_scale="volume", n_uavs=5))
     gap, rng, seen = GapPolicy(), np.random.default_rng(0), []
     try:
         for s in range(2):

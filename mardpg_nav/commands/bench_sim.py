@@ -14,19 +14,23 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--uavs", default="1,5,10,20,50", help="comma-separated UAV counts")
     p.add_argument("--densities", default="0.1,0.3,0.5", help="comma-separated obstacle densities")
+    p.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
+                   help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
     p.add_argument("--steps", type=int, default=300, help="timed steps per condition")
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.add_argument("--json", default=None, help="write the results JSON here")
 
 
-def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dict:
+def _bench_one(scene: str, n: int, density: float, steps: int, seed: int, scale: str = "paper") -> dict:
     import numpy as np
 
     from mardpg_sim.core import MultiUAVSim, SimConfig
     from mardpg_sim.spec import ray_directions_world
 
     # A long time limit and UAVs that circle in place keep every agent flying: steady-state load.
-    sim = MultiUAVSim(SimConfig(scene=scene, density=density, n_uavs=n, max_steps=10**9))
+    sim = MultiUAVSim(
+        SimConfig(scene=scene, density=density, density_scale=scale, n_uavs=n, max_steps=10**9)
+    )
     sim.reset(seed)
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-0.3, 0.3, size=(steps, n, 2))
@@ -61,6 +65,8 @@ def _bench_one(scene: str, n: int, density: float, steps: int, seed: int) -> dic
         "scene": scene,
         "uavs": n,
         "density": density,
+        "density_scale": scale,
+        "volume_fraction": float(w.density_measured),
         "agent_steps_per_s": agent_steps / env_t,
         "env_step_us": step_time * 1e6,
         "bare_ray_us": bare_scaled * 1e6,
@@ -79,13 +85,17 @@ def run(args: argparse.Namespace) -> int:
         dens = [float(x) for x in args.densities.split(",")]
     except ValueError:
         raise ValueError("--uavs and --densities must be comma-separated numbers") from None
+    from mardpg_sim.density import check_density
+
+    for d in dens:
+        check_density(d, args.density_scale, "--densities")
     results = []
     print(f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
           f"{'bare ray µs':>11s} {'env/bare':>8s}")  # fmt: skip
     for sc in scenes:
         for d in dens:
             for n in uavs:
-                r = _bench_one(sc, n, d, args.steps, args.seed)
+                r = _bench_one(sc, n, d, args.steps, args.seed, args.density_scale)
                 results.append(r)
                 print(f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
                       f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "

@@ -23,6 +23,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--density", type=float, default=0.2, help="obstacle density of the collection figure"
     )
+    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
+                        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
     parser.add_argument("--skip-paper-size", action="store_true", help="only the default sizes")
 
 
@@ -102,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     # collection concurrent with learning, as in training (default sizes, first algo)
     algo = algos[0]
     cfg = TrainConfig(algo=algo, uavs=args.uavs, scene=args.scene, density=args.density,
-                      sharing="full" if algo == "rdpg" else "lower").validate()  # fmt: skip
+                      density_scale=args.density_scale, sharing="full" if algo == "rdpg" else "lower").validate()  # fmt: skip
     learner = Learner(cfg, DEFAULT_SPEC)
     rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
     col = Collector(cfg, cfg.sim_config())
@@ -126,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
                 "env_steps_per_s": round((col.env_steps - steps0) / dt, 1),
                 "updates_per_s": round(upd / dt, 3), "n_envs": cfg.n_envs, "n_workers": cfg.n_workers,
                 "algo": algo, "scene": args.scene, "density": args.density,
+                "density_scale": args.density_scale,
             }  # fmt: skip
             c = out["collector"][key]
             print(f"collector {key:15s} {cfg.n_envs} worlds / {cfg.n_workers} worker(s), {args.scene} "

@@ -37,8 +37,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--density",
         type=float,
         default=0.2,
-        help="obstacle volume fraction in [0, 0.5] (0.2: the training density)",
+        help="obstacle density in [0, 0.5] on --density-scale (0.2: the training density)",
     )
+    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
+                        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
     parser.add_argument(
         "--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings")
     )
@@ -61,8 +63,9 @@ def _has_model(path: Path) -> bool:
 def run(args) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if not 0.0 <= args.density <= 0.5:
-        raise ValueError(f"--density must be in [0, 0.5], got {args.density}")
+    from mardpg_sim.density import check_density
+
+    check_density(args.density, args.density_scale, "--density")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     model = Path(args.model)
@@ -88,6 +91,7 @@ def _fly_model(args, model: Path, out: Path) -> int:
           f"runtimes over UDP MAVLink), {args.scene}, density {args.density:g}, "
           f"{episodes} episodes", file=sys.stderr)  # fmt: skip
     cfg = HilConfig(model=str(model), uavs=args.uavs, scene=args.scene, density=args.density,
+                    density_scale=args.density_scale,
                     episodes=episodes, seed=args.seed, base_port=args.base_port,
                     log_dir=str(out / "flight_logs"), shield=shield)  # fmt: skip
     report = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
@@ -109,13 +113,15 @@ def _baselines(args, out: Path) -> int:
     from mardpg_sim.sweeps import markdown_table
 
     episodes = args.episodes or 10
-    cond = Condition(scene=args.scene, density=args.density, uavs=args.uavs)
+    cond = Condition(scene=args.scene, density=args.density, uavs=args.uavs,
+                     density_scale=args.density_scale)
     seeds = eval_seeds(args.seed, episodes)
     policies = {name: functools.partial(make_policy, name) for name in ("greedy", "orca3d")}
     print(f"mardpg demo: no model at {args.model}; greedy vs ORCA-3D, {args.scene}, density "
           f"{args.density:g}, {args.uavs} UAVs, {episodes} episodes", file=sys.stderr)  # fmt: skip
     report = run_sweep(policies, [cond], seeds, workers=args.workers)
-    report["meta"] = sweep_meta(command="mardpg demo", episodes=episodes, seed=args.seed)
+    report["meta"] = sweep_meta(command="mardpg demo", episodes=episodes, seed=args.seed,
+                                density_scale=args.density_scale)
     print(markdown_table(report))
     (out / "demo.json").write_text(json.dumps(report, indent=2) + "\n")
     rec = evaluate_records(

@@ -35,11 +35,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     c = parser.add_argument_group("single condition (defaults: pillars, 0.2, 5 UAVs, σ 0)")
     c.add_argument("--scene", choices=("pillars", "cylinders", "forest", "rings", "all"), default=None,
                    help="world family; 'all' draws a family per episode")  # fmt: skip
-    c.add_argument(
-        "--density", type=float, default=None, help="obstacle volume fraction in [0, 0.5]"
-    )
+    c.add_argument("--density", type=float, default=None,
+                   help="obstacle density in [0, 0.5] on --density-scale")  # fmt: skip
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
     c.add_argument("--noise", type=float, default=None, help="rangefinder noise σ, m")
+    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
+                        help="paper: the paper's density axis, calibrated on ORCA-3D (docs/SIMULATOR.md); "
+                             "volume: the literal occupied volume fraction (applies to --sweep too)")  # fmt: skip
     r = parser.add_argument_group("episodes and execution")
     r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
     r.add_argument("--seed", type=int, default=0,
@@ -152,8 +154,10 @@ def _validate(args) -> None:
         )
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    if args.density is not None and not 0.0 <= args.density <= 0.5:
-        raise ValueError(f"--density must be in [0, 0.5], got {args.density}")
+    if args.density is not None:
+        from mardpg_sim.density import check_density
+
+        check_density(args.density, args.density_scale, "--density")
     if args.uavs is not None and args.uavs < 1:
         raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
     if args.noise is not None and args.noise < 0:
@@ -273,7 +277,7 @@ def evaluate_cli(args, names: list[str]) -> int:
 
     if args.sweep:
         conditions = [
-            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps)
+            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps, args.density_scale)
             for c in sweep_conditions(args.sweep)
         ]
     else:
@@ -284,6 +288,7 @@ def evaluate_cli(args, names: list[str]) -> int:
                 uavs=5 if args.uavs is None else args.uavs,
                 noise=0.0 if args.noise is None else args.noise,
                 max_steps=args.max_steps,
+                density_scale=args.density_scale,
             )
         ]
     seeds = eval_seeds(args.seed, args.episodes)
@@ -303,6 +308,7 @@ def evaluate_cli(args, names: list[str]) -> int:
     report["meta"] = sweep_meta(
         command="mardpg eval " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "mardpg eval",
         sweep=args.sweep,
+        density_scale=args.density_scale,
         episodes=args.episodes,
         seed=args.seed,
         max_steps=args.max_steps,

@@ -21,7 +21,9 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="number of UAVs (one runtime process and one UDP link each)",
     )
     p.add_argument("--scene", default="pillars", help="pillars | cylinders | forest | rings | all")
-    p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5]")
+    p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5] on --density-scale")
+    p.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
+                   help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
     p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
                    help="Gaussian rangefinder noise sigma, m, on the bridge's readings (with --shield "
@@ -100,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
                          outage_s=args.outage_s, outage_at_s=args.outage_at,
                          sensor_dropout=args.sensor_dropout)  # fmt: skip
     cfg = HilConfig(model=args.model, uavs=args.uavs, scene=args.scene, density=args.density,
+                    density_scale=args.density_scale,
                     episodes=args.episodes, seed=args.seed, realtime=args.realtime,
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
