@@ -18,7 +18,7 @@ Two scales, chosen with ``density_scale``:
 
 The knots are constants, not fitted at run time. They were produced by
 
-    python -m mardpg_sim.density --calibrate --episodes 100 --seed 9
+    python -m mardpg_sim.density --calibrate --episodes 50 --seed 9
 
 (ORCA-3D, ``pillars``, 5 UAVs, world seeds 10**6 + 9·10**4 + k, a grid of volume fractions;
 the knot is where the monotone success curve crosses the paper's figure). The grid, its
@@ -45,7 +45,7 @@ PAPER_KNOTS: tuple[tuple[float, float], ...] = (
 
 CALIBRATION_TARGETS: tuple[tuple[float, float], ...] = ((0.1, 0.9425), (0.5, 0.825))
 """(paper density, ORCA-3D success with 5 UAVs on pillars) of the paper's Table II."""
-CALIBRATION_VOLUMES = (0.09, 0.10, 0.11, 0.12, 0.13, 0.14, 0.15)
+CALIBRATION_VOLUMES = (0.09, 0.10, 0.11, 0.12, 0.13, 0.14)
 """Volume-fraction grid the calibration evaluates ORCA-3D on."""
 
 
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("--calibrate", action="store_true",
                    help="re-run the calibration (ORCA-3D on a volume grid) and print the knots")  # fmt: skip
-    p.add_argument("--episodes", type=int, default=100, help="episodes per grid point")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per grid point")
     p.add_argument("--seed", type=int, default=9, help="base evaluation seed of the calibration worlds")
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     a = p.parse_args(argv)

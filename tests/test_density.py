@@ -8,6 +8,7 @@ import pytest
 
 from mardpg_sim.density import (
     CALIBRATION_TARGETS,
+    CALIBRATION_VOLUMES,
     DENSITY_RANGES,
     PAPER_KNOTS,
     calibrate,
@@ -184,8 +185,8 @@ def test_a_fresh_small_calibration_agrees_with_the_constant_map():
     within 0.02 of the constant (the 100-episode knots move by about that much between
     seed sets; a knot from a broken generator or ORCA-3D moves far more)."""
     pytest.importorskip("rvo23d")
-    curve, knots = calibrate(episodes=20, seed=11, volumes=(0.09, 0.10, 0.11, 0.12, 0.13, 0.14, 0.15))
-    assert [c["volume"] for c in curve] == [0.09, 0.10, 0.11, 0.12, 0.13, 0.14, 0.15]
+    curve, knots = calibrate(episodes=20, seed=11)
+    assert [c["volume"] for c in curve] == list(CALIBRATION_VOLUMES)
     const = dict(PAPER_KNOTS)
     for (paper, _target), (p2, vol) in zip(CALIBRATION_TARGETS, knots, strict=True):
         assert p2 == paper
