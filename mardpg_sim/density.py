@@ -38,8 +38,8 @@ DENSITY_RANGES = {"paper": (0.0, 0.5), "volume": (0.0, 0.5)}
 
 PAPER_KNOTS: tuple[tuple[float, float], ...] = (
     (0.0, 0.0),
-    (0.1, 0.100),
-    (0.5, 0.135),
+    (0.1, 0.090),
+    (0.5, 0.125),
 )
 """(paper density, occupied volume fraction) knots, paper density increasing."""
 

@@ -12,33 +12,39 @@ SCENE_FAMILIES = ("pillars", "cylinders", "forest", "rings")
 FIG9_DENSITIES = (0.1, 0.2, 0.3, 0.4, 0.5)
 
 
-def _table1() -> list[Condition]:
-    # Table I: four scenes, 5 UAVs; density not given in the paper -> 0.2 (as Table V)
-    return [Condition(scene=s, density=0.2, uavs=5) for s in SCENE_FAMILIES]
+def _table1(scale: str) -> list[Condition]:
+    # Table I: four scenes, 5 UAVs; density not given in the paper -> on the paper's axis 0.3,
+    # the density of its Fig. 11 (Table I's trajectories); on the volume scale 0.2 (as Table V)
+    d = 0.3 if scale == "paper" else 0.2
+    return [Condition(scene=s, density=d, uavs=5, density_scale=scale) for s in SCENE_FAMILIES]
 
 
-def _table2() -> list[Condition]:
+def _table2(scale: str) -> list[Condition]:
     # Table II: density 10 % / 50 % x 5 / 10 UAVs; scene not given -> Scene-I (pillars)
-    return [Condition(scene="pillars", density=d, uavs=n) for d in (0.1, 0.5) for n in (5, 10)]
+    return [Condition(scene="pillars", density=d, uavs=n, density_scale=scale)
+            for d in (0.1, 0.5) for n in (5, 10)]  # fmt: skip
 
 
-def _table4() -> list[Condition]:
+def _table4(scale: str) -> list[Condition]:
     # Table IV: Scene-I, sigma = 0.1, 6 UAVs, density 10 % / 50 %
-    return [Condition(scene="pillars", density=d, uavs=6, noise=0.1) for d in (0.1, 0.5)]
+    return [Condition(scene="pillars", density=d, uavs=6, noise=0.1, density_scale=scale)
+            for d in (0.1, 0.5)]  # fmt: skip
 
 
-def _table5() -> list[Condition]:
+def _table5(scale: str) -> list[Condition]:
     # Table V: Scene-I, density 20 %, 6 UAVs, sigma = 0.1 / 0.5
-    return [Condition(scene="pillars", density=0.2, uavs=6, noise=s) for s in (0.1, 0.5)]
+    return [Condition(scene="pillars", density=0.2, uavs=6, noise=s, density_scale=scale)
+            for s in (0.1, 0.5)]  # fmt: skip
 
 
-def _fig9() -> list[Condition]:
+def _fig9(scale: str) -> list[Condition]:
     # Fig. 9: success / trapped / collision / path efficiency vs density, each scene, 5 UAVs
-    return [Condition(scene=s, density=d, uavs=5) for s in SCENE_FAMILIES for d in FIG9_DENSITIES]
+    return [Condition(scene=s, density=d, uavs=5, density_scale=scale)
+            for s in SCENE_FAMILIES for d in FIG9_DENSITIES]  # fmt: skip
 
 
 SWEEPS = {
-    "table1": (_table1, "4 scenes, density 0.2, 5 UAVs (paper Table I)"),
+    "table1": (_table1, "4 scenes, density 0.3 (volume scale: 0.2), 5 UAVs (paper Table I)"),
     "table2": (_table2, "pillars, density 0.1/0.5 x 5/10 UAVs (Table II)"),
     "table4": (_table4, "pillars, sigma 0.1, 6 UAVs, density 0.1/0.5 (Table IV)"),
     "table5": (_table5, "pillars, density 0.2, 6 UAVs, sigma 0.1/0.5 (Table V)"),
@@ -61,10 +67,11 @@ ALL_COLUMNS = (
 )  # fmt: skip
 
 
-def sweep_conditions(name: str) -> list[Condition]:
+def sweep_conditions(name: str, density_scale: str = "paper") -> list[Condition]:
+    """The conditions of sweep ``name`` with densities on ``density_scale`` (paper | volume)."""
     if name not in SWEEPS:
         raise ValueError(f"unknown --sweep {name!r} (expected one of {', '.join(SWEEPS)})")
-    return SWEEPS[name][0]()
+    return SWEEPS[name][0](density_scale)
 
 
 def _fmt(key: str, v) -> str:

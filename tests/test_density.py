@@ -191,3 +191,14 @@ def test_a_fresh_small_calibration_agrees_with_the_constant_map():
     for (paper, _target), (p2, vol) in zip(CALIBRATION_TARGETS, knots, strict=True):
         assert p2 == paper
         assert abs(vol - const[paper]) <= 0.02, (paper, vol, const[paper], curve)
+
+
+def test_sweeps_carry_the_scale_and_table1_sits_at_paper_03():
+    from mardpg_sim.sweeps import sweep_conditions
+
+    paper, vol = sweep_conditions("table1"), sweep_conditions("table1", "volume")
+    assert {(c.density, c.density_scale) for c in paper} == {(0.3, "paper")}
+    assert {(c.density, c.density_scale) for c in vol} == {(0.2, "volume")}
+    t2 = sweep_conditions("table2", "volume")
+    assert [(c.density, c.uavs, c.density_scale) for c in t2] == [
+        (0.1, 5, "volume"), (0.1, 10, "volume"), (0.5, 5, "volume"), (0.5, 10, "volume")]  # fmt: skip

@@ -278,7 +278,7 @@ def evaluate_cli(args, names: list[str]) -> int:
     if args.sweep:
         conditions = [
             Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps, args.density_scale)
-            for c in sweep_conditions(args.sweep)
+            for c in sweep_conditions(args.sweep, args.density_scale)
         ]
     else:
         conditions = [
