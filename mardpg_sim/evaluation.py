@@ -287,12 +287,12 @@ def run_sweep(
                 out_conditions[i]["vs"] = {"policy": ref_name,
                                            **paired_difference(per_cell[ref_i], per_cell[i])}  # fmt: skip
         for name in names[1:]:
-            # pool condition by condition: a scene/seed key repeats across densities and noise
+            # pool condition by condition: a scene/seed key repeats across densities, noise and teams
             ref_recs, oth_recs = [], []
             for i, (c, nm) in enumerate(cells):
                 if nm == name:
                     ref_i = cells.index((c, ref_name))
-                    tag = f"{c.density:g}/{c.noise:g}/"
+                    tag = f"{c.density:g}/{c.noise:g}/{c.uavs}/"
                     ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
                     oth_recs += [_tagged(r, tag) for r in per_cell[i]]
             overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}

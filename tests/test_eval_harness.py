@@ -175,3 +175,13 @@ def test_folder_and_file_descriptions(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no actor"):
         describe_policy(str(tmp_path / "empty"))
+
+
+def test_two_policies_over_team_sizes_of_one_density_pool_without_clashing():
+    # Table II's shape: the same density with 5 and 10 UAVs, so a world seed repeats
+    pols = {"greedy": functools.partial(make_policy, "greedy"),
+            "gap": functools.partial(make_policy, "gap")}  # fmt: skip
+    conds = [Condition("pillars", 0.0, 1, 0.0, 5), Condition("pillars", 0.0, 2, 0.0, 5)]
+    rep = run_sweep(pols, conds, eval_seeds(0, 2), workers=1)
+    assert rep["overall"]["gap"]["episodes"] == 4
+    assert rep["overall"]["gap"]["vs"]["policy"] == "greedy"
