@@ -62,6 +62,8 @@ class Condition:
     uavs: int = 5
     noise: float = 0.0
     max_steps: int = 400
+    density_scale: str = "paper"
+    """paper | volume: the scale of ``density`` (:mod:`mardpg_sim.density`)."""
     response: str = "none"
     """Vehicle response of the simulator (``SimConfig.response``; none = equation (1))."""
 
@@ -69,7 +71,8 @@ class Condition:
         from .core import SimConfig
 
         kw = dict(scene=self.scene, density=float(self.density), n_uavs=int(self.uavs),
-                  noise_sigma=float(self.noise), max_steps=int(self.max_steps), response=self.response)  # fmt: skip
+                  noise_sigma=float(self.noise), max_steps=int(self.max_steps),
+                  density_scale=self.density_scale, response=self.response)  # fmt: skip
         if spec is not None:
             kw["spec"] = spec
         kw.update(overrides)
@@ -77,7 +80,8 @@ class Condition:
 
     def as_dict(self, policy: str) -> dict:
         d = {"policy": policy, "scene": self.scene, "density": float(self.density),
-             "uavs": int(self.uavs), "noise": float(self.noise)}  # fmt: skip
+             "uavs": int(self.uavs), "noise": float(self.noise),
+             "density_scale": self.density_scale}  # fmt: skip
         if self.response != "none":
             d["response"] = self.response
         return d
@@ -86,6 +90,7 @@ class Condition:
     def from_sim_config(cls, config) -> Condition:
         return cls(scene=config.scene, density=float(config.density), uavs=int(config.n_uavs),
                    noise=float(config.noise_sigma), max_steps=int(config.max_steps),
+                   density_scale=config.density_scale,
                    response=getattr(config, "response", "none"))  # fmt: skip
 
 
@@ -141,6 +146,7 @@ def run_episode(sim, policy, seed: int, keep_trajectory: bool = False) -> Episod
         episode_return=ret,
         calc_ms=np.concatenate(calc) if calc else np.zeros(0),
         step_dt_s=float(sim.spec.step_dt_s),
+        volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
     )
     if keep_trajectory:
         rec.trajectory_m = np.stack(traj).astype(np.float32)
@@ -287,12 +293,12 @@ def run_sweep(
                 out_conditions[i]["vs"] = {"policy": ref_name,
                                            **paired_difference(per_cell[ref_i], per_cell[i])}  # fmt: skip
         for name in names[1:]:
-            # pool condition by condition: a scene/seed key repeats across densities and noise
+            # pool condition by condition: a scene/seed key repeats across densities, noise and teams
             ref_recs, oth_recs = [], []
             for i, (c, nm) in enumerate(cells):
                 if nm == name:
                     ref_i = cells.index((c, ref_name))
-                    tag = f"{c.density:g}/{c.noise:g}/"
+                    tag = f"{c.density:g}/{c.noise:g}/{c.uavs}/"
                     ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
                     oth_recs += [_tagged(r, tag) for r in per_cell[i]]
             overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}

@@ -22,7 +22,7 @@ from mardpg_sim.evaluation import (  # noqa: E402
 )
 from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
 
-CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise"] + list(METRIC_KEYS)
+CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise", "density_scale"] + list(METRIC_KEYS)
 
 
 def _check_metrics(m: dict) -> None:
@@ -121,7 +121,7 @@ def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
 def test_plus_shield_flies_one_policy_shielded_beside_itself(tmp_path):
     out = tmp_path / "s.json"
     rc = main(["eval", "--policy", "greedy", "--policy", "greedy+shield", "--scene", "pillars",
-               "--density", "0.2", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
+               "--density", "0.2", "--density-scale", "volume", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
                "--json", str(out), "--quiet"])  # fmt: skip
     assert rc == 0
     rep = json.loads(out.read_text())
@@ -177,3 +177,13 @@ def test_folder_and_file_descriptions(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="no actor"):
         describe_policy(str(tmp_path / "empty"))
+
+
+def test_two_policies_over_team_sizes_of_one_density_pool_without_clashing():
+    # Table II's shape: the same density with 5 and 10 UAVs, so a world seed repeats
+    pols = {"greedy": functools.partial(make_policy, "greedy"),
+            "gap": functools.partial(make_policy, "gap")}  # fmt: skip
+    conds = [Condition("pillars", 0.0, 1, 0.0, 5), Condition("pillars", 0.0, 2, 0.0, 5)]
+    rep = run_sweep(pols, conds, eval_seeds(0, 2), workers=1)
+    assert rep["overall"]["gap"]["episodes"] == 4
+    assert rep["overall"]["gap"]["vs"]["policy"] == "greedy"

@@ -64,7 +64,7 @@ def test_oracle_goes_round_a_wall_that_greedy_hits():
 def test_oracle_flies_dense_pillars_without_collisions():
     """The reference the learned actors imitate: measured 100 % on 50 flights (seed 2, 10
     episodes, pillars 0.2, 5 UAVs) where the ray-gap expert gets 88 %."""
-    cfg = SimConfig(scene="pillars", density=0.2, n_uavs=5)
+    cfg = SimConfig(scene="pillars", density=0.2, density_scale="volume", n_uavs=5)
     res = evaluate(make_baseline("oracle"), cfg, eval_seeds(2, 2))
     assert res["success_rate"] >= 0.9 and res["collision_rate"] == 0.0, res
 

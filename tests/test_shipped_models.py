@@ -71,7 +71,8 @@ def test_pinned_figures_on_a_fixed_evaluation(name):
     from mardpg_sim.evaluation import eval_seeds, evaluate
 
     pin = PINNED[name]
-    cfg = SimConfig(scene=pin["scene"], density=pin["density"], n_uavs=pin["uavs"])
+    cfg = SimConfig(scene=pin["scene"], density=pin["density"],
+                    density_scale=pin["density_scale"], n_uavs=pin["uavs"])  # fmt: skip
     res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(pin["seed"], pin["episodes"]))
     flights = pin["episodes"] * pin["uavs"]
     want = pin["expected"]

@@ -30,7 +30,7 @@ def _episode(rng, length, n, hs, active_until=None):
 
 
 def _cfg(algo="mardpg", **kw):
-    base = dict(algo=algo, uavs=3, sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
+    base = dict(algo=algo, uavs=3, density_scale="volume", sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
                 critic_hidden=16, batch_size=8, window=6, burn_in=3, max_steps=30, buffer_capacity=300)  # fmt: skip
     base.update(kw)
     return TrainConfig(**base)
