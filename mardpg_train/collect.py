@@ -286,7 +286,7 @@ class Collector:
         return [self._recv(c) for c in self._conns]
 
     def start(self, vec_steps: int, sigma: float, actors) -> None:
-        state = {k: v.detach().clone() for k, v in actors.state_dict().items()}
+        state = {k: v.detach().to("cpu", copy=True) for k, v in actors.state_dict().items()}
         if self._local is not None:
             self._pending = ("local", self._local.collect(vec_steps, sigma, state))
             return

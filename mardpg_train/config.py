@@ -26,6 +26,8 @@ ALGOS: dict[str, dict[str, Any]] = {
 }
 SHARING = ("lower", "full", "none")
 ACTOR_BASES = ("none", "gap")
+CRITIC_LAYOUTS = ("joint", "agent")
+DEVICES = ("auto", "cpu", "cuda")
 EXPERTS = ("gap", "memplan", "oracle", "shield")
 STORED_LABEL_EXPERTS = ("memplan", "oracle", "shield")
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
@@ -65,6 +67,13 @@ class TrainConfig:
     # --- networks
     actor_hidden: int = _f(64, "actor LSTM / MLP width")
     critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
+    critic_layout: str = _f(
+        "joint",
+        "centralized critic shape: joint = one trunk over all agents and one head with a Q_i per "
+        "agent; agent = one stream per agent (weights shared) that reads every agent's "
+        "observation and action ordered from its own, Q_i from its own head",
+        choices=CRITIC_LAYOUTS,
+    )
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
     enc_dim: int = _f(8, "width of the [theta, phi] and xi encoders (paper: 8)")
     actor_base: str = _f(
@@ -145,6 +154,12 @@ class TrainConfig:
     eval_seed: int = _f(1, "base seed of the held-out evaluation worlds (10**6 + base*10**4 + k)")
     checkpoint_every: int = _f(1000, "updates between checkpoints")
     log_every: int = _f(20, "updates between loss logs")
+    device: str = _f(
+        "auto",
+        "learner device: auto = cuda when torch sees a GPU, else cpu; cpu; cuda (collection "
+        "and evaluation always run on the CPU)",
+        choices=DEVICES,
+    )
     torch_threads: int = _f(
         1, "torch intra-op threads of the learner (1: the collector has the other core)"
     )
@@ -186,6 +201,12 @@ class TrainConfig:
             raise ValueError(f"unknown actor_base {self.actor_base!r}; expected one of {ACTOR_BASES}")
         if self.expert not in EXPERTS:
             raise ValueError(f"unknown expert {self.expert!r}; expected one of {EXPERTS}")
+        if self.device not in DEVICES:
+            raise ValueError(f"unknown device {self.device!r}; expected one of {DEVICES}")
+        if self.critic_layout not in CRITIC_LAYOUTS:
+            raise ValueError(
+                f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
+            )
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (

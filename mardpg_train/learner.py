@@ -43,6 +43,26 @@ from .networks import ActorGroup, Critic
 from .replay import Batch
 
 
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda when torch sees a GPU, else cpu; ``cuda`` without one is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                "--device cuda: torch sees no CUDA device (torch.cuda.is_available() is False); "
+                "use --device cpu or auto"
+            )
+        return torch.device("cuda")
+    raise ValueError(f"unknown device {name!r}; expected auto, cpu or cuda")
+
+
+def _to(batch: Batch, device: torch.device) -> Batch:
+    return Batch(*(None if x is None else x.to(device, non_blocking=True) for x in batch))
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
 
@@ -105,7 +125,11 @@ class Learner:
             cfg.critic_hidden,
             cfg.conv_channels,
             cfg.enc_dim,
+            cfg.critic_layout,
         )
+        self.device = resolve_device(cfg.device)
+        self.actors.to(self.device)
+        self.critic.to(self.device)
         self.actors_targ = copy.deepcopy(self.actors).requires_grad_(False)
         self.critic_targ = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.lr_actor)
@@ -132,13 +156,15 @@ class Learner:
         """Expert actions (..., 2) for observations (..., obs_dim), no gradient."""
         from mardpg_sim.baselines.gap import expert_actions
 
-        flat = obs.detach().reshape(-1, obs.shape[-1]).double().numpy()
+        flat = obs.detach().reshape(-1, obs.shape[-1]).double().cpu().numpy()
         a = expert_actions(flat, self._expert)
-        return torch.from_numpy(a).to(obs.dtype).reshape(*obs.shape[:-1], 2)
+        return torch.from_numpy(a).to(obs.dtype).to(obs.device).reshape(*obs.shape[:-1], 2)
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.cfg
+        if self.device.type != "cpu":
+            batch = _to(batch, self.device)
         w = batch.act.shape[1]
         state = (batch.h0, batch.c0) if cfg.recurrent else None
         valid = batch.valid * batch.loss_mask.unsqueeze(-1)
@@ -149,7 +175,7 @@ class Learner:
             if cfg.target_noise > 0:  # TD3 target policy smoothing
                 eps = torch.from_numpy(
                     self.rng.normal(0.0, cfg.target_noise, size=tuple(a_next.shape))
-                ).to(a_next.dtype)
+                ).to(a_next.dtype).to(self.device)
                 clip = cfg.target_noise_clip
                 a_next = (a_next + eps.clamp(-clip, clip)).clamp(-1.0, 1.0)
             # agents flying at t+1, and agents truncated at t (trapped at the time limit: their
@@ -181,7 +207,7 @@ class Learner:
             if cfg.action_reg > 0:  # keeps the pre-tanh output out of the flat tails of tanh
                 actor_loss = actor_loss + cfg.action_reg * _masked_mean((u_pi**2).mean(-1), valid)
             bc_w = self.bc_weight()
-            bc_loss, bc_kept = torch.zeros(()), 0.0
+            bc_loss, bc_kept = torch.zeros((), device=self.device), 0.0
             if bc_w > 0:
                 if cfg.stored_labels:
                     if batch.expert is None:
@@ -228,6 +254,17 @@ class Learner:
         }
 
     # ------------------------------------------------------------------ persistence
+    def actor_state_cpu(self) -> dict[str, torch.Tensor]:
+        """The actors' weights as CPU tensors (collector snapshots, best.pt, ONNX export)."""
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.actors.state_dict().items()}
+
+    def actors_cpu(self) -> ActorGroup:
+        """The actors on the CPU for evaluation: the modules themselves when the learner is on
+        the CPU, else a copy."""
+        if self.device.type == "cpu":
+            return self.actors
+        return copy.deepcopy(self.actors).cpu()
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "actors": self.actors.state_dict(),

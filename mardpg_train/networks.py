@@ -17,7 +17,7 @@ from torch import nn
 
 from mardpg_sim.spec import DEFAULT_SPEC, Spec
 
-from .config import ACTOR_BASES
+from .config import ACTOR_BASES, CRITIC_LAYOUTS
 
 
 class ObsEncoder(nn.Module):
@@ -302,23 +302,32 @@ class Critic(nn.Module):
         hidden_size: int = 128,
         conv_channels: int = 8,
         enc_dim: int = 8,
+        layout: str = "joint",
     ):
         super().__init__()
+        if layout not in CRITIC_LAYOUTS:
+            raise ValueError(f"unknown critic layout {layout!r}; expected one of {CRITIC_LAYOUTS}")
         self.spec = spec
         self.n_agents = n_agents
         self.centralized = centralized
         self.recurrent = recurrent
         self.hidden_size = hidden_size
+        # "agent" only differs from "joint" for a centralized critic of several agents
+        self.per_agent = layout == "agent" and centralized
+        self.layout = layout
         self.encoder = ObsEncoder(spec, conv_channels, enc_dim)
         n_in = n_agents if centralized else 1
         self.n_in = n_in
         per_agent = self.encoder.out_dim + (spec.act_dim if recurrent else 0)
+        # agent i sees everyone ordered from itself: (i, i+1, ..., i+n-1) mod n
+        rel = torch.arange(n_agents)[:, None] + torch.arange(n_agents)[None, :]
+        self.register_buffer("rel", rel % n_agents, persistent=False)
         self.fc = nn.Sequential(nn.Linear(n_in * per_agent, hidden_size), nn.ReLU())
         if recurrent:
             self.core = nn.LSTM(hidden_size, hidden_size, batch_first=True)
         else:
             self.core = nn.Sequential(nn.Linear(hidden_size, hidden_size), nn.ReLU())
-        n_out = n_agents if centralized else 1
+        n_out = 1 if (self.per_agent or not centralized) else n_agents
         self.head = nn.Sequential(
             nn.Linear(hidden_size + n_in * spec.act_dim, hidden_size),
             nn.ReLU(),
@@ -333,7 +342,9 @@ class Critic(nn.Module):
         x = self.encoder(obs)
         if self.recurrent:
             x = torch.cat([x, prev_act], dim=-1)
-        if self.centralized:
+        if self.per_agent:  # one shared stream per agent over everyone, own agent first
+            x = x[:, :, self.rel].reshape(b, t, n, -1)
+        elif self.centralized:
             x = x.reshape(b, t, 1, -1)
         g = x.shape[2]
         x = self.fc(x.permute(0, 2, 1, 3).reshape(b * g, t, -1))
@@ -345,6 +356,9 @@ class Critic(nn.Module):
 
     def q(self, z: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """z (..., G, H), act (..., n, 2) -> Q (..., n): each agent's Q for the given joint action."""
+        if self.per_agent:
+            a = act[..., self.rel, :].flatten(-2)  # (..., n, n*2), own action first
+            return self.head(torch.cat([z, a], dim=-1)).squeeze(-1)
         if self.centralized:
             a = act.reshape(*act.shape[:-2], 1, -1)
             return self.head(torch.cat([z, a], dim=-1)).squeeze(-2)
@@ -357,6 +371,9 @@ class Critic(nn.Module):
         """
         if not self.centralized:
             return self.q(z, act_pi)
+        if self.per_agent:  # own action from the policy, the others' from the replay
+            rel = act[..., self.rel[:, 1:], :].flatten(-2)
+            return self.head(torch.cat([z, act_pi, rel], dim=-1)).squeeze(-1)
         n = act.shape[-2]
         eye = torch.eye(n, dtype=act.dtype, device=act.device).view(n, 1, 1, n, 1)
         variants = act.unsqueeze(0) * (1 - eye) + act_pi.unsqueeze(0) * eye  # (n, B, T, n, 2)

@@ -39,7 +39,7 @@ from .replay import EpisodeReplay
 # fields that may change when a run is resumed (budget and housekeeping, not the algorithm)
 RESUMABLE_OVERRIDES = (
     "total_steps", "wall_minutes", "eval_every", "eval_episodes", "checkpoint_every",
-    "log_every", "torch_threads",
+    "log_every", "torch_threads", "device",
 )  # fmt: skip
 EVAL_COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "success_rate", "collision_rate",
                 "trapped_rate", "path_efficiency", "mean_reward")  # fmt: skip
@@ -176,7 +176,7 @@ class Trainer:
         # paper reward for eval so mean_reward compares across runs with different extras
         sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, n_uavs=cfg.uavs,
                             noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps, spec=self.spec)  # fmt: skip
-        policy = TorchPolicy(list(self.learner.actors.actors), name=cfg.algo)
+        policy = TorchPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():
             m = evaluate_policy(policy, sim_cfg, seeds)
@@ -202,7 +202,7 @@ class Trainer:
 
     def _write_best(self) -> None:
         meta = actors_meta(self.cfg, self.spec, self.best, self._counters())
-        atomic_torch_save({"meta": meta, "actors": self.learner.actors.state_dict()},
+        atomic_torch_save({"meta": meta, "actors": self.learner.actor_state_cpu()},
                           self.run_dir / "best.pt")  # fmt: skip
 
     # ------------------------------------------------------------------ logging
@@ -243,7 +243,7 @@ class Trainer:
         meta = actors_meta(self.cfg, self.spec, self.last_eval, self._counters())
         ckpt = {
             "meta": meta,
-            "actors": self.learner.actors.state_dict(),
+            "actors": self.learner.actor_state_cpu(),
             "learner": self.learner.state_dict(),
             "collector": self.collector.state_dict(),
             "replay_file": name,
@@ -276,8 +276,11 @@ class Trainer:
                 f"this build uses spec {self.spec.hash()}"
             )
         saved = meta["train_config"]
+        # a field the saved run predates had its default then
+        defaults = TrainConfig().to_dict()
         diff = [k for k, v in self.cfg.to_dict().items()
-                if k not in RESUMABLE_OVERRIDES and k != "run_dir" and saved.get(k) != v]  # fmt: skip
+                if k not in RESUMABLE_OVERRIDES and k != "run_dir"
+                and saved.get(k, defaults[k]) != v]  # fmt: skip
         if diff:
             raise ValueError(
                 f"--resume: settings differ from the saved run: {', '.join(sorted(diff))}"
