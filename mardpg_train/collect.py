@@ -256,6 +256,15 @@ class Collector:
         if cfg.n_workers == 0:
             self._local = CollectorCore(cfg.to_dict(), sim_config, splits[0], cfg.n_envs, 0)
             return
+        if getattr(cfg, "ray", False):  # the same workers as Ray actors (ray_collect.py)
+            from .ray_collect import RayConn, init_ray
+
+            ray = init_ray(cfg.ray_address)
+            for w, envs in enumerate(splits):
+                self._conns.append(RayConn(ray, (cfg.to_dict(), sim_config, envs, cfg.n_envs, w)))
+            for c in self._conns:
+                self._recv(c)
+            return
         ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
         for w, envs in enumerate(splits):
             parent, child = ctx.Pipe()

@@ -154,6 +154,14 @@ class TrainConfig:
     eval_seed: int = _f(1, "base seed of the held-out evaluation worlds (10**6 + base*10**4 + k)")
     checkpoint_every: int = _f(1000, "updates between checkpoints")
     log_every: int = _f(20, "updates between loss logs")
+    ray: bool = _f(
+        False,
+        "run the collector workers as Ray actors (same episodes as the local pool; "
+        "n_workers actors, one CPU each)",
+    )
+    ray_address: str = _f(
+        "", "Ray head node HOST:PORT for --ray (empty = start Ray on this machine)"
+    )
     device: str = _f(
         "auto",
         "learner device: auto = cuda when torch sees a GPU, else cpu; cpu; cuda (collection "
@@ -207,6 +215,8 @@ class TrainConfig:
             raise ValueError(
                 f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
             )
+        if self.ray and self.n_workers < 1:
+            raise ValueError("--ray runs the collector workers as Ray actors: n_workers must be >= 1")
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (

@@ -39,7 +39,7 @@ from .replay import EpisodeReplay
 # fields that may change when a run is resumed (budget and housekeeping, not the algorithm)
 RESUMABLE_OVERRIDES = (
     "total_steps", "wall_minutes", "eval_every", "eval_episodes", "checkpoint_every",
-    "log_every", "torch_threads", "device",
+    "log_every", "torch_threads", "device", "ray", "ray_address",
 )  # fmt: skip
 EVAL_COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "success_rate", "collision_rate",
                 "trapped_rate", "path_efficiency", "mean_reward")  # fmt: skip
