@@ -27,6 +27,8 @@ import numpy as np
 
 from mardpg_sim.evaluation import EVAL_SEED_BASE as EVAL_SEED_FLOOR
 
+from .curriculum import parse_schedule, stage_slots
+
 
 def episode_seed(seed: int, episode: int, env: int, n_envs: int) -> int:
     return int((seed * 1_000_003 + episode * n_envs + env) % EVAL_SEED_FLOOR)
@@ -62,14 +64,57 @@ class CollectorCore:
         self.recurrent = cfg.recurrent
         self.hs = cfg.actor_hidden if cfg.recurrent else 0
         self.rng = np.random.default_rng([cfg.seed, 3, worker])
-        self.sims = [MultiUAVSim(sim_config) for _ in self.envs]
+        # curriculum: a stage flies m <= n UAVs in m of the n agent slots (curriculum.py)
+        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
+        self.stage = 0
+        self._sim_config = sim_config
+        self._make_sim = MultiUAVSim
+        self.ep_stage = np.zeros(self.k, np.int64)  # the stage of each world's open episode
+        self.sims = [self._sim_for(0) for _ in self.envs]
         self.ep_idx = np.zeros(self.k, np.int64)
-        self.obs = np.stack([s.reset(self.seed_of(i)) for i, s in enumerate(self.sims)])
+        self.obs = np.zeros((self.k, self.n, sim_config.spec.obs_dim), np.float32)
+        self.active = np.zeros((self.k, self.n), bool)
+        for i in range(self.k):
+            self._reset_world(i)
         self.h = np.zeros((self.k, self.n, self.hs), np.float32)
         self.c = np.zeros((self.k, self.n, self.hs), np.float32)
-        self.active = np.ones((self.k, self.n), bool)
+        self.noise = np.zeros((self.k, self.n, 2))  # correlated exploration noise state
         self.bufs = [self._empty(i) for i in range(self.k)]
         self.env_steps = 0
+
+    def _sim_for(self, stage: int):
+        st = self.stages[stage]
+        if stage == len(self.stages) - 1:  # the target: the run's own simulator config
+            return self._make_sim(self._sim_config)
+        return self._make_sim(self._sim_config.replace(n_uavs=st.uavs, density=st.density))
+
+    def slots(self, i: int) -> np.ndarray:
+        """The agent slots world ``i``'s open episode flies."""
+        return stage_slots(self.stages[self.ep_stage[i]].uavs, self.n, int(self.ep_idx[i]))
+
+    def _reset_world(self, i: int) -> None:
+        """Start world ``i``'s next episode at the current stage."""
+        if self.ep_stage[i] != self.stage:
+            self.sims[i].close()
+            self.sims[i] = self._sim_for(self.stage)
+            self.ep_stage[i] = self.stage
+        o = self.sims[i].reset(self.seed_of(i))
+        sl = self.slots(i)
+        self.obs[i] = 0.0
+        self.obs[i][sl] = o
+        self.active[i] = False
+        self.active[i][sl] = True
+
+    def _explore(self, a: np.ndarray, sigma: float) -> np.ndarray:
+        """Exploration noise: per-step Gaussian, or AR(1) with the same per-step spread."""
+        if sigma <= 0:
+            return a
+        eps = self.rng.normal(0.0, 1.0, size=a.shape)
+        if self.cfg.noise_type == "gaussian":
+            return a + sigma * eps
+        rho = self.cfg.noise_corr
+        self.noise = rho * self.noise + np.sqrt(1.0 - rho**2) * eps
+        return a + sigma * self.noise
 
     def seed_of(self, i: int, episode: int | None = None) -> int:
         ep = int(self.ep_idx[i]) if episode is None else episode
@@ -79,11 +124,13 @@ class CollectorCore:
         return {"obs": [self.obs[i].copy()], "act": [], "rew": [], "term": [], "active": [],
                 "h": [], "c": [], "event": []}  # fmt: skip
 
-    def collect(self, vec_steps: int, sigma: float, actor_state: dict | None):
-        """Step every world ``vec_steps`` times. Returns (episodes, per-episode stats, env_steps)."""
+    def collect(self, vec_steps: int, sigma: float, actor_state: dict | None, stage: int = 0):
+        """Step every world ``vec_steps`` times; episodes that start from now on are of
+        curriculum stage ``stage``. Returns (episodes, per-episode stats, env_steps)."""
         from .replay import Episode
 
         torch = self._torch
+        self.stage = stage
         if actor_state is not None:
             self.policy.load_state_dict(actor_state)
         episodes, stats = [], []
@@ -95,13 +142,13 @@ class CollectorCore:
                 )
                 a, st = self.policy.step(o, st)
                 a = a.numpy().astype(np.float64)
-            if sigma > 0:
-                a = a + self.rng.normal(0.0, sigma, size=a.shape)
+            a = self._explore(a, sigma)
             a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
             if self.recurrent:
                 h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
             for i, sim in enumerate(self.sims):
-                o2, r, ev, done = sim.step(a[i])
+                sl = self.slots(i)
+                o2, r, ev, done = self._step_world(i, a[i], sl)
                 b = self.bufs[i]
                 b["act"].append(a[i])
                 b["rew"].append(r.astype(np.float32))
@@ -125,19 +172,31 @@ class CollectorCore:
                 )  # fmt: skip
                 episodes.append(ep)
                 stats.append({"seed": self.seed_of(i), "env": self.envs[i], "length": len(b["act"]),
-                              "return": float(ep.rew.sum(0).mean()),
-                              "outcome": np.stack(b["event"]).max(0)})  # fmt: skip
+                              "return": float(ep.rew[:, sl].sum(0).mean()),
+                              "outcome": np.stack(b["event"]).max(0)[sl],
+                              "stage": int(self.ep_stage[i])})  # fmt: skip
                 self.ep_idx[i] += 1
-                self.obs[i] = sim.reset(self.seed_of(i))
+                self._reset_world(i)
                 self.h[i] = 0.0
                 self.c[i] = 0.0
-                self.active[i] = True
+                self.noise[i] = 0.0
                 self.bufs[i] = self._empty(i)
             self.env_steps += self.k
         return episodes, stats, self.env_steps
 
+    def _step_world(self, i: int, a: np.ndarray, sl: np.ndarray):
+        """Step world ``i`` with the slots' actions ``a`` (n, 2); results scattered to n slots."""
+        o, r, ev, done = self.sims[i].step(a[sl])
+        if sl.size == self.n:
+            return o, r, ev, done
+        o2, r2 = np.zeros((self.n, o.shape[1]), o.dtype), np.zeros(self.n, r.dtype)
+        ev2, done2 = np.zeros(self.n, ev.dtype), np.ones(self.n, bool)
+        o2[sl], r2[sl], ev2[sl], done2[sl] = o, r, ev, done
+        return o2, r2, ev2, done2
+
     def state_dict(self) -> dict[str, Any]:
         return {
+            "stage": self.stage, "ep_stage": self.ep_stage.copy(), "noise": self.noise.copy(),
             "envs": list(self.envs), "ep_idx": self.ep_idx.copy(), "obs": self.obs.copy(),
             "h": self.h.copy(), "c": self.c.copy(), "active": self.active.copy(),
             "env_steps": self.env_steps, "rng": self.rng.bit_generator.state,
@@ -154,11 +213,20 @@ class CollectorCore:
         self.env_steps = int(d["env_steps"])
         self.rng.bit_generator.state = d["rng"]
         self.bufs = [{k: list(v) for k, v in b.items()} for b in d["bufs"]]
-        for i, sim in enumerate(self.sims):
-            o = sim.reset(self.seed_of(i))
+        self.noise = np.asarray(d.get("noise", np.zeros_like(self.noise))).copy()
+        # each world replays its open episode at the stage it was started in
+        self.stage = int(d.get("stage", 0))
+        ep_stage = np.asarray(d.get("ep_stage", np.zeros(self.k, np.int64)))
+        for i in range(self.k):
+            self.stage, keep = int(ep_stage[i]), self.stage
+            self._reset_world(i)
+            self.stage = keep
+            sl = self.slots(i)
+            o = self.obs[i]
             for a in self.bufs[i]["act"]:
-                o, *_ = sim.step(a)
+                o, *_ = self._step_world(i, np.asarray(a), sl)
             self.obs[i] = o
+        self.active = d["active"].copy()
         return bool(np.array_equal(self.obs, d["obs"]))
 
     def close(self) -> None:
@@ -254,13 +322,13 @@ class Collector:
             c.send((cmd, a))
         return [self._recv(c) for c in self._conns]
 
-    def start(self, vec_steps: int, sigma: float, actors) -> None:
+    def start(self, vec_steps: int, sigma: float, actors, stage: int = 0) -> None:
         state = {k: v.detach().to("cpu", copy=True) for k, v in actors.state_dict().items()}
         if self._local is not None:
-            self._pending = ("local", self._local.collect(vec_steps, sigma, state))
+            self._pending = ("local", self._local.collect(vec_steps, sigma, state, stage))
             return
         for c in self._conns:
-            c.send(("collect", (vec_steps, sigma, state)))
+            c.send(("collect", (vec_steps, sigma, state, stage)))
         self._pending = ("remote", None)
 
     def wait(self) -> tuple[list, list[dict]]:

@@ -27,6 +27,7 @@ ALGOS: dict[str, dict[str, Any]] = {
 SHARING = ("lower", "full", "none")
 CRITIC_LAYOUTS = ("joint", "agent")
 DEVICES = ("auto", "cpu", "cuda")
+NOISE_TYPES = ("gaussian", "ar1")
 # Options that were measured not to help and left the product (docs/notes/training-history.md).
 # A saved config or checkpoint may still name them: at these values they are dropped, at any
 # other value loading stops with one sentence naming the option.
@@ -122,7 +123,24 @@ class TrainConfig:
         0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"
     )
     target_noise_clip: float = _f(0.5, "clip of the target policy smoothing noise")
+    # --- curriculum
+    curriculum: str = _f(
+        "",
+        "curriculum stages UAVS:DENSITY,... ending at the target --uavs:--density, e.g. "
+        "1:0.0,3:0.05,5:0.2 (empty = train on the target only); a stage advances when a "
+        "held-out evaluation on its worlds reaches --curriculum-threshold",
+    )
+    curriculum_threshold: float = _f(
+        0.8, "held-out success on the current stage's worlds that advances the curriculum"
+    )
     # --- exploration
+    noise_type: str = _f(
+        "gaussian",
+        "exploration noise: gaussian = independent per step; ar1 = temporally correlated "
+        "(AR(1), coefficient --noise-corr) with the same per-step spread",
+        choices=NOISE_TYPES,
+    )
+    noise_corr: float = _f(0.9, "AR(1) coefficient of --noise-type ar1 (time constant ~1/(1-c) steps)")
     noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
     noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
     noise_decay_steps: int = _f(500_000, "env steps of linear sigma decay")
@@ -184,6 +202,17 @@ class TrainConfig:
             raise ValueError(
                 f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
             )
+        if self.noise_type not in NOISE_TYPES:
+            raise ValueError(f"unknown noise_type {self.noise_type!r}; expected one of {NOISE_TYPES}")
+        if not 0.0 <= self.noise_corr < 1.0:
+            raise ValueError(f"noise_corr must lie in [0, 1), got {self.noise_corr}")
+        if not 0.0 < self.curriculum_threshold <= 1.0:
+            raise ValueError(
+                f"curriculum_threshold must lie in (0, 1], got {self.curriculum_threshold}"
+            )
+        from .curriculum import parse_schedule
+
+        parse_schedule(self.curriculum, self.uavs, self.density)  # one-line error on a bad spec
         if self.ray and self.n_workers < 1:
             raise ValueError("--ray runs the collector workers as Ray actors: n_workers must be >= 1")
         if self.algo == "rdpg" and self.sharing != "full":

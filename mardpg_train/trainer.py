@@ -32,6 +32,7 @@ from mardpg_sim.spec import DEFAULT_SPEC, Spec
 from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector
 from .config import TrainConfig
+from .curriculum import next_stage, parse_schedule
 from .learner import Learner
 from .policy import TorchPolicy
 from .replay import EpisodeReplay
@@ -101,6 +102,8 @@ class Trainer:
         hs = cfg.actor_hidden if cfg.recurrent else 0
         self.replay = EpisodeReplay(cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim,
                                     spec.act_dim, hs)  # fmt: skip
+        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
+        self.stage = 0  # curriculum stage (0 = the target when there is no curriculum)
         self.env_steps = 0
         self.episodes = 0
         self.wall_s = 0.0
@@ -150,7 +153,7 @@ class Trainer:
         cfg = self.cfg
         vec = max(1, math.ceil(cfg.update_every / cfg.n_envs))
         # workers collect with a snapshot of the actors while this process learns
-        self.collector.start(vec, self.sigma(), self.learner.actors)
+        self.collector.start(vec, self.sigma(), self.learner.actors, self.stage)
         losses = []
         if self.env_steps >= cfg.learning_starts and len(self.replay) > 0:
             for _ in range(cfg.updates_per_round):
@@ -176,6 +179,10 @@ class Trainer:
         # paper reward for eval so mean_reward compares across runs with different extras
         sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, n_uavs=cfg.uavs,
                             noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps, spec=self.spec)  # fmt: skip
+        st = self.stages[self.stage]
+        final = self.stage == len(self.stages) - 1
+        if not final:  # a curriculum stage is evaluated on its own (held-out) worlds
+            sim_cfg = sim_cfg.replace(n_uavs=st.uavs, density=st.density)
         policy = TorchPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():
@@ -194,10 +201,21 @@ class Trainer:
         for k in EVAL_COLUMNS[4:]:
             if row[k] is not None:
                 self._log(f"eval/{k}", row[k])
+        if len(self.stages) > 1:
+            self._log("curriculum/stage", self.stage)
         key = (row["success_rate"], row["mean_reward"])
-        if self.best is None or key > (self.best["success_rate"], self.best["mean_reward"]):
+        # best.pt is the best policy on the target; earlier stages' worlds are easier
+        if final and (self.best is None
+                      or key > (self.best["success_rate"], self.best["mean_reward"])):  # fmt: skip
             self.best = row
             self._write_best()
+        nxt = next_stage(self.stage, len(self.stages), row["success_rate"],
+                         cfg.curriculum_threshold)  # fmt: skip
+        if nxt != self.stage:
+            print(f"curriculum: stage {self.stage + 1} ({st}) reached "
+                  f"{row['success_rate']:.2f} success at update {self.learner.n_updates}; "
+                  f"now stage {nxt + 1} ({self.stages[nxt]})", flush=True)  # fmt: skip
+            self.stage = nxt
         return row
 
     def _write_best(self) -> None:
@@ -247,6 +265,7 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "collector": self.collector.state_dict(),
             "replay_file": name,
+            "stage": self.stage,
             "best": self.best,
             "last_eval": self.last_eval,
         }
@@ -297,6 +316,7 @@ class Trainer:
         m = ckpt["meta"]
         self.env_steps, self.episodes, self.wall_s = m["env_steps"], m["episodes"], m["wall_s"]
         self.best, self.last_eval = ckpt.get("best"), ckpt.get("last_eval")
+        self.stage = int(ckpt.get("stage", 0))
 
     # ------------------------------------------------------------------ main loop
     def _on_signal(self, signum, frame) -> None:
