@@ -32,6 +32,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "train": ("bench_train", "learner updates/s and collector agent-steps/s"),
     "policy": ("bench_policy", "one UAV decision in onnxruntime vs torch, µs"),
     "deploy": ("bench_deploy", "sensor frame in -> setpoint out latency with N runtimes"),
+    "explore": ("bench_explore", "collision share of training episodes per noise type and scale"),
 }
 
 

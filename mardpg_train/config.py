@@ -32,6 +32,8 @@ NOISE_TYPES = ("gaussian", "ar1")
 # A saved config or checkpoint may still name them: at these values they are dropped, at any
 # other value loading stops with one sentence naming the option.
 RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter": False}
+# Fields whose default changed after runs were saved without them: the value those runs used.
+PREDATED: dict[str, Any] = {"critic_layout": "joint"}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 
 
@@ -70,10 +72,11 @@ class TrainConfig:
     actor_hidden: int = _f(64, "actor LSTM / MLP width")
     critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
     critic_layout: str = _f(
-        "joint",
-        "centralized critic shape: joint = one trunk over all agents and one head with a Q_i per "
-        "agent; agent = one stream per agent (weights shared) that reads every agent's "
-        "observation and action ordered from its own, Q_i from its own head",
+        "agent",
+        "centralized critic shape: agent = one stream per agent (weights shared) that reads "
+        "every agent's observation and action ordered from its own, Q_i from its own head; "
+        "joint = the paper's single trunk over all agents with one head giving every Q_i "
+        "(5 UAVs: never leaves 0 % training success, see TRAINING.md)",
         choices=CRITIC_LAYOUTS,
     )
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
@@ -272,6 +275,8 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = drop_retired(d, "train config")
+        # configs saved before a field existed ran with its value of that time
+        d = {**{k: v for k, v in PREDATED.items() if k not in d}, **d}
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:

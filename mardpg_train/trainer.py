@@ -31,7 +31,7 @@ from mardpg_sim.spec import DEFAULT_SPEC, Spec
 
 from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector
-from .config import TrainConfig
+from .config import PREDATED, TrainConfig
 from .curriculum import next_stage, parse_schedule
 from .learner import Learner
 from .policy import TorchPolicy
@@ -295,8 +295,8 @@ class Trainer:
                 f"this build uses spec {self.spec.hash()}"
             )
         saved = meta["train_config"]
-        # a field the saved run predates had its default then
-        defaults = TrainConfig().to_dict()
+        # a field the saved run predates had its value of that time
+        defaults = {**TrainConfig().to_dict(), **PREDATED}
         diff = [k for k, v in self.cfg.to_dict().items()
                 if k not in RESUMABLE_OVERRIDES and k != "run_dir"
                 and saved.get(k, defaults[k]) != v]  # fmt: skip
