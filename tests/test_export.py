@@ -14,7 +14,7 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 
 from deploy.policy import OnnxPolicy  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC, Spec  # noqa: E402
 from mardpg_train.export import OPSET, export_actor, export_actors  # noqa: E402
 from mardpg_train.networks import Actor  # noqa: E402
 
@@ -142,6 +142,7 @@ def test_spec_mismatch_refused(tmp_path):
         OnnxPolicy(tmp_path / "bad.onnx")
 
 
+@pytest.mark.integration
 def test_cli_export_untrained(tmp_path):
     out = tmp_path / "m"
     r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "export", "--untrained", "--algo", "mardpg",
