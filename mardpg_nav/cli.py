@@ -33,6 +33,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "policy": ("bench_policy", "one UAV decision in onnxruntime vs torch, µs"),
     "deploy": ("bench_deploy", "sensor frame in -> setpoint out latency with N runtimes"),
     "wall": ("bench_wall", "HIL flights at a wall across the path against a slow vehicle: wall touches"),
+    "explore": ("bench_explore", "collision share of training episodes per noise type and scale"),
 }
 
 

@@ -25,10 +25,16 @@ ALGOS: dict[str, dict[str, Any]] = {
     "rdpg": {"recurrent": True, "centralized": False},
 }
 SHARING = ("lower", "full", "none")
+CRITIC_LAYOUTS = ("joint", "agent")
+DEVICES = ("auto", "cpu", "cuda")
+NOISE_TYPES = ("gaussian", "ar1")
 # Options that were measured not to help and left the product (docs/notes/training-history.md).
 # A saved config or checkpoint may still name them: at these values they are dropped, at any
 # other value loading stops with one sentence naming the option.
 RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter": False}
+# Fields whose default changed after runs were saved without them: the value those runs used.
+# (runs saved before the paper density axis trained on the volume fraction)
+PREDATED: dict[str, Any] = {"critic_layout": "joint", "density_scale": "volume"}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 # mardpg_sim.core.RESPONSE_CHOICES (stdlib-only module: repeated here, a test keeps them equal)
 RESPONSES = ("none", "random", "ideal", "px4", "arducopter", "lag03")
@@ -82,6 +88,14 @@ class TrainConfig:
     # --- networks
     actor_hidden: int = _f(64, "actor LSTM / MLP width")
     critic_hidden: int = _f(64, "critic LSTM / MLP width (64: 1.4x faster updates than 128)")
+    critic_layout: str = _f(
+        "agent",
+        "centralized critic shape: agent = one stream per agent (weights shared) that reads "
+        "every agent's observation and action ordered from its own, Q_i from its own head; "
+        "joint = the paper's single trunk over all agents with one head giving every Q_i "
+        "(5 UAVs: never leaves 0 % training success, see TRAINING.md)",
+        choices=CRITIC_LAYOUTS,
+    )
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")
     enc_dim: int = _f(8, "width of the [theta, phi] and xi encoders (paper: 8)")
     sharing: str = _f(
@@ -129,7 +143,24 @@ class TrainConfig:
         0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"
     )
     target_noise_clip: float = _f(0.5, "clip of the target policy smoothing noise")
+    # --- curriculum
+    curriculum: str = _f(
+        "",
+        "curriculum stages UAVS:DENSITY,... ending at the target --uavs:--density, e.g. "
+        "1:0.0,3:0.05,5:0.2 (empty = train on the target only); a stage advances when a "
+        "held-out evaluation on its worlds reaches --curriculum-threshold",
+    )
+    curriculum_threshold: float = _f(
+        0.8, "held-out success on the current stage's worlds that advances the curriculum"
+    )
     # --- exploration
+    noise_type: str = _f(
+        "gaussian",
+        "exploration noise: gaussian = independent per step; ar1 = temporally correlated "
+        "(AR(1), coefficient --noise-corr) with the same per-step spread",
+        choices=NOISE_TYPES,
+    )
+    noise_corr: float = _f(0.9, "AR(1) coefficient of --noise-type ar1 (time constant ~1/(1-c) steps)")
     noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
     noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
     noise_decay_steps: int = _f(500_000, "env steps of linear sigma decay")
@@ -139,6 +170,20 @@ class TrainConfig:
     eval_seed: int = _f(1, "base seed of the held-out evaluation worlds (10**6 + base*10**4 + k)")
     checkpoint_every: int = _f(1000, "updates between checkpoints")
     log_every: int = _f(20, "updates between loss logs")
+    ray: bool = _f(
+        False,
+        "run the collector workers as Ray actors (same episodes as the local pool; "
+        "n_workers actors, one CPU each)",
+    )
+    ray_address: str = _f(
+        "", "Ray head node HOST:PORT for --ray (empty = start Ray on this machine)"
+    )
+    device: str = _f(
+        "auto",
+        "learner device: auto = cuda when torch sees a GPU, else cpu; cpu; cuda (collection "
+        "and evaluation always run on the CPU)",
+        choices=DEVICES,
+    )
     torch_threads: int = _f(
         1, "torch intra-op threads of the learner (1: the collector has the other core)"
     )
@@ -177,6 +222,25 @@ class TrainConfig:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {list(SCENES)}")
         if self.sharing not in SHARING:
             raise ValueError(f"unknown sharing {self.sharing!r}; expected one of {list(SHARING)}")
+        if self.device not in DEVICES:
+            raise ValueError(f"unknown device {self.device!r}; expected one of {DEVICES}")
+        if self.critic_layout not in CRITIC_LAYOUTS:
+            raise ValueError(
+                f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
+            )
+        if self.noise_type not in NOISE_TYPES:
+            raise ValueError(f"unknown noise_type {self.noise_type!r}; expected one of {NOISE_TYPES}")
+        if not 0.0 <= self.noise_corr < 1.0:
+            raise ValueError(f"noise_corr must lie in [0, 1), got {self.noise_corr}")
+        if not 0.0 < self.curriculum_threshold <= 1.0:
+            raise ValueError(
+                f"curriculum_threshold must lie in (0, 1], got {self.curriculum_threshold}"
+            )
+        from .curriculum import parse_schedule
+
+        parse_schedule(self.curriculum, self.uavs, self.density)  # one-line error on a bad spec
+        if self.ray and self.n_workers < 1:
+            raise ValueError("--ray runs the collector workers as Ray actors: n_workers must be >= 1")
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (
@@ -237,12 +301,13 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = drop_retired(d, "train config")
+        # configs saved before a field existed ran with its value of that time
+        d = {**{k: v for k, v in PREDATED.items() if k not in d}, **d}
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"train config has unknown fields {sorted(unknown)}")
-        # runs saved before the paper density axis trained on the volume fraction
-        return cls(**{"density_scale": "volume", **d})
+        return cls(**d)
 
     def sim_config(self, n_uavs: int | None = None):
         """The simulator's SimConfig for this run (imports pybullet lazily)."""

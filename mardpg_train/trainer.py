@@ -31,7 +31,8 @@ from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector
-from .config import TrainConfig
+from .config import PREDATED, TrainConfig
+from .curriculum import next_stage, parse_schedule
 from .learner import Learner
 from .policy import TorchPolicy
 from .replay import EpisodeReplay
@@ -39,7 +40,7 @@ from .replay import EpisodeReplay
 # fields that may change when a run is resumed (budget and housekeeping, not the algorithm)
 RESUMABLE_OVERRIDES = (
     "total_steps", "wall_minutes", "eval_every", "eval_episodes", "checkpoint_every",
-    "log_every", "torch_threads",
+    "log_every", "torch_threads", "device", "ray", "ray_address",
 )  # fmt: skip
 EVAL_COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "success_rate", "collision_rate",
                 "trapped_rate", "path_efficiency", "mean_reward")  # fmt: skip
@@ -101,6 +102,8 @@ class Trainer:
         hs = cfg.actor_hidden if cfg.recurrent else 0
         self.replay = EpisodeReplay(cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim,
                                     spec.act_dim, hs)  # fmt: skip
+        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
+        self.stage = 0  # curriculum stage (0 = the target when there is no curriculum)
         self.env_steps = 0
         self.episodes = 0
         self.wall_s = 0.0
@@ -152,7 +155,7 @@ class Trainer:
         cfg = self.cfg
         vec = max(1, math.ceil(cfg.update_every / cfg.n_envs))
         # workers collect with a snapshot of the actors while this process learns
-        self.collector.start(vec, self.sigma(), self.learner.actors)
+        self.collector.start(vec, self.sigma(), self.learner.actors, self.stage)
         losses = []
         if self.env_steps >= cfg.learning_starts and len(self.replay) > 0:
             for _ in range(cfg.updates_per_round):
@@ -180,7 +183,11 @@ class Trainer:
                             n_uavs=cfg.uavs, noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps,
                             spec=self.spec, response=cfg.response,
                             action_latency_s=cfg.action_latency_s)  # fmt: skip
-        policy = TorchPolicy(list(self.learner.actors.actors), name=cfg.algo)
+        st = self.stages[self.stage]
+        final = self.stage == len(self.stages) - 1
+        if not final:  # a curriculum stage is evaluated on its own (held-out) worlds
+            sim_cfg = sim_cfg.replace(n_uavs=st.uavs, density=st.density)
+        policy = TorchPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():
             m = evaluate_policy(policy, sim_cfg, seeds)
@@ -198,15 +205,26 @@ class Trainer:
         for k in EVAL_COLUMNS[4:]:
             if row[k] is not None:
                 self._log(f"eval/{k}", row[k])
+        if len(self.stages) > 1:
+            self._log("curriculum/stage", self.stage)
         key = (row["success_rate"], row["mean_reward"])
-        if self.best is None or key > (self.best["success_rate"], self.best["mean_reward"]):
+        # best.pt is the best policy on the target; earlier stages' worlds are easier
+        if final and (self.best is None
+                      or key > (self.best["success_rate"], self.best["mean_reward"])):  # fmt: skip
             self.best = row
             self._write_best()
+        nxt = next_stage(self.stage, len(self.stages), row["success_rate"],
+                         cfg.curriculum_threshold)  # fmt: skip
+        if nxt != self.stage:
+            print(f"curriculum: stage {self.stage + 1} ({st}) reached "
+                  f"{row['success_rate']:.2f} success at update {self.learner.n_updates}; "
+                  f"now stage {nxt + 1} ({self.stages[nxt]})", flush=True)  # fmt: skip
+            self.stage = nxt
         return row
 
     def _write_best(self) -> None:
         meta = actors_meta(self.cfg, self.spec, self.best, self._counters())
-        atomic_torch_save({"meta": meta, "actors": self.learner.actors.state_dict()},
+        atomic_torch_save({"meta": meta, "actors": self.learner.actor_state_cpu()},
                           self.run_dir / "best.pt")  # fmt: skip
 
     # ------------------------------------------------------------------ logging
@@ -247,10 +265,11 @@ class Trainer:
         meta = actors_meta(self.cfg, self.spec, self.last_eval, self._counters())
         ckpt = {
             "meta": meta,
-            "actors": self.learner.actors.state_dict(),
+            "actors": self.learner.actor_state_cpu(),
             "learner": self.learner.state_dict(),
             "collector": self.collector.state_dict(),
             "replay_file": name,
+            "stage": self.stage,
             "best": self.best,
             "last_eval": self.last_eval,
         }
@@ -280,8 +299,11 @@ class Trainer:
                 f"this build uses spec {self.spec.hash()}"
             )
         saved = meta["train_config"]
+        # a field the saved run predates had its value of that time
+        defaults = {**TrainConfig().to_dict(), **PREDATED}
         diff = [k for k, v in self.cfg.to_dict().items()
-                if k not in RESUMABLE_OVERRIDES and k != "run_dir" and saved.get(k) != v]  # fmt: skip
+                if k not in RESUMABLE_OVERRIDES and k != "run_dir"
+                and saved.get(k, defaults[k]) != v]  # fmt: skip
         if diff:
             raise ValueError(
                 f"--resume: settings differ from the saved run: {', '.join(sorted(diff))}"
@@ -317,6 +339,7 @@ class Trainer:
         m = ckpt["meta"]
         self.env_steps, self.episodes, self.wall_s = m["env_steps"], m["episodes"], m["wall_s"]
         self.best, self.last_eval = ckpt.get("best"), ckpt.get("last_eval")
+        self.stage = int(ckpt.get("stage", 0))
 
     # ------------------------------------------------------------------ main loop
     def _on_signal(self, signum, frame) -> None:
