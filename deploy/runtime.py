@@ -1,23 +1,20 @@
 """The onboard runtime for one UAV: MAVLink in, ONNX LSTM policy, velocity + yaw setpoints out.
 
-One thread does everything, so nothing waits on a lock or the GIL: between
-control deadlines it drains the link every few milliseconds, passing every received
-message through one dispatcher (by type, source system checked); at each
-deadline (``time.monotonic()``, fixed period) it drains once more and runs
-:meth:`Runtime.tick`, the state machine::
+Three parts, each its own unit:
 
-    WAIT_LINK -> PREFLIGHT -> SET_MODE -> ARMING -> CLIMB -> POLICY -> ARRIVED [-> LANDING -> LANDED]
-                                        (ArduPilot: ARMING -> TAKEOFF -> POLICY)
-    POLICY/CLIMB <-> HOLD (bad inputs or policy output)   any <-> LINK_LOST (no HEARTBEAT 3 s)
-    POLICY/HOLD/ARRIVED -> STANDBY (the autopilot left OFFBOARD/GUIDED or disarmed while the link was sound:
-                                    a pilot took over)
-    POLICY/HOLD/ARRIVED -> REENGAGE -> HOLD -> POLICY/ARRIVED (the autopilot left OFFBOARD/GUIDED, still
-                                    armed, after the runtime saw the link fail: its setpoint-loss failsafe,
-                                    e.g. PX4 COM_OF_LOSS_T; stream setpoints >= 1 s, ask for the mode again)
+* :class:`deploy.commands.CommandSender`: COMMAND_LONG retried on a missing COMMAND_ACK like
+  ground stations do (MAVSDK: 3 tries 0.5 s apart, ``confirmation`` 0, 1, 2), issued afresh
+  while the set-up step's state is not confirmed by the HEARTBEAT;
+* the state machine: :class:`deploy.states.State` and its transition table; :class:`Runtime`
+  holds one handler per state and runs it in :meth:`Runtime.tick`, one control period at a
+  time, at the ``now`` it is given;
+* the loop: :func:`run_realtime` ticks on a fixed period of an injected clock
+  (``time.monotonic`` in flight) and drains the link every few milliseconds in between;
+  ``hil.lockstep_runtime`` runs the same :class:`Runtime` on the simulator's clock.
 
-Commands (COMMAND_LONG) are retried on a missing COMMAND_ACK like ground stations do
-(MAVSDK: 3 tries 0.5 s apart, ``confirmation`` 0, 1, 2), then issued afresh while the
-set-up step's state is not confirmed by the HEARTBEAT.
+One thread does everything, so nothing waits on a lock or the GIL. Every received message
+passes through one dispatcher (by type, source system checked). The range readings come
+from a :class:`deploy.ranges.RangeSource` (default: DISTANCE_SENSOR on the autopilot link).
 
 Safety: a sensor older than ``stale_periods`` control periods, a non-finite, unknown
 (UINT16_MAX) or invalid reading, a sensor layout that is not the model's, or a non-finite
@@ -25,7 +22,7 @@ policy output is never fed on: the runtime commands hold (zero velocity, current
 yaw), zeroes the LSTM state, logs why, and resumes with a fresh heading/climb
 (from ATTITUDE yaw, climb 0) once the data is sound again. A reading above the
 sensor's ``max_distance`` is no return within range (how ArduPilot and PX4 report open
-space) and is fed as the maximum range (:mod:`deploy.sensors`).
+space) and is fed as the maximum range (:mod:`deploy.ranges`).
 """
 
 from __future__ import annotations
@@ -33,29 +30,32 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from deploy import mavlink_io as mio
+from deploy.commands import CommandSender
 from deploy.flightlog import FlightLog
 from deploy.planner import load_runtime_policy, parse_geofence
 from deploy.policy import OnnxPolicy
+from deploy.ranges import RangeFrame, RangeSource
 from deploy.sensors import SensorState
+from deploy.states import FLYING, TERMINAL, State, StateMachine
 from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
 from mardpg_sim.spec import build_observation, wrap_angle
 
 log = logging.getLogger("mardpg.fly")
 
-_FLYING_STATES = ("POLICY", "HOLD", "ARRIVED")
+S = State
+Clock = Callable[[], float]
 # a HEARTBEAT (1 Hz on PX4 and ArduPilot) later than this means HEARTBEATs were lost
 _HB_GAP_S = 1.5
-_RETRY_S = 0.5  # COMMAND_LONG retransmission interval without a COMMAND_ACK (MAVSDK)
-_TRIES = 3
 # the pose messages the runtime asks for at twice its decision rate (MAV_CMD_SET_MESSAGE_INTERVAL):
 # ArduPilot's per-port defaults (SRn_EXTRA1 / SRn_POSITION) and PX4's "Normal" MAVLink mode send
 # them slower than the 10 Hz the policy needs
-_POSE_STREAMS = (30, 32)
+_POSE_STREAMS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
 
 
 @dataclass
@@ -90,12 +90,21 @@ class FlyConfig:
 
 
 class Runtime:
-    def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None):
+    """The controller of one UAV: dispatcher, state machine and setpoints, ticked at ``now``.
+
+    ``clock`` is the runtime's time base (monotonic seconds in flight; the simulator's clock
+    in lock-step): every time it stores or compares comes from it or from the ``now`` its
+    callers pass. ``ranges`` is the range source (default: DISTANCE_SENSOR on the link).
+    """
+
+    def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None, *,
+                 clock: Clock = time.monotonic, ranges: RangeSource | None = None):  # fmt: skip
         self.cfg = cfg
+        self.clock = clock
         self.policy = policy or load_runtime_policy(
             cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m,
             cfg.range_sigma_m,
-        )
+        )  # fmt: skip
         self.spec = self.policy.spec
         if getattr(self.policy, "needs_pose", False) and cfg.geofence is None:
             log.warning("no --geofence: the planner keeps clear of what its rays hit, nothing else")
@@ -115,7 +124,11 @@ class Runtime:
             cfg.start_alt_m if cfg.start_alt_m is not None else max(-float(self.goal_ned[2]), 1.0)
         )
         self.goal_sim = ned_to_sim(self.goal_ned)[None, :]
-        self.sensors = SensorState(self.spec)
+        self.sensors = SensorState(self.spec, ranges)
+        self.ranges = self.sensors.ranges
+        if self.ranges.n_rays != self.spec.n_rays:
+            raise ValueError(f"range source delivers {self.ranges.n_rays} rays, the model's spec "
+                             f"{self.spec.hash()} needs {self.spec.n_rays}")  # fmt: skip
         self.conn = mio.connect(
             cfg.connect,
             source_system=cfg.target_sysid,
@@ -133,42 +146,75 @@ class Runtime:
                     serial[1], serial[1] / 10, self.spec.n_rays, 1 / self.period_s, need,
                 )  # fmt: skip
         self.mav = self.conn.mav
+        self.commands = CommandSender(self.mav, cfg.target_sysid)
         self.flog = FlightLog(cfg.log_dir, cfg.log_stem)
         self.dispatch = {
             "HEARTBEAT": self._on_heartbeat,
             "ATTITUDE": self.sensors.on_attitude,
             "LOCAL_POSITION_NED": self.sensors.on_local_position,
             "ODOMETRY": self.sensors.on_odometry,
-            "DISTANCE_SENSOR": self.sensors.on_distance_sensor,
-            "COMMAND_ACK": self._on_ack,
+            "HOME_POSITION": self.sensors.on_home_position,
+            "COMMAND_ACK": self.commands.on_ack,
             "STATUSTEXT": self._on_statustext,
+            **self.ranges.handlers(),
         }
         self.counts = {"foreign_sysid": 0, "received": 0, "missed_periods": 0, "ticks": 0,
                        "command_retries": 0}  # fmt: skip
-        self.t0 = time.monotonic()
-        self.state = "WAIT_LINK"
-        self.state_t = self.t0
-        self.reason = ""
-        self.resume_state = "POLICY"
+        self.range_holds: dict[str, int] = {}  # ticks held for an invalid range frame, by key
+        self.t0 = clock()
+        self.sm = StateMachine(self.t0, self.flog.transition)
+        self.resume_state = S.POLICY
         self.autopilot = cfg.autopilot
         self.heading = 0.0
         self.climb = 0.0
         self.hold_yaw = 0.0
         self.hold_pos_ned: np.ndarray | None = None
         self.climb_xy: np.ndarray | None = None
-        self.pending: dict[int, tuple[float, int, tuple]] = {}
-        self.next_cmd_t: dict[int, float] = {}
         self.streams_to_request = list(_POSE_STREAMS)  # ATTITUDE, LOCAL_POSITION_NED (ids)
         # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale inputs,
         # LINK_LOST, a HEARTBEAT gap) and when a HEARTBEAT last confirmed armed + OFFBOARD/GUIDED
         self.link_suspect_t = -math.inf
         self.offboard_hb_t = -math.inf
-        self.reengage_to = "POLICY"
+        self.reengage_to = S.POLICY
         self.reengage_stream_t = -math.inf
         self.next_hb_t = self.t0
         self.arrived_at: np.ndarray | None = None
         self.exit_code: int | None = None
+        self.exit_reason = ""
+        self._frame: RangeFrame | None = None
+        self._sp = (math.nan,) * 4
         self._last_action = (math.nan, math.nan)
+        self._handlers: dict[State, Callable[[float], None]] = {
+            S.WAIT_LINK: self._tick_wait_link,
+            S.PREFLIGHT: self._tick_preflight,
+            S.SET_MODE: self._tick_set_mode,
+            S.ARMING: self._tick_arming,
+            S.CLIMB: self._tick_climb,
+            S.TAKEOFF: self._tick_takeoff,
+            S.POLICY: self._tick_policy,
+            S.HOLD: self._tick_hold,
+            S.ARRIVED: self._tick_arrived,
+            S.LANDING: self._tick_landing,
+            S.LINK_LOST: self.send_hold,
+            S.STANDBY: self._tick_standby,
+            S.REENGAGE: self._tick_reengage,
+        }
+
+    # ------------------------------------------------------------------ state
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+    @property
+    def reason(self) -> str:
+        return self.sm.reason
+
+    @property
+    def state_t(self) -> float:
+        return self.sm.since
+
+    def set_state(self, new: State, reason: str, now: float) -> None:
+        self.sm.to(new, reason, now)
 
     # ------------------------------------------------------------------ inbound
     def handle(self, msg, now: float) -> None:
@@ -194,56 +240,49 @@ class Runtime:
         if self.sensors.armed and self.in_offboard():
             self.offboard_hb_t = now
 
-    def _on_ack(self, m, now: float) -> None:
-        tgt = getattr(m, "target_system", 0)
-        if tgt not in (0, self.cfg.target_sysid):
-            return
-        self.sensors.acks[m.command] = m.result
-        if m.command in self.pending:
-            del self.pending[m.command]
-            if m.result != mio.MAV_RESULT_ACCEPTED:
-                log.warning("command %d answered with result %d", m.command, m.result)
-
     def _on_statustext(self, m, now: float) -> None:
         log.info("autopilot: %s", getattr(m, "text", ""))
 
     def drain(self, now: float) -> None:
-        """Dispatch every message already received."""
+        """Dispatch every message already received (and whatever the range source's own transport has)."""
         for msg in mio.drain(self.conn):
             self.handle(msg, now)
+        self.ranges.poll(now)
+
+    def range_frame(self, now: float) -> RangeFrame:
+        """This tick's range frame (read once per tick: nothing arrives while a tick runs)."""
+        if self._frame is None:
+            self._frame = self.ranges.read(now, self.max_age_s)
+        return self._frame
+
+    def _range_fault(self, now: float) -> str | None:
+        f = self.range_frame(now)
+        if f.valid:
+            return None
+        self.range_holds[f.key] = self.range_holds.get(f.key, 0) + 1
+        return f.reason
+
+    def _input_fault(self, now: float) -> str | None:
+        s = self.sensors
+        return (
+            s.link_fault(now, self.cfg.link_timeout_s)
+            or s.pose_fault(now, self.max_age_s)
+            or self._range_fault(now)
+        )
+
+    def _inputs_stale(self, now: float) -> bool:
+        return self.sensors.pose_stale(now, self.max_age_s) or self.range_frame(now).stale
 
     # ------------------------------------------------------------------ outbound
     def _t(self, now: float) -> float:
         return now - self.t0
 
     def command(self, cmd: int, *params: float, now: float) -> None:
-        """Send COMMAND_LONG ``cmd`` (confirmation 0); retried by :meth:`_retry_commands` until ACKed."""
-        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
-        self.pending[cmd] = (now, 1, p)
-        self.mav.command_long_send(self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1, cmd, 0, *p)
+        """Send COMMAND_LONG ``cmd``; retried until ACKed (:class:`deploy.commands.CommandSender`)."""
+        self.commands.send(cmd, *params, now=now)
 
     def command_every(self, cmd: int, *params: float, now: float, every_s: float = 1.0) -> None:
-        """Issue ``cmd`` unless it is still being retried or was issued less than ``every_s`` ago.
-
-        For set-up steps confirmed by the HEARTBEAT (mode, armed): the command (or its ACK, or
-        the HEARTBEAT that shows its effect) may be lost, so it is issued again until it shows."""
-        if cmd in self.pending or now < self.next_cmd_t.get(cmd, -math.inf):
-            return
-        self.next_cmd_t[cmd] = now + every_s
-        self.command(cmd, *params, now=now)
-
-    def _retry_commands(self, now: float) -> None:
-        for cmd, (t, tries, p) in list(self.pending.items()):
-            if now - t >= _RETRY_S - 1e-6:
-                if tries >= _TRIES:
-                    del self.pending[cmd]
-                    log.warning("command %d not acknowledged after %d tries", cmd, tries)
-                    continue
-                self.pending[cmd] = (now, tries + 1, p)
-                self.counts["command_retries"] += 1
-                self.mav.command_long_send(
-                    self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1, cmd, tries, *p
-                )
+        self.commands.send_every(cmd, *params, now=now, every_s=every_s)
 
     def send_velocity(self, vel_ned: np.ndarray, yaw_rad: float, now: float) -> None:
         self.mav.set_position_target_local_ned_send(
@@ -267,16 +306,7 @@ class Runtime:
             self.hold_yaw = self.sensors.yaw_rad
         self.send_velocity(np.zeros(3), self.hold_yaw, now)
 
-    # ------------------------------------------------------------------ states
-    def set_state(self, new: str, reason: str, now: float) -> None:
-        if new == self.state and reason == self.reason:
-            return
-        t = self._t(now)
-        line = f"t={t:7.2f}s state {self.state} -> {new}" + (f": {reason}" if reason else "")
-        (log.warning if new in ("HOLD", "LINK_LOST", "FAILED", "STANDBY") else log.info)(line)
-        self.flog.transition(t, self.state, new, reason)
-        self.state, self.reason, self.state_t = new, reason, now
-
+    # ------------------------------------------------------------------ helpers
     @property
     def px4(self) -> bool:
         return self.autopilot == "px4"
@@ -284,6 +314,10 @@ class Runtime:
     @property
     def offboard_mode(self) -> int:
         return mio.PX4_OFFBOARD if self.px4 else mio.AP_COPTER_GUIDED
+
+    @property
+    def offboard_name(self) -> str:
+        return "OFFBOARD" if self.px4 else "GUIDED"
 
     def in_offboard(self) -> bool:
         return self.sensors.custom_mode == self.offboard_mode
@@ -294,70 +328,77 @@ class Runtime:
         self.heading = float(yaw_ned_to_heading(yaw))
         self.climb = 0.0
 
-    def _enter_fault(self, state: str, reason: str, now: float) -> None:
-        if self.state not in ("HOLD", "LINK_LOST"):
+    def _enter_fault(self, state: State, reason: str, now: float) -> None:
+        if self.state not in (S.HOLD, S.LINK_LOST):
             self.resume_state = self.state
         self.policy.reset_n(self.cfg.uav_index + 1)
         self.set_state(state, reason, now)
         self.send_hold(now)
 
-    def tick(self, now: float, late_s: float = 0.0) -> None:
-        """One control period."""
+    def fail(self, reason: str, now: float) -> None:
+        self.set_state(S.FAILED, reason, now)
+        self.exit_code = 2
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, now: float, late_s: float = 0.0, wall_start: float | None = None) -> None:
+        """One control period at ``now``; ``wall_start`` (monotonic) times it for the flight log."""
+        wall_start = time.monotonic() if wall_start is None else wall_start
         self.counts["ticks"] += 1
         self._sp = (math.nan,) * 4
         self._last_action = (math.nan, math.nan)
+        self._frame = None
         s = self.sensors
         if now >= self.next_hb_t:
-            self.mav.heartbeat_send(
-                mio.MAV_TYPE_ONBOARD_CONTROLLER, 8, 0, 0, 4
-            )  # MAV_AUTOPILOT_INVALID
+            self.mav.heartbeat_send(mio.MAV_TYPE_ONBOARD_CONTROLLER, mio.MAV_AUTOPILOT_INVALID,
+                                    0, 0, mio.MAV_STATE_ACTIVE)  # fmt: skip
             self.next_hb_t = now + 1.0
-        self._retry_commands(now)
-        if self.state not in ("FAILED", "LANDED") and s.link_fault(now, self.cfg.link_timeout_s) is None:
-            self._request_streams(now)
+        self.commands.retry(now)
+        self.counts["command_retries"] = self.commands.retries
+        link = s.link_fault(now, self.cfg.link_timeout_s)
         st = self.state
-        if st == "WAIT_LINK":
+        if st not in TERMINAL and link is None:
+            self._request_streams(now)
+        if st is S.WAIT_LINK:
             self._tick_wait_link(now)
-        elif st in ("FAILED", "LANDED"):
+        elif st in TERMINAL:
             pass
         else:
-            link = s.link_fault(now, self.cfg.link_timeout_s)
             if link is not None:
-                if st != "LINK_LOST":
-                    self._enter_fault("LINK_LOST", link, now)
+                if st is not S.LINK_LOST:
+                    self._enter_fault(S.LINK_LOST, link, now)
                 else:
                     self.send_hold(now)
-            elif st == "LINK_LOST":
-                if self.resume_state in ("POLICY", "CLIMB", "ARRIVED", "HOLD"):
-                    self.set_state("HOLD", "HEARTBEAT back", now)
+            elif st is S.LINK_LOST:
+                if self.resume_state in (S.POLICY, S.CLIMB, S.ARRIVED, S.HOLD):
+                    self.set_state(S.HOLD, "HEARTBEAT back", now)
                     self._tick_hold(now)
                 else:
                     self.set_state(self.resume_state, "HEARTBEAT back", now)
                     self.send_hold(now)
-            elif st in _FLYING_STATES and (not s.armed or not self.in_offboard()):
+            elif st in FLYING and (not s.armed or not self.in_offboard()):
                 self._left_offboard(now)
             else:
-                getattr(self, f"_tick_{self.state.lower()}")(now)
-            if self.state == "LINK_LOST" or (self.state == "HOLD" and s.stale(now, self.max_age_s)):
+                self._handlers[st](now)
+            if self.state is S.LINK_LOST or (self.state is S.HOLD and self._inputs_stale(now)):
                 # inputs are not arriving: our setpoints may not be arriving either
                 self.link_suspect_t = now
-        self._log_row(now, late_s)
+        self._log_row(now, late_s, wall_start)
 
     def _left_offboard(self, now: float) -> None:
         """The autopilot is no longer armed in OFFBOARD/GUIDED: failsafe (re-engage) or pilot (stand by)."""
         s = self.sensors
-        name = "OFFBOARD" if self.px4 else "GUIDED"
+        name = self.offboard_name
         mode = "disarmed" if not s.armed else f"custom_mode {s.custom_mode}"
         if s.armed and self.link_suspect_t >= self.offboard_hb_t:
             # the link failed since the last HEARTBEAT that showed OFFBOARD: the autopilot's
             # setpoint-loss failsafe (PX4 COM_OF_LOSS_T), not a pilot; ask for the mode again
-            self.reengage_to = self.resume_state if self.state == "HOLD" else self.state
+            self.reengage_to = self.resume_state if self.state is S.HOLD else self.state
             self.reengage_stream_t = now
-            self.set_state("REENGAGE", f"autopilot left {name} ({mode}) after a link fault "
+            self.set_state(S.REENGAGE, f"autopilot left {name} ({mode}) after a link fault "
                            f"(setpoint-loss failsafe): streaming setpoints, then {name} again", now)  # fmt: skip
             self.send_hold(now)
             return
-        self.set_state("STANDBY", f"autopilot left {name} ({mode}); runtime stands by", now)
+        self.set_state(S.STANDBY, f"autopilot left {name} ({mode}); runtime stands by", now)
         self.send_hold(now)
 
     def _request_streams(self, now: float) -> None:
@@ -365,20 +406,22 @@ class Runtime:
 
         One request in flight at a time: a COMMAND_ACK names the command, not the message. An
         autopilot that refuses (or never answers) is warned about and flown as it streams."""
-        if not self.streams_to_request or mio.MAV_CMD_SET_MESSAGE_INTERVAL in self.pending:
+        if not self.streams_to_request or self.commands.in_flight(mio.MAV_CMD_SET_MESSAGE_INTERVAL):
             return
         msg_id = self.streams_to_request.pop(0)
         self.command(mio.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, round(self.period_s / 2 * 1e6), now=now)
 
+    # ------------------------------------------------------------------ set-up states
     def _tick_wait_link(self, now: float) -> None:
         s = self.sensors
-        if s.layout_error is not None:
-            self.fail(f"sensor layout mismatch: {s.layout_error}", now)
+        refusal = self.ranges.refusal()
+        if refusal is not None:
+            self.fail(f"sensor layout mismatch: {refusal}", now)
             return
         ready = (
             s.link_fault(now, self.cfg.link_timeout_s) is None
             and s.pose_fault(now, self.max_age_s) is None
-            and s.layout_complete
+            and self.ranges.missing() is None
         )
         if ready:
             ap = {mio.MAV_AUTOPILOT_PX4: "px4", mio.MAV_AUTOPILOT_ARDUPILOTMEGA: "ardupilot"}.get(
@@ -398,7 +441,7 @@ class Runtime:
                 )
                 return
             self.set_state(
-                "PREFLIGHT",
+                S.PREFLIGHT,
                 f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.spec.n_rays} rangefinders match spec {self.spec.hash()}",
                 now,
             )
@@ -411,23 +454,19 @@ class Runtime:
                 missing.append("ATTITUDE")
             if now - s.lpos_t > self.max_age_s:
                 missing.append("LOCAL_POSITION_NED")
-            if not s.layout_complete:
-                ids = np.nonzero(~s.layout_checked)[0].tolist()
-                missing.append(f"DISTANCE_SENSOR ids {ids[:8]}{'…' if len(ids) > 8 else ''}")
+            rays = self.ranges.missing()
+            if rays is not None:
+                missing.append(rays)
             self.fail(
                 f"no {', '.join(missing)} from system {self.cfg.target_sysid} within {self.cfg.setup_timeout_s:.0f} s",
                 now,
             )
 
-    def fail(self, reason: str, now: float) -> None:
-        self.set_state("FAILED", reason, now)
-        self.exit_code = 2
-
     def _tick_preflight(self, now: float) -> None:
         self.send_hold(now)  # PX4 needs the setpoint stream before it accepts OFFBOARD
         wait = self.cfg.preflight_stream_s if self.px4 else 0.0
         if now - self.state_t >= wait:
-            self.set_state("SET_MODE", "OFFBOARD" if self.px4 else "GUIDED", now)
+            self.set_state(S.SET_MODE, self.offboard_name, now)
             self._request_mode(now)
 
     def _request_mode(self, now: float) -> None:
@@ -443,11 +482,11 @@ class Runtime:
     def _tick_set_mode(self, now: float) -> None:
         self.send_hold(now)
         if self.in_offboard():
-            self.set_state("ARMING", "", now)
+            self.set_state(S.ARMING, "", now)
             if not self.sensors.armed:
                 self.command_every(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now, every_s=1.5)
         elif now - self.state_t > self.cfg.step_timeout_s:
-            self.fail(f"the autopilot did not enter {'OFFBOARD' if self.px4 else 'GUIDED'} within "
+            self.fail(f"the autopilot did not enter {self.offboard_name} within "
                       f"{self.cfg.step_timeout_s:.0f} s", now)  # fmt: skip
         else:
             self._request_mode(now)
@@ -457,10 +496,10 @@ class Runtime:
         if s.armed:
             self.climb_xy = s.pos_ned[:2].copy()
             if self.px4:
-                self.set_state("CLIMB", f"to {self.start_alt_m:.1f} m", now)
+                self.set_state(S.CLIMB, f"to {self.start_alt_m:.1f} m", now)
                 self._tick_climb(now)
             else:
-                self.set_state("TAKEOFF", f"to {self.start_alt_m:.1f} m", now)
+                self.set_state(S.TAKEOFF, f"to {self.start_alt_m:.1f} m", now)
                 self._request_takeoff(now)
             return
         self.send_hold(now)
@@ -474,14 +513,14 @@ class Runtime:
 
     def _start_policy(self, now: float, reason: str) -> None:
         self._reset_policy_state()
-        self.set_state("POLICY", reason, now)
+        self.set_state(S.POLICY, reason, now)
         self._tick_policy(now)
 
     def _tick_climb(self, now: float) -> None:
         s = self.sensors
         bad = s.pose_fault(now, self.max_age_s)
         if bad is not None:
-            self._enter_fault("HOLD", bad, now)
+            self._enter_fault(S.HOLD, bad, now)
             return
         if self._altitude_reached():
             self._start_policy(now, f"at start altitude {self.start_alt_m:.1f} m")
@@ -507,45 +546,40 @@ class Runtime:
             self._start_policy(now, f"at start altitude {self.start_alt_m:.1f} m")
         elif now - self.state_t > 30.0:
             self.fail("takeoff did not reach the start altitude within 30 s", now)
-        elif self.sensors.acks.get(mio.MAV_CMD_NAV_TAKEOFF) != mio.MAV_RESULT_ACCEPTED:
+        elif self.commands.results.get(mio.MAV_CMD_NAV_TAKEOFF) != mio.MAV_RESULT_ACCEPTED:
             self._request_takeoff(now)  # neither the command nor its ACK got through yet
 
+    # ------------------------------------------------------------------ flying states
     def _tick_hold(self, now: float) -> None:
         s = self.sensors
         fault = s.pose_fault(now, self.max_age_s)
-        if fault is None and self.resume_state in ("POLICY", "HOLD"):
-            fault = s.range_fault(now, self.max_age_s)
+        if fault is None and self.resume_state in (S.POLICY, S.HOLD):
+            fault = self._range_fault(now)
         if fault is not None:
             if fault != self.reason:
-                self.set_state("HOLD", fault, now)
+                self.set_state(S.HOLD, fault, now)
             self.send_hold(now)
             return
-        if self.resume_state == "CLIMB":
-            self.set_state("CLIMB", "inputs sound again", now)
+        if self.resume_state is S.CLIMB:
+            self.set_state(S.CLIMB, "inputs sound again", now)
             self._tick_climb(now)
-        elif self.resume_state == "ARRIVED":
-            self.set_state("ARRIVED", "inputs sound again", now)
+        elif self.resume_state is S.ARRIVED:
+            self.set_state(S.ARRIVED, "inputs sound again", now)
             self._tick_arrived(now)
-        elif self.resume_state in ("POLICY", "HOLD", "LINK_LOST"):
-            self._start_policy(now, "inputs sound again")
         else:
-            self.set_state(self.resume_state, "link back", now)
-            self.send_hold(now)
-
-    def _tick_link_lost(self, now: float) -> None:  # pragma: no cover - handled in tick()
-        self.send_hold(now)
+            self._start_policy(now, "inputs sound again")
 
     def _tick_reengage(self, now: float) -> None:
         """After the offboard-loss failsafe: stream hold setpoints on a sound link, then ask for the mode."""
         s = self.sensors
         self.send_hold(now)
         if not s.armed:
-            self.set_state("STANDBY", "disarmed while re-engaging; runtime stands by", now)
+            self.set_state(S.STANDBY, "disarmed while re-engaging; runtime stands by", now)
         elif self.in_offboard():
             self.resume_state = self.reengage_to
-            self.set_state("HOLD", f"{'OFFBOARD' if self.px4 else 'GUIDED'} re-engaged", now)
+            self.set_state(S.HOLD, f"{self.offboard_name} re-engaged", now)
         elif now - self.state_t > self.cfg.reengage_timeout_s:
-            self.set_state("STANDBY", f"{'OFFBOARD' if self.px4 else 'GUIDED'} not re-engaged within "
+            self.set_state(S.STANDBY, f"{self.offboard_name} not re-engaged within "
                            f"{self.cfg.reengage_timeout_s:.0f} s; runtime stands by", now)  # fmt: skip
         elif s.pose_fault(now, self.max_age_s) is not None:
             self.reengage_stream_t = now  # the link is still bad: the pre-stream starts over
@@ -556,21 +590,21 @@ class Runtime:
         s = self.sensors
         self.send_hold(now)  # keeps the stream alive so a pilot can hand back OFFBOARD
         if s.armed and self.in_offboard():
-            self.resume_state = "POLICY"
-            self.set_state("HOLD", "autopilot back in offboard control", now)
+            self.resume_state = S.POLICY
+            self.set_state(S.HOLD, "autopilot back in offboard control", now)
 
     def _tick_policy(self, now: float) -> None:
         s = self.sensors
-        fault = s.fault(now, self.max_age_s, self.cfg.link_timeout_s)
+        fault = self._input_fault(now)
         if fault is not None:
-            self._enter_fault("HOLD", fault, now)
+            self._enter_fault(S.HOLD, fault, now)
             return
         pos_sim = ned_to_sim(s.pos_ned)[None, :]
         if float(np.linalg.norm(self.goal_sim[0] - pos_sim[0])) <= self.cfg.arrival_radius_m:
             self.arrived_at = s.pos_ned.copy()
             self.hold_pos_ned = s.pos_ned.copy()
             self.hold_yaw = s.yaw_rad
-            self.set_state("ARRIVED", f"within {self.cfg.arrival_radius_m:.1f} m of the goal", now)
+            self.set_state(S.ARRIVED, f"within {self.cfg.arrival_radius_m:.1f} m of the goal", now)
             if self.cfg.land:
                 self._land(now)
             else:
@@ -578,11 +612,11 @@ class Runtime:
             return
         try:
             obs = build_observation(
-                np.array([self.heading]), np.array([self.climb]), s.range_m[None, :],
+                np.array([self.heading]), np.array([self.climb]), self.range_frame(now).range_m[None, :],
                 pos_sim, self.goal_sim, self.spec,
             )  # fmt: skip
         except ValueError as e:
-            self._enter_fault("HOLD", f"observation refused: {e}", now)
+            self._enter_fault(S.HOLD, f"observation refused: {e}", now)
             return
         ids = np.array([self.cfg.uav_index])
         if getattr(self.policy, "needs_pose", False):  # memplan / the shield: deploy.planner
@@ -593,7 +627,7 @@ class Runtime:
         self._last_action = (float(a[0]), float(a[1]))
         if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
             self._enter_fault(
-                "HOLD", f"policy output {a.tolist()} is not a finite action in [-1, 1]", now
+                S.HOLD, f"policy output {a.tolist()} is not a finite action in [-1, 1]", now
             )
             return
         sp = self.spec
@@ -611,34 +645,33 @@ class Runtime:
         s = self.sensors
         bad = s.pose_fault(now, self.max_age_s)
         if bad is not None:
-            self._enter_fault("HOLD", bad, now)
+            self._enter_fault(S.HOLD, bad, now)
             return
         if self.hold_pos_ned is None:
             self.hold_pos_ned = s.pos_ned.copy()
         self.send_position(self.hold_pos_ned, self.hold_yaw, now)
 
     def _land(self, now: float) -> None:
-        self.set_state("LANDING", "", now)
+        self.set_state(S.LANDING, "", now)
+        base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
         if self.px4:
-            self.command(
-                mio.MAV_CMD_DO_SET_MODE, 1 | 128, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LAND, now=now
-            )
+            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LAND, now=now)
         else:
-            self.command(mio.MAV_CMD_DO_SET_MODE, 1 | 128, mio.AP_COPTER_LAND, now=now)
+            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_LAND, now=now)
 
     def _tick_landing(self, now: float) -> None:
         if not self.sensors.armed:
-            self.set_state("LANDED", "disarmed on the ground", now)
+            self.set_state(S.LANDED, "disarmed on the ground", now)
             self.exit_code = 0
 
-    # ------------------------------------------------------------------ loop
-    def _log_row(self, now: float, late_s: float) -> None:
+    # ------------------------------------------------------------------ log and exit
+    def _log_row(self, now: float, late_s: float, wall_start: float) -> None:
         s = self.sensors
-        r = s.range_m
+        r = self.range_frame(now).range_m
         pos = s.pos_ned
         finite_r = r[np.isfinite(r)]
         self.flog.row({
-            "t_s": self._t(now), "state": self.state, "reason": self.reason if self.state_t == now else "",
+            "t_s": self._t(now), "state": self.state.value, "reason": self.reason if self.state_t == now else "",
             "pos_n_m": float(pos[0]), "pos_e_m": float(pos[1]), "pos_d_m": float(pos[2]),
             "yaw_rad": float(s.yaw_rad),
             "range_min_m": float(finite_r.min()) if finite_r.size else math.nan,
@@ -647,7 +680,7 @@ class Runtime:
             "heading_rad": self.heading, "climb_rad": self.climb,
             "action_steer": self._last_action[0], "action_climb": self._last_action[1],
             "sp_vn_m_s": self._sp[0], "sp_ve_m_s": self._sp[1], "sp_vd_m_s": self._sp[2], "sp_yaw_rad": self._sp[3],
-            "latency_us": (time.monotonic() - now) * 1e6, "late_us": late_s * 1e6,
+            "latency_us": (time.monotonic() - wall_start) * 1e6, "late_us": late_s * 1e6,
         })  # fmt: skip
 
     def _policy_kind(self) -> str:
@@ -657,50 +690,30 @@ class Runtime:
             return "memplan planner"
         return kind + (" under memplan's shield" if planner == "memplan-shield" else "")
 
-    def run(self) -> int:
-        """Fixed-rate loop on monotonic deadlines until done, ``duration_s`` or an exception."""
+    def log_start(self) -> None:
         log.info(
             "fly: model %s (spec %s, %s), goal NED %s m, start altitude %.1f m, %.1f Hz on %s",
             self.cfg.model, self.spec.hash(), self._policy_kind(),
             self.goal_ned.tolist(), self.start_alt_m, 1 / self.period_s, self.cfg.connect,
         )  # fmt: skip
-        t_end = self.t0 + self.cfg.duration_s if self.cfg.duration_s > 0 else math.inf
-        deadline = time.monotonic()
-        try:
-            while self.exit_code is None:
-                now = time.monotonic()
-                if now >= t_end:
-                    break
-                if now >= deadline:
-                    late = now - deadline
-                    self.drain(now)
-                    self.tick(now, late)
-                    deadline += self.period_s
-                    after = time.monotonic()
-                    if after > deadline:
-                        missed = int((after - deadline) / self.period_s) + 1
-                        self.counts["missed_periods"] += missed
-                        deadline += missed * self.period_s
-                    continue
-                # drain in small batches rather than on every datagram: 25 rangefinders at 20 Hz
-                # would otherwise wake us ~550 times a second; at the deadline few are pending
-                time.sleep(min(deadline - now, self.drain_interval_s))
-                self.drain(time.monotonic())
-        finally:
-            self.close()
-        return self.exit_code or 0
+
+    def run(self) -> int:
+        """Fly on the monotonic clock until done, ``duration_s`` or an exception (:func:`run_realtime`)."""
+        return run_realtime(self)
 
     def close(self) -> None:
         if hasattr(self.policy, "vetoes"):
             self.counts["shield_vetoes"] = int(self.policy.vetoes)
             self.counts["shield_decisions"] = int(self.policy.decisions)
-        self.counts["no_return_readings"] = int(self.sensors.no_returns)
+        self.counts.update(self.ranges.stats())
+        if self.range_holds:
+            self.counts["range_holds"] = dict(sorted(self.range_holds.items()))
         summary = {
             "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
             "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,
-            "final_state": self.state, "final_reason": self.reason,
+            "final_state": self.state.value, "final_reason": self.exit_reason or self.reason,
             "arrived_at_ned_m": None if self.arrived_at is None else self.arrived_at.tolist(),
-            "counts": self.counts, "ignored_sensor_ids": sorted(self.sensors.ignored_ids),
+            "counts": self.counts, "ignored_sensor_ids": sorted(getattr(self.ranges, "ignored_ids", ())),
             "model_metadata": {k: v for k, v in self.policy.metadata.items() if k != "train_config"},
         }  # fmt: skip
         self.flog.close(summary)
@@ -708,3 +721,41 @@ class Runtime:
             self.conn.close()
         except OSError:
             pass
+
+
+def run_realtime(rt: Runtime, clock: Clock | None = None, sleep: Callable[[float], None] = time.sleep) -> int:
+    """The flight loop: tick ``rt`` every ``rt.period_s`` of ``clock`` until it is done.
+
+    ``clock`` defaults to the runtime's own (``time.monotonic`` in flight). Between
+    deadlines the link is drained every ``rt.drain_interval_s``; a tick that finds its
+    deadline already passed is late by that much (logged), and periods missed entirely are
+    counted and skipped, never made up. Ends at ``duration_s``, when the runtime sets an exit
+    code (landed, failed), or on an exception; the runtime is closed in every case.
+    """
+    clock = clock or rt.clock
+    rt.log_start()
+    t_end = rt.t0 + rt.cfg.duration_s if rt.cfg.duration_s > 0 else math.inf
+    deadline = clock()
+    try:
+        while rt.exit_code is None:
+            now = clock()
+            if now >= t_end:
+                break
+            if now >= deadline:
+                late = now - deadline
+                rt.drain(now)
+                rt.tick(now, late, wall_start=now if clock is time.monotonic else None)
+                deadline += rt.period_s
+                after = clock()
+                if after > deadline:
+                    missed = int((after - deadline) / rt.period_s) + 1
+                    rt.counts["missed_periods"] += missed
+                    deadline += missed * rt.period_s
+                continue
+            # drain in small batches rather than on every datagram: 25 rangefinders at 20 Hz
+            # would otherwise wake us ~550 times a second; at the deadline few are pending
+            sleep(min(deadline - now, rt.drain_interval_s))
+            rt.drain(clock())
+    finally:
+        rt.close()
+    return rt.exit_code or 0

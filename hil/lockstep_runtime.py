@@ -1,17 +1,18 @@
-"""``mardpg fly`` on the simulator's clock: the lock-step variant of the onboard runtime.
+"""``mardpg fly`` on the simulator's clock: the onboard runtime driven by the bridge's clock beacon.
 
-:class:`deploy.runtime.Runtime` ticks on ``time.monotonic()`` deadlines. For lock-step
-HIL the clock must be the simulator's instead (as PX4 SITL runs on Gazebo's clock),
-so that every control period sees exactly one sensor frame and the world advances
-only when every runtime has answered. This subclass changes nothing but the clock:
+:class:`deploy.runtime.Runtime` takes its clock as an argument. In flight
+:func:`deploy.runtime.run_realtime` ticks it on ``time.monotonic()`` deadlines; for lock-step
+HIL :func:`run_lockstep` ticks the same class on the simulator's clock instead (as PX4 SITL
+runs on Gazebo's clock), so that every control period sees exactly one sensor frame and the
+world advances only when every runtime has answered:
 
 * the bridge ends every sensor frame of tick ``k`` with SYSTEM_TIME
-  (``time_boot_ms`` = virtual time of tick ``k``) — the clock beacon;
-* on the beacon the runtime runs one :meth:`Runtime.tick` with ``now`` = that time
-  (all its timeouts, staleness checks and state-machine delays run in virtual time;
-  its setpoints' ``time_boot_ms`` echo the tick), then answers with SYSTEM_TIME of
-  the same ``time_boot_ms``: "tick done". MAVLink over UDP on one host keeps order,
-  so the setpoints of the tick reach the bridge before the answer.
+  (``time_boot_ms`` = virtual time of tick ``k``): the clock beacon;
+* on the beacon the :class:`SteppedClock` is set to that time and the runtime runs one
+  :meth:`Runtime.tick` at it (all its timeouts, staleness checks and state-machine delays
+  run in virtual time; its setpoints' ``time_boot_ms`` echo the tick), then answers with
+  SYSTEM_TIME of the same ``time_boot_ms``: "tick done". MAVLink over UDP on one host keeps
+  order, so the setpoints of the tick reach the bridge before the answer.
 
 Sensor messages are stamped with their own ``time_boot_ms``. The flight log's
 ``latency_us`` is the wall time of the tick. Same arguments as ``mardpg fly``.
@@ -25,81 +26,75 @@ import math
 import sys
 import time
 
+from deploy import flyargs
 from deploy import mavlink_io as mio
-from deploy.runtime import FlyConfig, Runtime
+from deploy.runtime import Runtime
+from deploy.states import State
 
 _STAMPED = ("ATTITUDE", "LOCAL_POSITION_NED", "DISTANCE_SENSOR")
 
 
-class LockstepRuntime(Runtime):
-    def __init__(self, cfg: FlyConfig, idle_timeout_s: float = 30.0):
-        super().__init__(cfg)
-        self.vnow = 0.0
-        self.t0 = 0.0
-        self.state_t = 0.0
-        self.next_hb_t = 0.0
-        self.idle_timeout_s = idle_timeout_s
-        self._tick_wall = time.monotonic()
-        row = self.flog.row
+class SteppedClock:
+    """A clock that stands still until it is set: the simulator's time, s."""
 
-        def _row(values: dict) -> None:
-            values["latency_us"] = (time.monotonic() - self._tick_wall) * 1e6
-            row(values)
+    def __init__(self, t_s: float = 0.0):
+        self.t_s = t_s
 
-        self.flog.row = _row
+    def __call__(self) -> float:
+        return self.t_s
 
-    def _msg_now(self, msg) -> float:
-        if msg.get_type() in _STAMPED:
-            return max(self.vnow, msg.time_boot_ms / 1000.0)
-        return self.vnow
 
-    def run(self) -> int:
-        last_rx = time.monotonic()
-        try:
-            while self.exit_code is None:
-                mio.wait_readable([self.conn], 0.5)
-                got = False
-                for msg in mio.drain(self.conn):
-                    got = True
-                    if (
-                        msg.get_type() == "SYSTEM_TIME"
-                        and msg.get_srcSystem() == self.cfg.target_sysid
-                    ):
-                        t_ms = int(msg.time_boot_ms)
-                        self.vnow = t_ms / 1000.0
-                        self._tick_wall = time.monotonic()
-                        self.tick(self.vnow, 0.0)
-                        self.mav.system_time_send(0, t_ms)
-                    else:
-                        self.handle(msg, self._msg_now(msg))
-                now = time.monotonic()
-                if got:
-                    last_rx = now
-                elif now - last_rx > self.idle_timeout_s:
-                    self.reason = f"no traffic from the bridge for {self.idle_timeout_s:.0f} s"
-                    break
-        finally:
-            self.close()
-        return self.exit_code or 0
+def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0) -> int:
+    """Tick ``rt`` once per clock beacon from its vehicle until it is done or the bridge is silent.
+
+    ``rt`` must have been built with ``clock`` (its start time is the clock's). The runtime
+    is closed in every case; exits after ``idle_timeout_s`` wall-clock s without traffic.
+    """
+    last_rx = time.monotonic()
+    try:
+        while rt.exit_code is None:
+            mio.wait_readable([rt.conn], 0.5)
+            got = False
+            for msg in mio.drain(rt.conn):
+                got = True
+                if msg.get_type() == "SYSTEM_TIME" and msg.get_srcSystem() == rt.cfg.target_sysid:
+                    t_ms = int(msg.time_boot_ms)
+                    clock.t_s = t_ms / 1000.0
+                    wall = time.monotonic()
+                    rt.ranges.poll(clock.t_s)
+                    rt.tick(clock.t_s, 0.0, wall_start=wall)
+                    rt.mav.system_time_send(0, t_ms)
+                elif msg.get_type() in _STAMPED:
+                    rt.handle(msg, max(clock.t_s, msg.time_boot_ms / 1000.0))
+                else:
+                    rt.handle(msg, clock.t_s)
+            now = time.monotonic()
+            if got:
+                last_rx = now
+            elif now - last_rx > idle_timeout_s:
+                rt.exit_reason = f"no traffic from the bridge for {idle_timeout_s:.0f} s"
+                break
+    finally:
+        rt.close()
+    return rt.exit_code or 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    from mardpg_nav.commands import fly
-
     p = argparse.ArgumentParser(
         prog="python -m hil.lockstep_runtime", description=__doc__.splitlines()[0]
     )
-    fly.configure(p)
+    flyargs.configure(p)
     p.add_argument("--idle-timeout", type=float, default=30.0,
                    help="exit when the bridge sends nothing for this many wall-clock s")  # fmt: skip
     args = p.parse_args(argv)
-    cfg = fly.setup_from_args(args)
-    rt = LockstepRuntime(cfg, idle_timeout_s=args.idle_timeout)
+    cfg = flyargs.setup_from_args(args)
+    clock = SteppedClock(0.0)
+    rt = Runtime(cfg, clock=clock)
     try:
-        code = rt.run()
+        code = run_lockstep(rt, clock, idle_timeout_s=args.idle_timeout)
     except KeyboardInterrupt:
         return 130
-    if rt.state == "FAILED":
+    if rt.state is State.FAILED:
         print(f"lockstep runtime: error: {rt.reason}", file=sys.stderr)
     return code if math.isfinite(code) else 1
 

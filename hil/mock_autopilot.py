@@ -47,12 +47,20 @@ log = logging.getLogger("mardpg.mock")
 RangesProvider = Callable[["MockVehicle"], np.ndarray]
 OutgoingHook = Callable[[object], object]
 
-_SENSORS_OK = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 32768 | (1 << 21)
-_CAPABILITIES = (
-    2 | 4 | 8 | 128 | 256 | 8192
-)  # PARAM_FLOAT, MISSION_INT, COMMAND_INT, SET_POS_LOCAL, SET_POS_GLOBAL, MAVLINK2
-_REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, 520)  # a repeated request sends the message again
-_RATE_MSGS = (30, 32)  # ATTITUDE, LOCAL_POSITION_NED
+_ml = mio.mavlink
+# SYS_STATUS: the sensors present, enabled and healthy (MAVSDK reads position health from them)
+_SENSORS_OK = (
+    _ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | _ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _ml.MAV_SYS_STATUS_SENSOR_3D_MAG | _ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _ml.MAV_SYS_STATUS_SENSOR_GPS | _ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | _ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | _ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _ml.MAV_SYS_STATUS_AHRS
+)  # fmt: skip
+# a repeated request sends the message again
+_REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)
+_RATE_MSGS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
+_FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
 class MockVehicle:
@@ -162,7 +170,9 @@ class MockVehicle:
         if self.px4:
             return {mio.PX4_OFFBOARD: "OFFBOARD", mio.PX4_HOLD: "HOLD", mio.PX4_LAND: "LAND",
                     mio.PX4_TAKEOFF: "TAKEOFF"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
-        return {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND"}.get(
+        return {mio.AP_COPTER_STABILIZE: "STABILIZE", mio.AP_COPTER_GUIDED: "GUIDED",
+                mio.AP_COPTER_LOITER: "LOITER", mio.AP_COPTER_LAND: "LAND",
+                mio.AP_COPTER_BRAKE: "BRAKE"}.get(  # fmt: skip
             self.custom_mode, f"AP:{self.custom_mode}"
         )
 
@@ -229,7 +239,7 @@ class MockVehicle:
         self.commands_executed += 1
         r = mio.MAV_RESULT_UNSUPPORTED
         if cmd == mio.MAV_CMD_COMPONENT_ARM_DISARM:
-            r = self._arm(p[0] > 0.5, force=abs(p[1] - 21196) < 0.5)
+            r = self._arm(p[0] > 0.5, force=abs(p[1] - _FORCE_DISARM) < 0.5)
         elif cmd == mio.MAV_CMD_DO_SET_MODE:
             if not (int(p[0]) & mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
                 r = mio.MAV_RESULT_DENIED
@@ -254,8 +264,8 @@ class MockVehicle:
             r = self._request_message(int(p[0]))
         elif cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
             r = self._set_interval(int(p[0]), float(p[1]))
-        elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (legacy)
-            r = self._request_message(148)
+        elif cmd == mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:  # legacy form of the request
+            r = self._request_message(mio.MSG_ID_AUTOPILOT_VERSION)
         if r == mio.MAV_RESULT_ACCEPTED:
             self._last_cmd[key] = (params, self.now_s())
         else:
@@ -279,11 +289,12 @@ class MockVehicle:
         return mio.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg_id: int) -> int:
-        if msg_id == 148:
+        if msg_id == mio.MSG_ID_AUTOPILOT_VERSION:
             self._send_autopilot_version()
-        elif msg_id == 242:
+        elif msg_id == mio.MSG_ID_HOME_POSITION:
             self._send_home()
-        elif msg_id in (0, 1, 30, 32, 245):
+        elif msg_id in (mio.MSG_ID_HEARTBEAT, mio.MSG_ID_SYS_STATUS, mio.MSG_ID_ATTITUDE,
+                        mio.MSG_ID_LOCAL_POSITION_NED, mio.MSG_ID_EXTENDED_SYS_STATE):  # fmt: skip
             self.publish(self.clock(), force=True)
         else:
             return mio.MAV_RESULT_UNSUPPORTED
@@ -453,7 +464,8 @@ class MockVehicle:
             self._next_status = now + 1.0 if not force else self._next_status
             self._send(self.mav.sys_status_encode(_SENSORS_OK, _SENSORS_OK, _SENSORS_OK, 200,
                                                   12600, 500, 90, 0, 0, 0, 0, 0, 0))  # fmt: skip
-            self._send(self.mav.extended_sys_state_encode(0, 1 if self.on_ground else 2))
+            landed = mio.MAV_LANDED_STATE_ON_GROUND if self.on_ground else mio.MAV_LANDED_STATE_IN_AIR
+            self._send(self.mav.extended_sys_state_encode(0, landed))
         if force or now >= self._next_stream:
             if not force:
                 self._next_stream = self._next_stream + self.stream_period_s
@@ -469,7 +481,7 @@ class MockVehicle:
 
     def _send_pose(self, msg_id: int) -> None:
         tb = self._boot_ms()
-        if msg_id == 30:
+        if msg_id == mio.MSG_ID_ATTITUDE:
             self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
         else:
             p, v = self.pos_ned, self.vel_ned
@@ -499,18 +511,19 @@ class MockVehicle:
                 0.0, 0.0, [float(x) for x in self.quats[i]], quality))  # fmt: skip
 
     def _send_heartbeat(self) -> None:
-        base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 8 | 16
+        base = (mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_GUIDED_ENABLED
+                | mio.MAV_MODE_FLAG_STABILIZE_ENABLED)  # fmt: skip
         if self.armed:
             base |= mio.MAV_MODE_FLAG_SAFETY_ARMED
         autopilot = mio.MAV_AUTOPILOT_PX4 if self.px4 else mio.MAV_AUTOPILOT_ARDUPILOTMEGA
-        status = 4 if self.armed else 3  # MAV_STATE_ACTIVE / STANDBY
+        status = mio.MAV_STATE_ACTIVE if self.armed else mio.MAV_STATE_STANDBY
         self._send(self.mav.heartbeat_encode(mio.MAV_TYPE_QUADROTOR, autopilot, base,
                                              self.custom_mode, status, 3))  # fmt: skip
 
     def _send_autopilot_version(self) -> None:
         ver = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (5 << 16) | 255
         self._send(self.mav.autopilot_version_encode(
-            _CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
+            mio.PROTOCOL_CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
 
     def _send_home(self) -> None:
         h = self.home_ned

@@ -4,140 +4,20 @@ from __future__ import annotations
 
 import argparse
 
+from deploy.flyargs import configure, parse_goal, setup_from_args
 
-def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", default="udpin:0.0.0.0:14540",
-                   help="pymavlink URL of the autopilot link (PX4 SITL offboard port: udpin:0.0.0.0:14540; "
-                        "serial port: /dev/ttyAMA0,921600 or serial:/dev/ttyUSB0:921600; baud default 921600)")  # fmt: skip
-    p.add_argument("--model", required=True,
-                   help="exported ONNX actor (.onnx), a folder with actor.onnx / actor_<i>.onnx, or memplan "
-                        "(the sensed-memory planner: own readings, local position, goal, --geofence)")  # fmt: skip
-    p.add_argument("--shield", action="store_true",
-                   help="fly the ONNX model under memplan's safety shield: a proposal that the remembered "
-                        "ray hits rate unsafe is replaced by memplan's choice")  # fmt: skip
-    p.add_argument("--geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
-                   help="box the planner (memplan, --shield) keeps inside: two opposite corners, local NED, m")  # fmt: skip
-    p.add_argument("--range-sigma", type=float, default=0.0, metavar="M",
-                   help="the rangefinders' noise sigma, m: the shield takes readings within 3 sigma "
-                        "of the maximum range as no return (default 0)")  # fmt: skip
-    p.add_argument(
-        "--goal", required=True, help="goal N,E,D in the local NED frame, m (D negative = up)"
-    )
-    p.add_argument("--autopilot", choices=("auto", "px4", "ardupilot"), default="auto",
-                   help="vehicle set-up: PX4 OFFBOARD or ArduPilot GUIDED; auto = from the HEARTBEAT")  # fmt: skip
-    p.add_argument("--rate", type=float, default=None,
-                   help="control rate, Hz (default: the model's decision rate 1/spec.step_dt_s = 10 Hz)")  # fmt: skip
-    p.add_argument("--signing-key", default=None,
-                   help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits); unsigned traffic is rejected")  # fmt: skip
-    p.add_argument(
-        "--sysid",
-        type=int,
-        default=1,
-        help="system id of the autopilot to fly (others are ignored)",
-    )
-    p.add_argument("--uav-index", type=int, default=0,
-                   help="this UAV's index in the team; picks actor_<index %% k>.onnx from a folder")  # fmt: skip
-    p.add_argument("--start-alt", type=float, default=None,
-                   help="start altitude above home, m (default: the goal's altitude -D, at least 1 m)")  # fmt: skip
-    p.add_argument(
-        "--arrival-radius", type=float, default=2.0, help="arrival radius around the goal, m"
-    )
-    p.add_argument("--land", action="store_true", help="land on arrival (default: hold position)")
-    p.add_argument(
-        "--climb-speed", type=float, default=1.5, help="climb speed to the start altitude, m/s"
-    )
-    p.add_argument(
-        "--log-dir", default="flight_logs", help="folder for the CSV/JSON flight log ('' = none)"
-    )
-    p.add_argument(
-        "--log-name", default=None, help="flight log file stem (default flight_<time>_<pid>)"
-    )
-    p.add_argument(
-        "--duration", type=float, default=0.0, help="stop after this many s (0 = until interrupted)"
-    )
-    p.add_argument("--setup-timeout", type=float, default=30.0,
-                   help="give up when HEARTBEAT, pose and all rangefinders are not seen within this many s")  # fmt: skip
-    p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
-
-
-def parse_goal(text: str) -> tuple[float, float, float]:
-    try:
-        vals = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        vals = ()
-    if len(vals) != 3 or not all(v == v and abs(v) != float("inf") for v in vals):
-        raise ValueError(f"--goal must be three finite numbers N,E,D in m, got {text!r}")
-    return vals  # type: ignore[return-value]
-
-
-def setup_from_args(args: argparse.Namespace):
-    """Validate ``mardpg fly`` arguments, set up logging and SIGTERM, return the FlyConfig.
-
-    Shared by ``mardpg fly`` and the lock-step HIL runtime (``hil.lockstep_runtime``).
-    """
-    import logging
-    import math
-    import signal
-    import sys
-
-    from deploy.mavlink_io import load_signing_key
-    from deploy.runtime import FlyConfig
-
-    if args.rate is not None and not 0.5 <= args.rate <= 200:
-        raise ValueError(f"--rate must be in [0.5, 200] Hz, got {args.rate}")
-    if not 1 <= args.sysid <= 254:
-        raise ValueError(f"--sysid must be in 1..254, got {args.sysid}")
-    if args.uav_index < 0:
-        raise ValueError(f"--uav-index must be >= 0, got {args.uav_index}")
-    if args.start_alt is not None and args.start_alt <= 0:
-        raise ValueError(
-            f"--start-alt must be a positive height above home in m, got {args.start_alt}"
-        )
-    from deploy.planner import check_model_args, parse_geofence
-
-    parse_geofence(getattr(args, "geofence", None))  # a clear error before anything connects
-    sigma = float(getattr(args, "range_sigma", 0.0))
-    if not (math.isfinite(sigma) and sigma >= 0.0):
-        raise ValueError(f"--range-sigma must be a noise sigma >= 0 in m, got {sigma}")
-    if sigma > 0.0 and not getattr(args, "shield", False):
-        raise ValueError("--range-sigma tells the shield the sensor noise: it needs --shield")
-    check_model_args(args.model, getattr(args, "shield", False))
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
-    signal.signal(
-        signal.SIGTERM, lambda *_: sys.exit(0)
-    )  # run the finally: the flight log is written
-    return FlyConfig(
-        connect=args.connect,
-        model=args.model,
-        goal_ned_m=parse_goal(args.goal),
-        autopilot=args.autopilot,
-        rate_hz=args.rate,
-        signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
-        target_sysid=args.sysid,
-        uav_index=args.uav_index,
-        start_alt_m=args.start_alt,
-        arrival_radius_m=args.arrival_radius,
-        land=args.land,
-        climb_speed_m_s=args.climb_speed,
-        log_dir=args.log_dir or None,
-        log_stem=args.log_name,
-        duration_s=args.duration,
-        setup_timeout_s=args.setup_timeout,
-        shield=bool(getattr(args, "shield", False)),
-        geofence=getattr(args, "geofence", None),
-        range_sigma_m=sigma,
-    )
+__all__ = ["configure", "parse_goal", "run", "setup_from_args"]
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from deploy.runtime import Runtime
+    from deploy.runtime import Runtime, run_realtime
+    from deploy.states import State
 
     cfg = setup_from_args(args)
     rt = Runtime(cfg)
-    code = rt.run()
-    if rt.state == "FAILED":
+    code = run_realtime(rt)
+    if rt.state is State.FAILED:
         print(f"mardpg fly: error: {rt.reason}", file=sys.stderr)
     return code
