@@ -19,8 +19,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shield", action="store_true",
                    help="fly the ONNX model under memplan's safety shield: a proposal that the remembered "
                         "ray hits rate unsafe is replaced by memplan's choice")  # fmt: skip
-    p.add_argument("--geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
-                   help="box the planner (memplan, --shield) keeps inside: two opposite corners, local NED, m")  # fmt: skip
+    p.add_argument("--fence", "--geofence", dest="geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
+                   help="geofence, any policy: two opposite corners of a box, local NED, m. A setpoint that "
+                        "would stop the vehicle outside it commands the autopilot's hold mode and stands "
+                        "by; memplan and --shield also plan inside it")  # fmt: skip
+    p.add_argument("--reengage", action="store_true",
+                   help="after the autopilot's setpoint-loss failsafe (it left OFFBOARD/GUIDED after a pose "
+                        "or HEARTBEAT gap), stream setpoints and ask for the mode again; default: stand by")  # fmt: skip
     p.add_argument("--range-sigma", type=float, default=0.0, metavar="M",
                    help="the rangefinders' noise sigma, m: the shield takes readings within 3 sigma "
                         "of the maximum range as no return (default 0)")  # fmt: skip
@@ -130,5 +135,6 @@ def setup_from_args(args: argparse.Namespace):
         setup_timeout_s=args.setup_timeout,
         shield=bool(getattr(args, "shield", False)),
         geofence=getattr(args, "geofence", None),
+        reengage=bool(getattr(args, "reengage", False)),
         range_sigma_m=sigma,
     )

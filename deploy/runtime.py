@@ -18,11 +18,25 @@ from a :class:`deploy.ranges.RangeSource` (default: DISTANCE_SENSOR on the autop
 
 Safety: a sensor older than ``stale_periods`` control periods, a non-finite, unknown
 (UINT16_MAX) or invalid reading, a sensor layout that is not the model's, or a non-finite
-policy output is never fed on: the runtime commands hold (zero velocity, current
-yaw), zeroes the LSTM state, logs why, and resumes with a fresh heading/climb
-(from ATTITUDE yaw, climb 0) once the data is sound again. A reading above the
+policy output is never fed on: the runtime holds, zeroes the LSTM state, logs why, and
+resumes with a fresh heading/climb (from ATTITUDE yaw, climb 0) once the data is sound
+again. A hold is a position hold: a position setpoint at the position where the hold began
+(current yaw), so the vehicle stays put in OFFBOARD/GUIDED instead of drifting on a zero
+velocity, and the runtime resumes without asking for the mode again. A reading above the
 sensor's ``max_distance`` is no return within range (how ArduPilot and PX4 report open
 space) and is fed as the maximum range (:mod:`deploy.ranges`).
+
+Exits: whenever the loop ends while the runtime flies the vehicle (armed in
+OFFBOARD/GUIDED: SIGINT, SIGTERM, ``duration_s``, an exception) it first commands the
+autopilot's own hold mode, :meth:`Runtime.exit_hold`: PX4 Hold (AUTO.LOITER) and ArduCopter
+BRAKE, by MAV_CMD_DO_SET_MODE, retried until acknowledged (3 x 0.5 s), streaming the position
+hold meanwhile. This is MAVSDK's pattern (stop offboard, then Hold): without it ArduCopter
+flies the last velocity for ``GUID_TIMEOUT`` (3 s) and PX4 for ``COM_OF_LOSS_T`` (1 s)
+before its failsafe. A geofence breach (``geofence``, any policy) does the same and stands by.
+
+Altitudes are above home: HOME_POSITION (asked for with MAV_CMD_REQUEST_MESSAGE), or the
+position at arming when the autopilot sends none. LOCAL_POSITION_NED is relative to the EKF
+origin, which need not be home.
 """
 
 from __future__ import annotations
@@ -43,7 +57,13 @@ from deploy.policy import OnnxPolicy
 from deploy.ranges import RangeFrame, RangeSource
 from deploy.sensors import SensorState
 from deploy.states import FLYING, TERMINAL, State, StateMachine
-from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
+from mardpg_sim.frames import (
+    heading_to_yaw_ned,
+    ned_to_sim,
+    sim_to_ned,
+    velocity_ned,
+    yaw_ned_to_heading,
+)
 from mardpg_sim.spec import build_observation, wrap_angle
 
 log = logging.getLogger("mardpg.fly")
@@ -52,6 +72,9 @@ S = State
 Clock = Callable[[], float]
 # a HEARTBEAT (1 Hz on PX4 and ArduPilot) later than this means HEARTBEATs were lost
 _HB_GAP_S = 1.5
+# the deceleration the geofence assumes when it predicts where a setpoint would stop the vehicle:
+# ArduCopter's WPNAV_ACCEL default, 250 cm/s^2 (PX4's MPC_ACC_HOR default, 3 m/s^2, stops sooner)
+FENCE_BRAKE_M_S2 = 2.5
 # the pose messages the runtime asks for at twice its decision rate (MAV_CMD_SET_MESSAGE_INTERVAL):
 # ArduPilot's per-port defaults (SRn_EXTRA1 / SRn_POSITION) and PX4's "Normal" MAVLink mode send
 # them slower than the 10 Hz the policy needs
@@ -84,7 +107,8 @@ class FlyConfig:
     step_timeout_s: float = 15.0  # SET_MODE / ARMING each, s (commands retried all along)
     reengage_timeout_s: float = 15.0  # REENGAGE: STANDBY when the mode is not back by then
     shield: bool = False  # fly the ONNX model under memplan's safety shield (deploy.planner)
-    geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m) for memplan / the shield
+    geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m): the fence, any policy
+    reengage: bool = False  # ask for OFFBOARD/GUIDED again after a failsafe that followed a link gap
     range_sigma_m: float = 0.0  # the rangefinders' noise sigma, m, for memplan / the shield
     extra: dict = field(default_factory=dict)
 
@@ -124,6 +148,7 @@ class Runtime:
             cfg.start_alt_m if cfg.start_alt_m is not None else max(-float(self.goal_ned[2]), 1.0)
         )
         self.goal_sim = ned_to_sim(self.goal_ned)[None, :]
+        self.fence = parse_geofence(cfg.geofence)  # (lo, hi) in the sim frame, or None
         self.sensors = SensorState(self.spec, ranges)
         self.ranges = self.sensors.ranges
         if self.ranges.n_rays != self.spec.n_rays:
@@ -169,9 +194,16 @@ class Runtime:
         self.climb = 0.0
         self.hold_yaw = 0.0
         self.hold_pos_ned: np.ndarray | None = None
+        self.hold_latch_ned: np.ndarray | None = None  # where the current hold began
+        self.last_pos_ned: np.ndarray | None = None  # the last finite LOCAL_POSITION_NED
+        self.arm_d_m: float | None = None  # LOCAL_POSITION_NED D at arming (home when none is sent)
+        self.standby_until_handback = False  # STANDBY entered in OFFBOARD: wait for a mode change
+        self.exit_hold_sent = False
         self.climb_xy: np.ndarray | None = None
-        self.streams_to_request = list(_POSE_STREAMS)  # ATTITUDE, LOCAL_POSITION_NED (ids)
-        # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale inputs,
+        # ATTITUDE, LOCAL_POSITION_NED (interval) and HOME_POSITION (once): (command, message id)
+        self.requests = [(mio.MAV_CMD_SET_MESSAGE_INTERVAL, m) for m in _POSE_STREAMS]
+        self.requests.append((mio.MAV_CMD_REQUEST_MESSAGE, mio.MSG_ID_HOME_POSITION))
+        # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale pose,
         # LINK_LOST, a HEARTBEAT gap) and when a HEARTBEAT last confirmed armed + OFFBOARD/GUIDED
         self.link_suspect_t = -math.inf
         self.offboard_hb_t = -math.inf
@@ -239,6 +271,8 @@ class Runtime:
         self.sensors.on_heartbeat(m, now)
         if self.sensors.armed and self.in_offboard():
             self.offboard_hb_t = now
+        else:
+            self.standby_until_handback = False  # the mode changed: a hand-back may follow
 
     def _on_statustext(self, m, now: float) -> None:
         log.info("autopilot: %s", getattr(m, "text", ""))
@@ -270,8 +304,9 @@ class Runtime:
             or self._range_fault(now)
         )
 
-    def _inputs_stale(self, now: float) -> bool:
-        return self.sensors.pose_stale(now, self.max_age_s) or self.range_frame(now).stale
+    def _pose_stale(self, now: float) -> bool:
+        # only the autopilot's own streams tell of the link: a dead rangefinder is not a link gap
+        return self.sensors.pose_stale(now, self.max_age_s)
 
     # ------------------------------------------------------------------ outbound
     def _t(self, now: float) -> float:
@@ -284,7 +319,9 @@ class Runtime:
     def command_every(self, cmd: int, *params: float, now: float, every_s: float = 1.0) -> None:
         self.commands.send_every(cmd, *params, now=now, every_s=every_s)
 
-    def send_velocity(self, vel_ned: np.ndarray, yaw_rad: float, now: float) -> None:
+    def send_velocity(self, vel_ned: np.ndarray, yaw_rad: float, now: float, hold: bool = False) -> None:
+        if not hold:
+            self.hold_latch_ned = None  # flying again: the next hold holds where it begins
         self.mav.set_position_target_local_ned_send(
             int(self._t(now) * 1000) & 0xFFFFFFFF, self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1,
             mio.MAV_FRAME_LOCAL_NED, mio.TYPE_MASK_VEL_YAW, 0.0, 0.0, 0.0,
@@ -301,10 +338,26 @@ class Runtime:
         self._sp = (0.0, 0.0, 0.0, float(yaw_rad))
 
     def send_hold(self, now: float) -> None:
-        """Zero velocity at the current yaw (the last finite one if ATTITUDE is bad)."""
-        if math.isfinite(self.sensors.yaw_rad):
-            self.hold_yaw = self.sensors.yaw_rad
-        self.send_velocity(np.zeros(3), self.hold_yaw, now)
+        """Position hold where this hold began (the last finite position), at the current yaw (the
+        last finite one if ATTITUDE is bad); zero velocity while no position was ever finite.
+
+        The position is latched at the first hold after a flying setpoint, so a hold that the
+        runtime re-enters tick after tick (a policy that keeps failing) stays at one place.
+        While the autopilot is not flying our setpoints (disarmed, another mode: a pilot may be
+        moving it) the hold follows the vehicle, so a hand-back starts where it is."""
+        s = self.sensors
+        if math.isfinite(s.yaw_rad):
+            self.hold_yaw = s.yaw_rad
+        if np.all(np.isfinite(s.pos_ned)):
+            self.last_pos_ned = s.pos_ned.copy()
+        if not (s.armed and self.in_offboard()):
+            self.hold_latch_ned = None
+        if self.hold_latch_ned is None and self.last_pos_ned is not None:
+            self.hold_latch_ned = self.last_pos_ned  # the autopilot's estimate still holds it
+        if self.hold_latch_ned is None:
+            self.send_velocity(np.zeros(3), self.hold_yaw, now, hold=True)
+        else:
+            self.send_position(self.hold_latch_ned, self.hold_yaw, now)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -348,6 +401,8 @@ class Runtime:
         self._last_action = (math.nan, math.nan)
         self._frame = None
         s = self.sensors
+        if np.isfinite(s.pos_ned).all():
+            self.last_pos_ned = s.pos_ned.copy()
         if now >= self.next_hb_t:
             self.mav.heartbeat_send(mio.MAV_TYPE_ONBOARD_CONTROLLER, mio.MAV_AUTOPILOT_INVALID,
                                     0, 0, mio.MAV_STATE_ACTIVE)  # fmt: skip
@@ -379,7 +434,7 @@ class Runtime:
                 self._left_offboard(now)
             else:
                 self._handlers[st](now)
-            if self.state is S.LINK_LOST or (self.state is S.HOLD and self._inputs_stale(now)):
+            if self.state is S.LINK_LOST or (self.state is S.HOLD and self._pose_stale(now)):
                 # inputs are not arriving: our setpoints may not be arriving either
                 self.link_suspect_t = now
         self._log_row(now, late_s, wall_start)
@@ -389,7 +444,7 @@ class Runtime:
         s = self.sensors
         name = self.offboard_name
         mode = "disarmed" if not s.armed else f"custom_mode {s.custom_mode}"
-        if s.armed and self.link_suspect_t >= self.offboard_hb_t:
+        if self.cfg.reengage and s.armed and self.link_suspect_t >= self.offboard_hb_t:
             # the link failed since the last HEARTBEAT that showed OFFBOARD: the autopilot's
             # setpoint-loss failsafe (PX4 COM_OF_LOSS_T), not a pilot; ask for the mode again
             self.reengage_to = self.resume_state if self.state is S.HOLD else self.state
@@ -398,18 +453,24 @@ class Runtime:
                            f"(setpoint-loss failsafe): streaming setpoints, then {name} again", now)  # fmt: skip
             self.send_hold(now)
             return
-        self.set_state(S.STANDBY, f"autopilot left {name} ({mode}); runtime stands by", now)
+        why = "" if self.cfg.reengage or self.link_suspect_t < self.offboard_hb_t else " (no --reengage)"
+        self.set_state(S.STANDBY, f"autopilot left {name} ({mode}){why}; runtime stands by", now)
         self.send_hold(now)
 
     def _request_streams(self, now: float) -> None:
-        """Ask the autopilot for ATTITUDE and LOCAL_POSITION_NED every half decision period.
+        """Ask the autopilot for ATTITUDE and LOCAL_POSITION_NED every half decision period, then
+        for HOME_POSITION once.
 
-        One request in flight at a time: a COMMAND_ACK names the command, not the message. An
-        autopilot that refuses (or never answers) is warned about and flown as it streams."""
-        if not self.streams_to_request or self.commands.in_flight(mio.MAV_CMD_SET_MESSAGE_INTERVAL):
+        One request of a kind in flight at a time: a COMMAND_ACK names the command, not the
+        message. An autopilot that refuses (or never answers) is warned about and flown as it
+        streams (without HOME_POSITION, altitudes are above the position at arming)."""
+        if not self.requests or self.commands.in_flight(self.requests[0][0]):
             return
-        msg_id = self.streams_to_request.pop(0)
-        self.command(mio.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, round(self.period_s / 2 * 1e6), now=now)
+        cmd, msg_id = self.requests.pop(0)
+        if cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.command(cmd, msg_id, round(self.period_s / 2 * 1e6), now=now)
+        else:
+            self.command(cmd, msg_id, now=now)
 
     # ------------------------------------------------------------------ set-up states
     def _tick_wait_link(self, now: float) -> None:
@@ -495,6 +556,10 @@ class Runtime:
         s = self.sensors
         if s.armed:
             self.climb_xy = s.pos_ned[:2].copy()
+            self.arm_d_m = float(s.pos_ned[2])
+            if not np.isfinite(s.home_ned[2]):
+                log.warning("no HOME_POSITION from the autopilot: altitudes are above the "
+                            "position at arming (D %.2f m)", self.arm_d_m)  # fmt: skip
             if self.px4:
                 self.set_state(S.CLIMB, f"to {self.start_alt_m:.1f} m", now)
                 self._tick_climb(now)
@@ -508,8 +573,19 @@ class Runtime:
         else:
             self.command_every(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now, every_s=1.5)
 
+    def home_d_m(self) -> float:
+        """D of home in the local frame: HOME_POSITION, else the position at arming, else 0."""
+        d = float(self.sensors.home_ned[2])
+        if math.isfinite(d):
+            return d
+        return self.arm_d_m if self.arm_d_m is not None else 0.0
+
+    def altitude_m(self) -> float:
+        """Height above home, m."""
+        return self.home_d_m() - float(self.sensors.pos_ned[2])
+
     def _altitude_reached(self) -> bool:
-        return abs(-self.sensors.pos_ned[2] - self.start_alt_m) < 0.3
+        return abs(self.altitude_m() - self.start_alt_m) < 0.3
 
     def _start_policy(self, now: float, reason: str) -> None:
         self._reset_policy_state()
@@ -529,7 +605,7 @@ class Runtime:
         v[:2] = np.clip(1.0 * (self.climb_xy - s.pos_ned[:2]), -1.0, 1.0)
         v[2] = float(
             np.clip(
-                1.0 * (-self.start_alt_m - s.pos_ned[2]),
+                1.0 * (self.home_d_m() - self.start_alt_m - s.pos_ned[2]),
                 -self.cfg.climb_speed_m_s,
                 self.cfg.climb_speed_m_s,
             )
@@ -589,7 +665,7 @@ class Runtime:
     def _tick_standby(self, now: float) -> None:
         s = self.sensors
         self.send_hold(now)  # keeps the stream alive so a pilot can hand back OFFBOARD
-        if s.armed and self.in_offboard():
+        if s.armed and self.in_offboard() and not self.standby_until_handback:
             self.resume_state = S.POLICY
             self.set_state(S.HOLD, "autopilot back in offboard control", now)
 
@@ -635,11 +711,36 @@ class Runtime:
         self.climb = float(
             np.clip(self.climb + a[1] * sp.max_steer_rad, -sp.max_climb_rad, sp.max_climb_rad)
         )
-        self.send_velocity(
-            velocity_ned(self.heading, self.climb, sp.speed_m_s),
-            float(heading_to_yaw_ned(self.heading)),
-            now,
-        )
+        vel = velocity_ned(self.heading, self.climb, sp.speed_m_s)
+        breach = self._fence_breach(s.pos_ned, vel)
+        if breach is not None:
+            self._fence_stop(breach, now)
+            return
+        self.send_velocity(vel, float(heading_to_yaw_ned(self.heading)), now)
+
+    def _fence_breach(self, pos_ned: np.ndarray, vel_ned: np.ndarray) -> str | None:
+        """Why flying ``vel_ned`` from ``pos_ned`` would leave the fence (None: it stays inside).
+
+        The point checked is where the vehicle would stop if it braked after one more period:
+        ``pos + v (period + |v| / (2 FENCE_BRAKE_M_S2))``."""
+        if self.fence is None:
+            return None
+        lo, hi = self.fence
+        speed = float(np.linalg.norm(vel_ned))
+        stop = ned_to_sim(pos_ned + vel_ned * (self.period_s + speed / (2 * FENCE_BRAKE_M_S2)))
+        here = ned_to_sim(pos_ned)
+        for p, what in ((here, "is"), (stop, "would stop")):
+            if np.any(p < lo) or np.any(p > hi):
+                return f"geofence: the vehicle {what} outside the fence at NED {np.round(sim_to_ned(p), 1).tolist()} m"
+        return None
+
+    def _fence_stop(self, reason: str, now: float) -> None:
+        """A geofence breach: the autopilot's hold mode, and stand by until a pilot hands back."""
+        self.policy.reset_n(self.cfg.uav_index + 1)
+        self._command_hold_mode(now)
+        self.standby_until_handback = True
+        self.set_state(S.STANDBY, reason + "; autopilot commanded to hold, runtime stands by", now)
+        self.send_hold(now)
 
     def _tick_arrived(self, now: float) -> None:
         s = self.sensors
@@ -658,6 +759,57 @@ class Runtime:
             self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LAND, now=now)
         else:
             self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_LAND, now=now)
+
+    def _command_hold_mode(self, now: float) -> None:
+        """DO_SET_MODE to the autopilot's position hold: PX4 Hold (AUTO.LOITER), ArduCopter BRAKE."""
+        base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.px4:
+            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LOITER, now=now)
+        else:
+            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_BRAKE, now=now)
+
+    def in_control(self) -> bool:
+        """The runtime flies the vehicle: armed in OFFBOARD/GUIDED (last HEARTBEAT), not standing by."""
+        return (
+            self.sensors.armed and self.in_offboard()
+            and self.state not in (S.WAIT_LINK, S.STANDBY, S.LANDING, S.LANDED, S.FAILED)
+        )  # fmt: skip
+
+    def exit_hold(self, wait_s: float = 1.5, clock: Clock = time.monotonic) -> bool:
+        """Before the link closes: command the autopilot's hold mode if the runtime is flying.
+
+        The command is retried (3 x 0.5 s) for up to ``wait_s`` of ``clock`` while the link is
+        drained and the position hold streamed; done when the ACK accepts it or a HEARTBEAT
+        shows the mode left OFFBOARD/GUIDED. Returns whether a hold was commanded."""
+        if not self.in_control():
+            return False
+        t = self._exit_now()
+        log.warning("t=%7.2fs exit while flying: commanding %s", self._t(t),
+                    "Hold (AUTO.LOITER)" if self.px4 else "BRAKE")  # fmt: skip
+        self.flog.transition(self._t(t), self.state.value, "EXIT_HOLD",
+                             "PX4 Hold" if self.px4 else "ArduCopter BRAKE")  # fmt: skip
+        self.exit_hold_sent = True
+        self.send_hold(t)
+        self.commands.results.pop(mio.MAV_CMD_DO_SET_MODE, None)  # the OFFBOARD request's ACK
+        self._command_hold_mode(t)
+        self.counts["exit_hold"] = 1
+        w_end = clock() + wait_s
+        while clock() < w_end:
+            time.sleep(min(0.02, max(0.0, w_end - clock())))
+            t = self._exit_now()
+            self.drain(t)
+            if not self.commands.in_flight(mio.MAV_CMD_DO_SET_MODE):
+                ok = self.commands.results.get(mio.MAV_CMD_DO_SET_MODE) == mio.MAV_RESULT_ACCEPTED
+                if ok or not self.in_offboard():
+                    break
+            self.commands.retry(t)
+            self.send_hold(t)
+        self.counts["command_retries"] = self.commands.retries
+        return True
+
+    def _exit_now(self) -> float:
+        # the runtime's time at exit: its clock, never behind the last tick's ``now``
+        return max(self.clock(), self.state_t)
 
     def _tick_landing(self, now: float) -> None:
         if not self.sensors.armed:
@@ -757,5 +909,8 @@ def run_realtime(rt: Runtime, clock: Clock | None = None, sleep: Callable[[float
             sleep(min(deadline - now, rt.drain_interval_s))
             rt.drain(clock())
     finally:
-        rt.close()
+        try:
+            rt.exit_hold(clock=clock)
+        finally:
+            rt.close()
     return rt.exit_code or 0

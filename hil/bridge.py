@@ -34,7 +34,7 @@ import numpy as np
 
 from deploy import mavlink_io as mio
 from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
-from hil.mock_autopilot import MockVehicle
+from hil.mock_autopilot import OFFBOARD_TIMEOUT_S, MockVehicle
 from mardpg_sim.core import (
     EVENT_COLLIDED,
     EVENT_NONE,
@@ -59,7 +59,7 @@ class BridgeConfig:
     sensor_hz: float = 20.0
     """Real-time mode: ATTITUDE/LOCAL_POSITION_NED/DISTANCE_SENSOR rate, Hz (lock-step: 1/step_dt)."""
     autopilot: str = "px4"
-    offboard_timeout_s: float = 0.5
+    offboard_timeout_s: float | None = None  # None: PX4 COM_OF_LOSS_T 1 s / ArduCopter GUID_TIMEOUT 3 s
     """Setpoint-loss timeout of the mock autopilots (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)."""
     faults: FaultConfig = field(default_factory=FaultConfig)
     fault_seed: int = 0
@@ -158,6 +158,7 @@ class Bridge:
     """See the module docstring. ``open(seed)`` builds the world and the links, then a ``run_*``."""
 
     def __init__(self, cfg: BridgeConfig):
+        self.offboard_timeout_s = cfg.offboard_timeout_s or OFFBOARD_TIMEOUT_S[cfg.autopilot]
         self.cfg = cfg
         self.spec = cfg.sim.spec
         self.sim = HilSim(cfg.sim)

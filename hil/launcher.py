@@ -54,7 +54,11 @@ class HilConfig:
     max_steps: int = 400
     arrival_radius_m: float = 2.0
     noise: float = 0.0
-    offboard_timeout_s: float = 0.5
+    offboard_timeout_s: float | None = None
+    """The mock's setpoint-loss timeout, s; None: the autopilot's default (PX4 COM_OF_LOSS_T 1 s,
+    ArduCopter GUID_TIMEOUT 3 s)."""
+    reengage: bool = False
+    """``mardpg fly --reengage``: ask for OFFBOARD again after a failsafe that followed a link gap."""
     log_dir: str = "hil_logs"
     obstacles: tuple | None = None
     """Custom world (tests): obstacle dicts with ``starts`` and ``goals``."""
@@ -85,7 +89,9 @@ class HilConfig:
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
         if not (math.isfinite(self.noise) and self.noise >= 0.0):
             raise ValueError(f"--noise must be a sigma >= 0 in m, got {self.noise}")
-        if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
+        if self.offboard_timeout_s is not None and not (
+            math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0
+        ):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
         from deploy.planner import check_model_args
 
@@ -161,6 +167,8 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
         "--log-dir", str(log_dir), "--log-name", stem, "--setup-timeout", "120",
         "--log-level", cfg.runtime_log_level,
     ]  # fmt: skip
+    if cfg.reengage:
+        common.append("--reengage")
     if cfg.shield:
         common += ["--shield", "--range-sigma", repr(float(cfg.noise))]  # the bridge's noise
     if geofence_ned is not None:  # the world box, for memplan / the shield
@@ -341,7 +349,8 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
             faults=cfg.faults.as_dict(),
             fault_seed=cfg.fault_seed,
             sensor_hz=cfg.sensor_hz if cfg.realtime else 1 / spec.step_dt_s,
-            offboard_timeout_s=cfg.offboard_timeout_s,
+            offboard_timeout_s=bridge.offboard_timeout_s,
+            reengage=cfg.reengage,
             base_port=cfg.base_port,
         ),  # fmt: skip
         "hil": {

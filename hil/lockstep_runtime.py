@@ -48,7 +48,8 @@ def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0)
     """Tick ``rt`` once per clock beacon from its vehicle until it is done or the bridge is silent.
 
     ``rt`` must have been built with ``clock`` (its start time is the clock's). The runtime
-    is closed in every case; exits after ``idle_timeout_s`` wall-clock s without traffic.
+    is closed in every case (after :meth:`Runtime.exit_hold` if it was flying); exits after
+    ``idle_timeout_s`` wall-clock s without traffic.
     """
     last_rx = time.monotonic()
     try:
@@ -75,7 +76,11 @@ def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0)
                 rt.exit_reason = f"no traffic from the bridge for {idle_timeout_s:.0f} s"
                 break
     finally:
-        rt.close()
+        try:
+            # the hold mode goes out once: the simulated world does not advance to answer it
+            rt.exit_hold(wait_s=0.0)
+        finally:
+            rt.close()
     return rt.exit_code or 0
 
 

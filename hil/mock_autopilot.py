@@ -60,7 +60,12 @@ _SENSORS_OK = (
 # a repeated request sends the message again
 _REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)
 _RATE_MSGS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
-_FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+_FORCE_DISARM = 21196
+# setpoint-loss timeouts, s: PX4 COM_OF_LOSS_T (default 1 s), ArduCopter GUID_TIMEOUT (default 3 s)
+OFFBOARD_TIMEOUT_S = {"px4": 1.0, "ardupilot": 3.0}
+# PX4 grants OFFBOARD only to a setpoint stream that has run for this long at > 2 Hz
+OFFBOARD_STREAM_S = 1.0
+_STREAM_GAP_S = 0.5  # a gap longer than this (below 2 Hz) ends a setpoint stream  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
 class MockVehicle:
@@ -109,7 +114,7 @@ class MockVehicle:
         self.no_return_over_max = bool(no_return_over_max)
         self.outgoing_hook: OutgoingHook | None = None
         self.tau_s = tau_s
-        self.offboard_timeout_s = offboard_timeout_s or (1.0 if self.px4 else 3.0)
+        self.offboard_timeout_s = offboard_timeout_s or OFFBOARD_TIMEOUT_S[personality]
         self.clock = clock
         self.t0 = clock()
         self.quats = ray_quaternions_frd(spec)
@@ -126,7 +131,9 @@ class MockVehicle:
         self.sp_yaw: float | None = None
         self.sp_yaw_rate: float | None = None
         self.last_setpoint_t = -math.inf
+        self.stream_start_t = math.inf  # when the current unbroken setpoint stream began
         self.setpoints_received = 0
+        self._ignored_on_ground = False
         self.last_setpoint = None
         self.hold_pos_ned = self.pos_ned.copy()
         self.takeoff_alt_m: float | None = None
@@ -169,7 +176,7 @@ class MockVehicle:
     def mode_name(self) -> str:
         if self.px4:
             return {mio.PX4_OFFBOARD: "OFFBOARD", mio.PX4_HOLD: "HOLD", mio.PX4_LAND: "LAND",
-                    mio.PX4_TAKEOFF: "TAKEOFF"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
+                    mio.PX4_TAKEOFF: "TAKEOFF", mio.PX4_POSCTL: "POSCTL"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
         return {mio.AP_COPTER_STABILIZE: "STABILIZE", mio.AP_COPTER_GUIDED: "GUIDED",
                 mio.AP_COPTER_LOITER: "LOITER", mio.AP_COPTER_LAND: "LAND",
                 mio.AP_COPTER_BRAKE: "BRAKE"}.get(  # fmt: skip
@@ -181,15 +188,16 @@ class MockVehicle:
         return self.pos_ned[2] >= self.home_ned[2] - 0.05
 
     def _setpoints_streaming(self) -> bool:
-        return self.now_s() - self.last_setpoint_t < 0.5
+        """An unbroken stream (> 2 Hz) for more than OFFBOARD_STREAM_S: what PX4 takes OFFBOARD on."""
+        now = self.now_s()
+        return (now - self.last_setpoint_t < _STREAM_GAP_S
+                and now - self.stream_start_t > OFFBOARD_STREAM_S)  # fmt: skip
 
-    def _enter_hold(self, why: str) -> None:
+    def _offboard_lost(self, why: str) -> None:
+        """PX4's offboard-loss failsafe with COM_OBL_RC_ACT 0: Position mode, holding where it is."""
         self.hold_pos_ned = self.pos_ned.copy()
-        if self.px4:
-            self.custom_mode = mio.PX4_HOLD
-        else:
-            self.custom_mode = mio.AP_COPTER_LOITER
-        self._event(f"HOLD ({why})")
+        self.custom_mode = mio.PX4_POSCTL
+        self._event(f"POSCTL ({why})")
 
     # ------------------------------------------------------------------ inbound
     def handle(self, msg) -> None:
@@ -318,7 +326,7 @@ class MockVehicle:
         if self.px4:
             if custom_mode == mio.PX4_OFFBOARD:
                 if not self._setpoints_streaming():
-                    self._event("OFFBOARD refused: no setpoint stream")
+                    self._event(f"OFFBOARD refused: no setpoint stream for {OFFBOARD_STREAM_S:.0f} s")
                     return False
             elif custom_mode == mio.PX4_HOLD:
                 self.hold_pos_ned = self.pos_ned.copy()
@@ -329,12 +337,13 @@ class MockVehicle:
             ):
                 return False
         else:
-            if custom_mode == mio.AP_COPTER_LOITER:
+            if custom_mode in (mio.AP_COPTER_LOITER, mio.AP_COPTER_BRAKE):
                 self.hold_pos_ned = self.pos_ned.copy()
             elif custom_mode not in (
                 mio.AP_COPTER_GUIDED,
                 mio.AP_COPTER_LAND,
                 mio.AP_COPTER_STABILIZE,
+                mio.AP_COPTER_BRAKE,
             ):
                 return False
             if custom_mode == mio.AP_COPTER_GUIDED:
@@ -377,7 +386,10 @@ class MockVehicle:
         self.sp_vel_ned, self.sp_pos_ned = vel, pos
         self.sp_yaw = None if mask & mio.MASK_YAW_IGNORE else float(m.yaw)
         self.sp_yaw_rate = None if mask & mio.MASK_YAW_RATE_IGNORE else float(m.yaw_rate)
-        self.last_setpoint_t = self.now_s()
+        now = self.now_s()
+        if now - self.last_setpoint_t >= _STREAM_GAP_S:
+            self.stream_start_t = now
+        self.last_setpoint_t = now
         self.last_setpoint = m
         self.setpoints_received += 1
 
@@ -389,7 +401,12 @@ class MockVehicle:
             return zero, None, None
         holding_pos = None
         if self.in_offboard and self.now_s() - self.last_setpoint_t <= self.offboard_timeout_s:
-            if self.sp_vel_ned is not None:
+            if self.sp_vel_ned is not None and not self.px4 and self.on_ground:
+                # ArduCopter runs guided velocity only once flying: on the ground it needs NAV_TAKEOFF
+                if not self._ignored_on_ground:
+                    self._ignored_on_ground = True
+                    self._event("GUIDED velocity ignored on the ground (take off first)")
+            elif self.sp_vel_ned is not None:
                 return self.sp_vel_ned, self.sp_yaw, self.sp_yaw_rate
             if self.sp_pos_ned is not None:
                 holding_pos = self.sp_pos_ned
@@ -408,7 +425,7 @@ class MockVehicle:
         now = self.now_s()
         if self.in_offboard and now - self.last_setpoint_t > self.offboard_timeout_s:
             if self.px4:
-                self._enter_hold(f"offboard setpoints lost for {self.offboard_timeout_s:.1f} s")
+                self._offboard_lost(f"offboard setpoints lost for {self.offboard_timeout_s:.1f} s")
             elif self.sp_vel_ned is not None:
                 self.sp_vel_ned = None
                 self.hold_pos_ned = self.pos_ned.copy()
@@ -609,7 +626,9 @@ class MockThread:
     """A mock autopilot served from a background thread (tests, benchmarks, notebooks).
 
     Records every SET_POSITION_TARGET_LOCAL_NED it accepts in ``setpoints`` as
-    ``(monotonic_s, type_mask, (vx, vy, vz), yaw)``. Use as a context manager.
+    ``(monotonic_s, type_mask, (vx, vy, vz), yaw, (x, y, z))`` and every COMMAND_LONG in
+    ``commands`` as ``(monotonic_s, command, (param1, ..., param7), confirmation)``. Use as a
+    context manager.
     """
 
     def __init__(self, link: str, *, sysid: int = 1, ardupilot: bool = False,
@@ -618,6 +637,7 @@ class MockThread:
                                                signing_key=signing_key, **vehicle_kwargs)  # fmt: skip
         self.setpoints: list[tuple[float, int, tuple[float, float, float], float]] = []
         self.received: list[tuple[float, str, int]] = []  # (t, type, source sysid) of accepted msgs
+        self.commands: list[tuple[float, int, tuple[float, ...], int]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"mock-{sysid}", daemon=True)
         veh = self.vehicle
@@ -626,10 +646,14 @@ class MockThread:
         def handle(msg) -> None:
             now = time.monotonic()
             self.received.append((now, msg.get_type(), msg.get_srcSystem()))
+            if msg.get_type() == "COMMAND_LONG":
+                p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+                self.commands.append((now, msg.command, p, msg.confirmation))
             before = veh.setpoints_received
             inner(msg)
             if veh.setpoints_received != before:
-                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw))
+                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw,
+                                       (msg.x, msg.y, msg.z)))  # fmt: skip
 
         veh.handle = handle  # type: ignore[method-assign]
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -93,8 +94,9 @@ def flying(mock: MockThread, n: int = 3) -> bool:
 
 
 def first_hold_after(mock: MockThread, t0: float):
+    """The first hold setpoint since ``t0``: a position hold (position + yaw), not zero velocity."""
     for sp in list(mock.setpoints):
-        if sp[0] >= t0 and sp[1] == mio.TYPE_MASK_VEL_YAW and _speed(sp) < 1e-6:
+        if sp[0] >= t0 and sp[1] == mio.TYPE_MASK_POS_YAW:
             return sp
     return None
 
@@ -214,7 +216,7 @@ def flight(models, tmp_path_factory):
     mock = MockThread(f"udpout:127.0.0.1:{port}")
     mock.vehicle.outgoing_hook = faults.hook
     mock.start()
-    fly = Fly(tmp, port, models["nan"], "2000,0,-2")
+    fly = Fly(tmp, port, models["nan"], "2000,0,-2", "--reengage")
     try:
         assert wait_until(lambda: flying(mock), 20.0), fly.output
         yield mock, fly, faults, port
@@ -240,9 +242,11 @@ def _cycle(flight, inject, reason: str, hold_within_s: float, min_hold_s: float 
     hold = wait_until(lambda: first_hold_after(mock, t0), hold_within_s + 2.0)
     assert hold is not None, fly.output[-2000:]
     assert min_hold_s <= hold[0] - t0 <= hold_within_s, hold[0] - t0
-    time.sleep(0.5)  # fault persists: nothing but hold
+    time.sleep(0.5)  # fault persists: nothing but hold, at the one position where it began
     during = [sp for sp in mock.setpoints if hold[0] <= sp[0]]
-    assert during and all(_speed(sp) < 1e-6 for sp in during)
+    assert during and all(sp[1] == mio.TYPE_MASK_POS_YAW for sp in during)
+    assert all(sp[4] == during[0][4] for sp in during)
+    assert np.linalg.norm(np.array(during[0][4]) - mock.vehicle.pos_ned) < 1.5 * SPEED * PERIOD + 0.5
     t1 = time.monotonic()
     faults.clear()
     back = wait_until(lambda: first_flying_after(mock, t1), 3.0)
@@ -444,7 +448,7 @@ def test_px4_outage_failsafe_reengages_and_arrives(models, tmp_path):
         inner = veh.handle
         veh.handle = lambda msg: None if outage["on"] else inner(msg)  # uplink lost
         veh.outgoing_hook = lambda msg: None if outage["on"] else msg  # downlink lost
-        fly = Fly(tmp_path, port, models["greedy"], "20,0,-2")
+        fly = Fly(tmp_path, port, models["greedy"], "20,0,-2", "--reengage")
         try:
             assert wait_until(lambda: flying(mock), 20.0), fly.output
             time.sleep(0.5)
@@ -458,7 +462,7 @@ def test_px4_outage_failsafe_reengages_and_arrives(models, tmp_path):
         finally:
             fly.stop()
     ev = veh.events
-    lost = [t for t, e in ev if e.startswith("HOLD (offboard setpoints lost") and t > t_out]
+    lost = [t for t, e in ev if e.startswith("POSCTL (offboard setpoints lost") and t > t_out]
     assert lost and lost[0] < t_out + 1.5, ev
     back = [t for t, e in ev if e == "mode OFFBOARD" and t > lost[0]]
     assert back, ev
@@ -503,3 +507,133 @@ def test_setup_survives_lost_commands_and_acks(models, tmp_path):
         assert [k for cmd, k in confirmations if cmd == c][:3] == [0, 1, 2], confirmations
     assert [e for _, e in veh.events].count("ARMED") == 1
     assert veh.command_retransmissions >= 2  # the retry after a lost ACK is answered, not re-run
+
+
+def test_dead_rangefinder_hold_then_pilot_is_not_fought(flight):
+    """--reengage is on, but a hold for one dead rangefinder is no link gap: a pilot's mode change
+    then is a pilot's (STANDBY), never answered by a request for OFFBOARD."""
+    mock, fly, faults, _ = flight
+    assert wait_until(lambda: flying(mock), 5.0)
+    time.sleep(1.2)  # a HEARTBEAT confirms OFFBOARD after whatever the earlier tests did
+    veh = mock.vehicle
+    t0 = time.monotonic()
+    faults.drop_ids.add(7)
+    try:
+        assert wait_until(lambda: first_hold_after(mock, t0), 2.0), fly.output[-2000:]
+        out0 = len(fly.output)
+        veh.hold_pos_ned = veh.pos_ned.copy()
+        veh._set_mode(mio.PX4_POSCTL, 0)  # the pilot takes over during the hold
+        assert wait_until(lambda: "-> STANDBY" in fly.output[out0:], 3.0), fly.output[out0:]
+        time.sleep(2.0)
+        assert "REENGAGE" not in fly.output[out0:] and veh.mode_name == "POSCTL"
+        assert not [c for c in mock.commands if c[0] >= t0]
+    finally:
+        faults.clear()
+    veh._set_mode(mio.PX4_OFFBOARD, 0)
+    assert wait_until(lambda: flying(mock), 5.0), fly.output[-2000:]
+
+
+# --------------------------------------------------------------------------- exits, references, fence
+def _hold_commands(mock, t0: float, px4: bool = True):
+    want = (mio.PX4_MAIN_AUTO, mio.PX4_SUB_LOITER) if px4 else (mio.AP_COPTER_BRAKE, 0)
+    return [c for c in mock.commands if c[0] >= t0 and c[1] == mio.MAV_CMD_DO_SET_MODE
+            and (c[2][1], c[2][2]) == want]  # fmt: skip
+
+
+@pytest.mark.parametrize("how", ["sigint", "sigterm", "duration"])
+def test_exit_in_flight_commands_px4_hold_before_closing(models, tmp_path, how):
+    port = free_udp_port()
+    extra = ("--duration", "9") if how == "duration" else ()
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-2", *extra)
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output
+            t0 = time.monotonic()
+            if how == "sigint":
+                fly.proc.send_signal(signal.SIGINT)
+            elif how == "sigterm":
+                fly.proc.send_signal(signal.SIGTERM)
+            code = fly.proc.wait(timeout=15)
+            veh = mock.vehicle
+            time.sleep(0.1)
+            mode = veh.mode_name
+        finally:
+            fly.stop()
+    assert code == (130 if how == "sigint" else 0), fly.output[-2000:]
+    t_from = 0.0 if how == "duration" else t0
+    holds = _hold_commands(mock, t_from)
+    assert holds, (mock.commands[-3:], fly.output[-2000:])
+    assert holds[0][2][0] == mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
+    assert mode == "HOLD" and veh.armed  # PX4 Hold (AUTO.LOITER): holds where it is
+    # the position hold streamed while the command went out, not the last velocity
+    assert mock.setpoints[-1][1] == mio.TYPE_MASK_POS_YAW and mock.setpoints[-1][0] >= holds[0][0] - 0.2
+    s = fly.summary()
+    assert s["counts"]["exit_hold"] == 1 and s["final_state"] == "POLICY"
+    assert [tr["to"] for tr in s["transitions"]][-1] == "EXIT_HOLD"
+
+
+def test_exit_in_flight_commands_ardupilot_brake(models, tmp_path):
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}", ardupilot=True) as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-2")
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output
+            t0 = time.monotonic()
+            fly.proc.send_signal(signal.SIGTERM)
+            assert fly.proc.wait(timeout=15) == 0, fly.output[-2000:]
+            time.sleep(0.1)
+            veh = mock.vehicle
+            assert veh.mode_name == "BRAKE" and veh.armed
+        finally:
+            fly.stop()
+    assert _hold_commands(mock, t0, px4=False), mock.commands[-3:]
+
+
+def test_no_exit_hold_when_not_flying(models, tmp_path):
+    # a runtime that never armed leaves the autopilot's mode alone
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-2", "--duration", "0.8")
+        try:
+            assert fly.proc.wait(timeout=15) == 0, fly.output
+        finally:
+            fly.stop()
+    assert not _hold_commands(mock, 0.0) and "exit_hold" not in fly.summary()["counts"]
+
+
+def test_start_altitude_is_above_home_not_the_ekf_origin(models, tmp_path):
+    """Home 5 m above the EKF origin (LOCAL_POSITION_NED D = -5 on the ground): --start-alt 2 is D -7."""
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}", start_ned=(0.0, 0.0, -5.0)) as mock:
+        veh = mock.vehicle
+        assert np.allclose(veh.home_ned, [0.0, 0.0, -5.0])
+        fly = Fly(tmp_path, port, models["greedy"], "2000,0,-7")
+        try:
+            assert wait_until(lambda: flying(mock), 20.0), fly.output
+            d_at_policy = veh.pos_ned[2]
+        finally:
+            fly.stop()
+    assert abs(d_at_policy + 7.0) < 0.4, d_at_policy
+    assert any(c[1] == mio.MAV_CMD_REQUEST_MESSAGE and c[2][0] == mio.MSG_ID_HOME_POSITION
+               for c in mock.commands)  # fmt: skip
+    assert "at start altitude 2.0 m" in fly.output
+
+
+def test_geofence_stops_any_policy(models, tmp_path):
+    """The goal seeker (no planner, no shield) flies north at a fence 10 m ahead: the runtime
+    commands Hold before the vehicle could cross it and stands by."""
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        veh = mock.vehicle
+        fly = Fly(tmp_path, port, models["greedy"], "40,0,-2", "--fence=-20,-20,-10,10,20,0")
+        try:
+            assert wait_until(lambda: "geofence" in fly.output, 25.0), fly.output
+            time.sleep(2.0)
+            assert fly.proc.poll() is None
+            n_max = veh.pos_ned[0]
+            mode = veh.mode_name
+        finally:
+            fly.stop()
+    assert mode == "HOLD" and veh.armed and 3.0 < n_max < 10.0, (mode, n_max)
+    assert _hold_commands(mock, 0.0)
+    assert "-> STANDBY: geofence: the vehicle would stop outside the fence" in fly.output

@@ -140,11 +140,12 @@ def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
 def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offset):
     """2 s outage mid-flight: after the autopilot's setpoint timeout the vehicles hold, then finish.
 
-    ArduPilot stays in GUIDED; PX4 leaves OFFBOARD for HOLD and the runtime, which saw the link
-    fail, re-streams setpoints and asks for OFFBOARD again (REENGAGE) instead of standing by."""
+    ArduPilot stays in GUIDED; PX4 leaves OFFBOARD for Position mode and the runtime (--reengage),
+    which saw the link fail, re-streams setpoints and asks for OFFBOARD again (REENGAGE) instead
+    of standing by."""
     timeout_s = 0.5
     rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(offset),
-                            autopilot=autopilot, offboard_timeout_s=timeout_s,
+                            autopilot=autopilot, offboard_timeout_s=timeout_s, reengage=True,
                             faults=FaultConfig(outage_s=2.0, outage_at_s=3.0), log_dir=str(tmp_path)))  # fmt: skip
     rec = rep["_records"][0]
     t = rec.extra["vehicle_t_s"] - rec.extra["episode_t0_s"]

@@ -38,7 +38,10 @@ def test_mavsdk_arm_offboard_velocity_and_stop():
         assert system is not None, "MAVSDK did not discover the mock autopilot"
         action, offboard, telem = Action(system), Offboard(system), Telemetry(system)
         action.arm()
-        offboard.set_velocity_ned(VelocityNedYaw(2.0, -1.0, -1.0, 0.0))
+        # PX4 takes OFFBOARD from a setpoint stream that has run > 1 s (the mock too): stream first
+        for _ in range(24):
+            offboard.set_velocity_ned(VelocityNedYaw(2.0, -1.0, -1.0, 0.0))
+            time.sleep(0.05)
         offboard.start()
         time.sleep(0.5)
         p0 = telem.position_velocity_ned().position

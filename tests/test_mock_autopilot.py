@@ -134,7 +134,12 @@ def test_offboard_needs_stream_follows_velocity_and_times_out():
     cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1, mio.PX4_MAIN_OFFBOARD)
     assert wire.of("COMMAND_ACK")[-1].result != 0 and veh.mode_name == "HOLD"
     cmd(veh, gcs, mio.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    run_for(veh, clock, 1.0, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
+    # a stream of 0.9 s is not enough: PX4 takes OFFBOARD after more than 1 s of setpoints
+    run_for(veh, clock, 0.9, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
+    cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1, mio.PX4_MAIN_OFFBOARD)
+    assert wire.of("COMMAND_ACK")[-1].result == mio.MAV_RESULT_TEMPORARILY_REJECTED
+    assert veh.mode_name == "HOLD"
+    run_for(veh, clock, 0.15, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
     cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1, mio.PX4_MAIN_OFFBOARD)
     assert wire.of("COMMAND_ACK")[-1].result == 0 and veh.mode_name == "OFFBOARD"
     # climb, then north at 3 m/s with yaw east; a speed above the limit is clipped
@@ -148,13 +153,18 @@ def test_offboard_needs_stream_follows_velocity_and_times_out():
     assert abs(lp.x - veh.pos_ned[0]) < 0.2 and abs(lp.vx - 3.0) < 0.05
     run_for(veh, clock, 1.0, each=lambda: veh.handle(vel_sp(gcs, 100.0, 0, 0)))
     assert abs(np.linalg.norm(veh.vel_ned) - DEFAULT_SPEC.speed_m_s) < 1e-6
-    # setpoints stop: 1 s later PX4 falls back to hold and the vehicle stops
+    # setpoints stop: COM_OF_LOSS_T (1 s) later PX4 falls back to Position mode
+    # (COM_OBL_RC_ACT 0) and the vehicle stops where it is
     run_for(veh, clock, 0.95)
     assert veh.mode_name == "OFFBOARD"
     run_for(veh, clock, 0.1)
-    assert veh.mode_name == "HOLD"
+    assert veh.mode_name == "POSCTL" and veh.custom_mode == mio.PX4_POSCTL
+    assert any(e.startswith("POSCTL (offboard setpoints lost for 1.0 s") for _, e in veh.events)
+    p_lost = veh.pos_ned.copy()
     run_for(veh, clock, 3.0)
     assert np.linalg.norm(veh.vel_ned) < 0.05 and veh.armed
+    assert np.linalg.norm(veh.pos_ned - p_lost) < 5.0 * 0.5  # braked from 5 m/s, held there
+    assert wire.of("HEARTBEAT")[-1].custom_mode == mio.PX4_POSCTL
     # disarm in the air is refused, land then disarms on the ground
     cmd(veh, gcs, mio.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert veh.armed and wire.of("COMMAND_ACK")[-1].result == mio.MAV_RESULT_DENIED
@@ -170,6 +180,10 @@ def test_ardupilot_personality():
     cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1, mio.AP_COPTER_GUIDED)  # no stream needed
     assert veh.mode_name == "GUIDED" and wire.of("HEARTBEAT") and veh.custom_mode == 4
     cmd(veh, gcs, mio.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    # ArduCopter ignores guided velocity on the ground: it has to take off first
+    run_for(veh, clock, 1.0, each=lambda: veh.handle(vel_sp(gcs, 1.0, 0.0, -1.0)))
+    assert np.all(veh.pos_ned == 0.0) and veh.on_ground and veh.armed
+    assert "GUIDED velocity ignored on the ground (take off first)" in [e for _, e in veh.events]
     cmd(veh, gcs, mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
     run_for(veh, clock, 4.0)
     assert abs(veh.pos_ned[2] + 3.0) < 0.15
@@ -251,7 +265,7 @@ def test_cli_process_over_udp():
                         pass
                     time.sleep(0.005)
 
-        stream(15, 0.0, -1.0)
+        stream(25, 0.0, -1.0)  # > 1 s of setpoints before OFFBOARD
         gcs.mav.command_long_send(3, 1, mio.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
         assert recv("COMMAND_ACK", cond=lambda m: m.command == 176).result == 0
         stream(30, 2.0, -1.0)
@@ -280,7 +294,7 @@ def test_command_retransmission_is_acked_not_rerun():
     off = [1.0, float(mio.PX4_MAIN_OFFBOARD)] + [0.0] * 5
     veh.handle(packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_DO_SET_MODE, 0, *off)))
     assert wire.of("COMMAND_ACK")[-1].result == mio.MAV_RESULT_TEMPORARILY_REJECTED
-    run_for(veh, clock, 0.3, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
+    run_for(veh, clock, 1.1, each=lambda: veh.handle(vel_sp(gcs, 0, 0, 0)))
     veh.handle(packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_DO_SET_MODE, 1, *off)))
     assert wire.of("COMMAND_ACK")[-1].result == 0 and veh.mode_name == "OFFBOARD"
     # a new command (confirmation 0) always runs; REQUEST_MESSAGE retransmissions resend the message
@@ -290,3 +304,29 @@ def test_command_retransmission_is_acked_not_rerun():
             packed(gcs, gcs.command_long_encode(1, 1, mio.MAV_CMD_REQUEST_MESSAGE, conf, *req))
         )
     assert len(wire.of("AUTOPILOT_VERSION")) == 2
+
+
+def test_setpoint_timeouts_are_the_autopilots_defaults():
+    # PX4 COM_OF_LOSS_T 1 s, ArduCopter GUID_TIMEOUT 3 s, here and in HIL
+    from hil.bridge import BridgeConfig
+    from hil.launcher import HilConfig
+    from hil.mock_autopilot import OFFBOARD_TIMEOUT_S
+
+    assert OFFBOARD_TIMEOUT_S == {"px4": 1.0, "ardupilot": 3.0}
+    assert make("px4")[0].offboard_timeout_s == 1.0 and make("ardupilot")[0].offboard_timeout_s == 3.0
+    assert HilConfig(model="memplan").offboard_timeout_s is None
+    assert BridgeConfig.__dataclass_fields__["offboard_timeout_s"].default is None
+
+
+def test_brake_and_loiter_hold_position_on_ardupilot():
+    veh, wire, clock, gcs = make("ardupilot")
+    cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1, mio.AP_COPTER_GUIDED)
+    cmd(veh, gcs, mio.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    cmd(veh, gcs, mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)
+    run_for(veh, clock, 4.0)
+    run_for(veh, clock, 1.0, each=lambda: veh.handle(vel_sp(gcs, 4.0, 0.0, 0.0)))
+    cmd(veh, gcs, mio.MAV_CMD_DO_SET_MODE, 1 | 128, mio.AP_COPTER_BRAKE)
+    assert wire.of("COMMAND_ACK")[-1].result == 0 and veh.mode_name == "BRAKE"
+    p0 = veh.pos_ned.copy()
+    run_for(veh, clock, 3.0, each=lambda: veh.handle(vel_sp(gcs, 4.0, 0.0, 0.0)))  # ignored now
+    assert np.linalg.norm(veh.vel_ned) < 0.05 and np.linalg.norm(veh.pos_ned - p0) < 0.5

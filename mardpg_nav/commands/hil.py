@@ -57,9 +57,12 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--offboard-timeout",
         type=float,
-        default=0.5,
-        help="mock autopilot setpoint-loss timeout, s (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)",
+        default=None,
+        help="mock autopilot setpoint-loss timeout, s (default: PX4 COM_OF_LOSS_T 1 s, "
+        "ArduCopter GUID_TIMEOUT 3 s)",
     )
+    p.add_argument("--reengage", action="store_true",
+                   help="runtimes ask for OFFBOARD again after the setpoint-loss failsafe (`mardpg fly --reengage`)")  # fmt: skip
     p.add_argument(
         "--base-port", type=int, default=14540, help="UDP port of UAV 0; UAV i uses base + i"
     )
@@ -104,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
                     offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
-                    shield=args.shield, noise=args.noise)  # fmt: skip
+                    shield=args.shield, noise=args.noise, reengage=args.reengage)  # fmt: skip
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(

@@ -1,0 +1,129 @@
+"""The runtime's parts in isolation: transition table, command retries, the range-source seam."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from deploy import mavlink_io as mio  # noqa: E402
+from deploy.commands import RETRY_S, TRIES, CommandSender  # noqa: E402
+from deploy.ranges import HOLD_KEYS, DistanceSensorSource, RangeSource  # noqa: E402
+from deploy.states import TERMINAL, TRANSITIONS, IllegalTransition, State, StateMachine  # noqa: E402
+from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
+from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_every_state_is_reachable_and_only_table_transitions_happen(caplog):
+    seen, todo = {State.WAIT_LINK}, [State.WAIT_LINK]
+    while todo:
+        for nxt in TRANSITIONS[todo.pop()]:
+            if nxt not in seen:
+                seen.add(nxt)
+                todo.append(nxt)
+    assert seen == set(State)
+    assert TERMINAL == {State.FAILED, State.LANDED}
+    log = []
+    sm = StateMachine(10.0, lambda t, *a: log.append((round(t, 6), *a)))
+    with caplog.at_level(logging.INFO, logger="mardpg.fly"):
+        sm.to(State.PREFLIGHT, "ready", 10.5)
+        sm.to(State.PREFLIGHT, "ready", 10.6)  # same state and reason: nothing
+        sm.to(State.SET_MODE, "OFFBOARD", 11.0)
+        sm.to(State.SET_MODE, "again", 11.2)  # a new reason is logged
+        with pytest.raises(IllegalTransition, match="SET_MODE -> POLICY"):
+            sm.to(State.POLICY, "skip arming", 12.0)
+    assert log == [(0.5, "WAIT_LINK", "PREFLIGHT", "ready"), (1.0, "PREFLIGHT", "SET_MODE", "OFFBOARD"),
+                   (1.2, "SET_MODE", "SET_MODE", "again")]  # fmt: skip
+    assert sm.state is State.SET_MODE and sm.since == 11.2 and "state PREFLIGHT -> SET_MODE" in caplog.text
+
+
+class FakeMav:
+    def __init__(self):
+        self.sent = []
+
+    def command_long_send(self, tsys, tcomp, cmd, confirmation, *p):
+        self.sent.append((tsys, tcomp, cmd, confirmation, p))
+
+
+class Ack:
+    def __init__(self, command, result=0, target_system=1):
+        self.command, self.result, self.target_system = command, result, target_system
+
+
+def test_command_sender_retries_three_times_half_a_second_apart():
+    mav = FakeMav()
+    cs = CommandSender(mav, target_system=1)
+    cs.send(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=0.0)
+    for t in (0.2, 0.4, RETRY_S, 0.7, 2 * RETRY_S, 1.4, 3 * RETRY_S, 3.0):
+        cs.retry(t)
+    assert [(s[2], s[3]) for s in mav.sent] == [(400, 0), (400, 1), (400, 2)] and TRIES == 3
+    assert mav.sent[0][:2] == (1, mio.MAV_COMP_ID_AUTOPILOT1) and mav.sent[0][4][0] == 1.0
+    assert not cs.in_flight(400) and cs.retries == 2
+    # an ACK ends the retries; an ACK for another requester does not
+    cs.send(mio.MAV_CMD_DO_SET_MODE, 1, 6, now=5.0)
+    cs.on_ack(Ack(mio.MAV_CMD_DO_SET_MODE, target_system=7), 5.1)
+    assert cs.in_flight(mio.MAV_CMD_DO_SET_MODE)
+    cs.on_ack(Ack(mio.MAV_CMD_DO_SET_MODE), 5.2)
+    cs.retry(6.0)
+    assert not cs.in_flight(mio.MAV_CMD_DO_SET_MODE) and len(mav.sent) == 4
+    assert cs.results[mio.MAV_CMD_DO_SET_MODE] == mio.MAV_RESULT_ACCEPTED
+    # send_every: not while in flight, and not again within every_s
+    cs.send_every(mio.MAV_CMD_NAV_TAKEOFF, now=10.0, every_s=1.5)
+    cs.send_every(mio.MAV_CMD_NAV_TAKEOFF, now=10.1, every_s=1.5)
+    cs.on_ack(Ack(mio.MAV_CMD_NAV_TAKEOFF, result=mio.MAV_RESULT_DENIED), 10.2)
+    cs.send_every(mio.MAV_CMD_NAV_TAKEOFF, now=11.0, every_s=1.5)
+    cs.send_every(mio.MAV_CMD_NAV_TAKEOFF, now=11.6, every_s=1.5)
+    assert [s[2] for s in mav.sent[4:]] == [22, 22]
+
+
+class Ds:
+    def __init__(self, i, cm=500, quality=100, q=None):
+        self.id, self.current_distance, self.min_distance, self.max_distance = i, cm, 0, 1000
+        self.orientation = mio.MAV_SENSOR_ROTATION_CUSTOM
+        self.quaternion = list(ray_quaternions_frd(DEFAULT_SPEC)[i] if q is None else q)
+        self.signal_quality = quality
+
+
+def test_distance_sensor_source_frames_and_counted_reasons():
+    src = DistanceSensorSource(DEFAULT_SPEC)
+    assert isinstance(src, RangeSource) and src.n_rays == 25
+    assert set(src.handlers()) == {"DISTANCE_SENSOR"}
+    assert src.missing().startswith("DISTANCE_SENSOR ids [0, 1, 2")
+    f = src.read(0.0, 0.3)
+    assert not f.valid and f.key == "stale" and f.stale
+    for i in range(25):
+        src.on_distance_sensor(Ds(i, cm=300 + i), 1.0)
+    assert src.missing() is None and src.refusal() is None
+    f = src.read(1.1, 0.3)
+    assert f.valid and f.key == "" and np.allclose(f.range_m, (300 + np.arange(25)) / 100)
+    src.on_distance_sensor(Ds(4, cm=1100, quality=1), 1.1)  # over max: no return = 10 m
+    assert src.read(1.1, 0.3).valid and src.read(1.1, 0.3).range_m[4] == 10.0
+    assert src.stats() == {"no_return_readings": 1}
+    for cm, quality, key in ((65535, 100, "unknown"), (400, 1, "invalid")):
+        src.on_distance_sensor(Ds(4, cm=cm, quality=quality), 1.2)
+        f = src.read(1.2, 0.3)
+        assert not f.valid and f.key == key and "id 4" in f.reason and key in HOLD_KEYS
+    assert src.read(1.35, 0.3).key == "stale"  # every other ray is 0.35 s old now
+    src.on_distance_sensor(Ds(30, q=[1.0, 0.0, 0.0, 0.0]), 1.3)  # not one of ours: ignored
+    assert src.ignored_ids == {30}
+    src = DistanceSensorSource(DEFAULT_SPEC)  # a sensor pointing along another ray: refused
+    src.on_distance_sensor(Ds(3, q=ray_quaternions_frd(DEFAULT_SPEC)[4]), 1.3)
+    assert "sensor layout mismatch" in src.refusal() and src.read(1.3, 0.3).key == "layout"
+
+
+def test_hil_imports_neither_the_cli_nor_torch():
+    code = ("import sys, hil.lockstep_runtime, hil.launcher, hil.bridge, hil.mock_autopilot; "
+            "print(sorted({m.split('.')[0] for m in sys.modules} & {'mardpg_nav', 'torch', 'mardpg_train'}))")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
