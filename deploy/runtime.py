@@ -58,6 +58,7 @@ from deploy.ranges import RangeFrame, RangeSource
 from deploy.sensors import SensorState
 from deploy.states import FLYING, TERMINAL, State, StateMachine
 from mardpg_sim.frames import (
+    attitude_to_heading_climb,
     heading_to_yaw_ned,
     ned_to_sim,
     sim_to_ned,
@@ -110,6 +111,9 @@ class FlyConfig:
     geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m): the fence, any policy
     reengage: bool = False  # ask for OFFBOARD/GUIDED again after a failsafe that followed a link gap
     range_sigma_m: float = 0.0  # the rangefinders' noise sigma, m, for memplan / the shield
+    # hold when the commanded heading and ATTITUDE yaw differ by more than this, rad; None: the
+    # spacing of the spec's ray columns (30 deg; see Runtime.yaw_error_max_rad)
+    yaw_error_max_rad: float | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -148,6 +152,16 @@ class Runtime:
             cfg.start_alt_m if cfg.start_alt_m is not None else max(-float(self.goal_ned[2]), 1.0)
         )
         self.goal_sim = ned_to_sim(self.goal_ned)[None, :]
+        # The velocity setpoint points along the commanded heading, the rays along the airframe's
+        # (ATTITUDE yaw). Once the two differ by more than the spacing of the fan's ray columns the
+        # vehicle flies where no ray looks along its path: the policy's picture is wrong.
+        cols = np.sort(np.radians(np.asarray(self.spec.ray_yaw_deg, dtype=np.float64)))
+        spacing = float(np.diff(cols).min()) if cols.size > 1 else self.spec.max_steer_rad
+        self.yaw_error_max_rad = (
+            cfg.yaw_error_max_rad if cfg.yaw_error_max_rad is not None else spacing
+        )
+        if not (math.isfinite(self.yaw_error_max_rad) and self.yaw_error_max_rad > 0):
+            raise ValueError(f"yaw_error_max_rad must be > 0 rad, got {self.yaw_error_max_rad}")
         self.fence = parse_geofence(cfg.geofence)  # (lo, hi) in the sim frame, or None
         self.sensors = SensorState(self.spec, ranges)
         self.ranges = self.sensors.ranges
@@ -185,7 +199,7 @@ class Runtime:
         }
         self.counts = {"foreign_sysid": 0, "received": 0, "missed_periods": 0, "ticks": 0,
                        "command_retries": 0}  # fmt: skip
-        self.range_holds: dict[str, int] = {}  # ticks held for an invalid range frame, by key
+        self.hold_reasons: dict[str, int] = {}  # ticks held for an invalid range frame / yaw error
         self.t0 = clock()
         self.sm = StateMachine(self.t0, self.flog.transition)
         self.resume_state = S.POLICY
@@ -214,6 +228,7 @@ class Runtime:
         self.exit_code: int | None = None
         self.exit_reason = ""
         self._frame: RangeFrame | None = None
+        self.yaw_error_rad = math.nan  # commanded heading - ATTITUDE heading at the last POLICY tick
         self._sp = (math.nan,) * 4
         self._last_action = (math.nan, math.nan)
         self._handlers: dict[State, Callable[[float], None]] = {
@@ -293,7 +308,7 @@ class Runtime:
         f = self.range_frame(now)
         if f.valid:
             return None
-        self.range_holds[f.key] = self.range_holds.get(f.key, 0) + 1
+        self.hold_reasons[f.key] = self.hold_reasons.get(f.key, 0) + 1
         return f.reason
 
     def _input_fault(self, now: float) -> str | None:
@@ -381,6 +396,13 @@ class Runtime:
         self.heading = float(yaw_ned_to_heading(yaw))
         self.climb = 0.0
 
+    def measured_heading_climb(self) -> tuple[float, float]:
+        """The airframe's heading and climb in the simulator frame, from ATTITUDE yaw and pitch
+        (the climb clipped to the spec's ±max_climb, the range the policy was trained on)."""
+        h, c = attitude_to_heading_climb(self.sensors.yaw_rad, self.sensors.pitch_rad)
+        mc = self.spec.max_climb_rad
+        return h, min(max(c, -mc), mc)
+
     def _enter_fault(self, state: State, reason: str, now: float) -> None:
         if self.state not in (S.HOLD, S.LINK_LOST):
             self.resume_state = self.state
@@ -400,6 +422,7 @@ class Runtime:
         self._sp = (math.nan,) * 4
         self._last_action = (math.nan, math.nan)
         self._frame = None
+        self.yaw_error_rad = math.nan
         s = self.sensors
         if np.isfinite(s.pos_ned).all():
             self.last_pos_ned = s.pos_ned.copy()
@@ -686,9 +709,18 @@ class Runtime:
             else:
                 self.send_position(self.hold_pos_ned, self.hold_yaw, now)
             return
+        # the observation is the airframe's attitude, where the rays point; not what was commanded
+        heading_m, climb_m = self.measured_heading_climb()
+        self.yaw_error_rad = float(wrap_angle(self.heading - heading_m))
+        if abs(self.yaw_error_rad) > self.yaw_error_max_rad:
+            self.hold_reasons["yaw_error"] = self.hold_reasons.get("yaw_error", 0) + 1
+            self._enter_fault(S.HOLD, f"yaw error {math.degrees(self.yaw_error_rad):.0f} deg "
+                              f"(commanded heading vs ATTITUDE) exceeds "
+                              f"{math.degrees(self.yaw_error_max_rad):.0f} deg", now)  # fmt: skip
+            return
         try:
             obs = build_observation(
-                np.array([self.heading]), np.array([self.climb]), self.range_frame(now).range_m[None, :],
+                np.array([heading_m]), np.array([climb_m]), self.range_frame(now).range_m[None, :],
                 pos_sim, self.goal_sim, self.spec,
             )  # fmt: skip
         except ValueError as e:
@@ -707,9 +739,11 @@ class Runtime:
             )
             return
         sp = self.spec
-        self.heading = float(wrap_angle(self.heading + a[0] * sp.max_steer_rad))
+        # equation (1) from where the airframe is: a lagging vehicle is never steered further ahead
+        # of itself than one step
+        self.heading = float(wrap_angle(heading_m + a[0] * sp.max_steer_rad))
         self.climb = float(
-            np.clip(self.climb + a[1] * sp.max_steer_rad, -sp.max_climb_rad, sp.max_climb_rad)
+            np.clip(climb_m + a[1] * sp.max_steer_rad, -sp.max_climb_rad, sp.max_climb_rad)
         )
         vel = velocity_ned(self.heading, self.climb, sp.speed_m_s)
         breach = self._fence_breach(s.pos_ned, vel)
@@ -829,7 +863,7 @@ class Runtime:
             "range_min_m": float(finite_r.min()) if finite_r.size else math.nan,
             "range_mean_m": float(finite_r.mean()) if finite_r.size else math.nan,
             "goal_dist_m": float(np.linalg.norm(self.goal_ned - pos)),
-            "heading_rad": self.heading, "climb_rad": self.climb,
+            "heading_rad": self.heading, "climb_rad": self.climb, "yaw_error_rad": self.yaw_error_rad,
             "action_steer": self._last_action[0], "action_climb": self._last_action[1],
             "sp_vn_m_s": self._sp[0], "sp_ve_m_s": self._sp[1], "sp_vd_m_s": self._sp[2], "sp_yaw_rad": self._sp[3],
             "latency_us": (time.monotonic() - wall_start) * 1e6, "late_us": late_s * 1e6,
@@ -858,8 +892,8 @@ class Runtime:
             self.counts["shield_vetoes"] = int(self.policy.vetoes)
             self.counts["shield_decisions"] = int(self.policy.decisions)
         self.counts.update(self.ranges.stats())
-        if self.range_holds:
-            self.counts["range_holds"] = dict(sorted(self.range_holds.items()))
+        if self.hold_reasons:
+            self.counts["hold_reasons"] = dict(sorted(self.hold_reasons.items()))
         summary = {
             "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
             "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,

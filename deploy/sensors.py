@@ -95,6 +95,8 @@ class SensorState:
             return f"ATTITUDE stale ({min(now - self.att_t, 999.0):.2f} s > {max_age_s:.2f} s)"
         if not math.isfinite(self.yaw_rad):
             return "ATTITUDE yaw is not finite"
+        if not math.isfinite(self.pitch_rad):
+            return "ATTITUDE pitch is not finite"
         if now - self.lpos_t > max_age_s:
             return f"LOCAL_POSITION_NED stale ({min(now - self.lpos_t, 999.0):.2f} s > {max_age_s:.2f} s)"
         if not np.all(np.isfinite(self.pos_ned)):

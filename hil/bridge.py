@@ -203,6 +203,7 @@ class Bridge:
             if sp > 1e-6:
                 ep.climb = math.asin(float(np.clip(-v[2] / sp, -1.0, 1.0)))
             climb[k] = ep.climb
+            ep.veh.pitch_rad = ep.climb  # ATTITUDE pitch: where the ray fan it casts points
         return pos, heading, climb
 
     def _ready(self, every: bool = True) -> bool:

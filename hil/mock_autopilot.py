@@ -25,7 +25,8 @@ drivers report max + 1 m); ``no_return_over_max=False`` sends ``max_distance`` i
 
 Motion: the velocity follows the setpoint with a first-order lag ``tau_s``, its
 norm limited to ``spec.speed_m_s``; yaw follows the yaw setpoint with the same lag;
-the ground is at D = 0 (home). Roll and pitch are reported level.
+the ground is at D = 0 (home). Roll is reported level and pitch as ``pitch_rad``, which the
+vehicle's owner sets (the HIL bridge: the climb its ray fan is cast at; 0 otherwise).
 """
 
 from __future__ import annotations
@@ -124,6 +125,7 @@ class MockVehicle:
         self.vel_ned = np.zeros(3)
         self.yaw_rad = float(yaw_rad)
         self.yaw_rate = 0.0
+        self.pitch_rad = 0.0  # reported in ATTITUDE; set by the owner (the HIL bridge)
         self.armed = False
         self.custom_mode = mio.PX4_HOLD if self.px4 else mio.AP_COPTER_STABILIZE
         self.sp_vel_ned: np.ndarray | None = None
@@ -499,7 +501,8 @@ class MockVehicle:
     def _send_pose(self, msg_id: int) -> None:
         tb = self._boot_ms()
         if msg_id == mio.MSG_ID_ATTITUDE:
-            self._send(self.mav.attitude_encode(tb, 0.0, 0.0, self.yaw_rad, 0.0, 0.0, self.yaw_rate))
+            self._send(self.mav.attitude_encode(tb, 0.0, self.pitch_rad, self.yaw_rad, 0.0, 0.0,
+                                                self.yaw_rate))  # fmt: skip
         else:
             p, v = self.pos_ned, self.vel_ned
             self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))

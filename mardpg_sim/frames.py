@@ -32,6 +32,12 @@ def yaw_ned_to_heading(yaw_ned_rad: np.ndarray | float) -> np.ndarray:
     return wrap_angle(np.pi / 2 - np.asarray(yaw_ned_rad))
 
 
+def attitude_to_heading_climb(yaw_ned_rad: float, pitch_rad: float) -> tuple[float, float]:
+    """ATTITUDE yaw (NED, from north, CW) and pitch (FRD, nose up > 0) -> the simulator's heading ϑ
+    (from east, CCW) and climb φ (up > 0) of the airframe, i.e. of the rays fixed to it."""
+    return float(yaw_ned_to_heading(yaw_ned_rad)), float(pitch_rad)
+
+
 def velocity_ned(
     heading_rad: np.ndarray | float, climb_rad: np.ndarray | float, speed_m_s: float
 ) -> np.ndarray:

@@ -127,3 +127,93 @@ def test_hil_imports_neither_the_cli_nor_torch():
                        env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+# --------------------------------------------------------------------------- the runtime on a stepped clock
+class Vehicle:
+    """MAVLink messages from a PX4-like autopilot (sysid 1, component 1), packed as on the wire."""
+
+    def __init__(self):
+        from pymavlink.dialects.v20 import common as mavlink
+
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.quats = ray_quaternions_frd(DEFAULT_SPEC)
+
+    def _p(self, msg):
+        msg.pack(self.mav)
+        return msg
+
+    def frame(self, yaw=0.0, pitch=0.0, pos=(0.0, 0.0, -2.0), cm=1000):
+        m = self.mav
+        out = [self._p(m.heartbeat_encode(2, 12, 129, mio.PX4_OFFBOARD, 4, 3)),
+               self._p(m.attitude_encode(0, 0.0, pitch, yaw, 0.0, 0.0, 0.0)),
+               self._p(m.local_position_ned_encode(0, *pos, 0.0, 0.0, 0.0)),
+               self._p(m.home_position_encode(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0, 0, 0], 0, 0, 0, 0))]  # fmt: skip
+        for i in range(DEFAULT_SPEC.n_rays):
+            out.append(self._p(m.distance_sensor_encode(0, 20, 1000, cm, 0, i, 100, 255, 0.0, 0.0,
+                                                        list(self.quats[i]), 100)))  # fmt: skip
+        return out
+
+
+def test_runtime_observes_the_measured_attitude_and_holds_on_a_large_yaw_error(models, tmp_path):
+    """One Runtime class on a stepped clock, no subclass: the commanded heading and climb are the
+    ATTITUDE yaw/pitch plus one steering step, never the runtime's own integral; a vehicle that
+    lags its command by more than the ray spacing (30 deg) is held, and the reason counted."""
+    import math
+    import socket
+
+    from deploy.runtime import FlyConfig, Runtime
+    from hil.lockstep_runtime import SteppedClock
+    from mardpg_sim.frames import yaw_ned_to_heading
+    from mardpg_sim.spec import wrap_angle
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    clock = SteppedClock(0.0)
+    # goal due east, vehicle facing north: the goal seeker steers right at full rate
+    cfg = FlyConfig(connect=f"udpout:127.0.0.1:{port}", model=str(models["greedy"]),
+                    goal_ned_m=(0.0, 500.0, -2.0), start_alt_m=2.0, log_dir=str(tmp_path), log_stem="u")  # fmt: skip
+    rt = Runtime(cfg, clock=clock)
+    veh = Vehicle()
+    step = DEFAULT_SPEC.max_steer_rad
+    try:
+        t = 0.0
+        while rt.state is not State.POLICY and t < 5.0:
+            t = round(t + 0.1, 6)
+            clock.t_s = t
+            for m in veh.frame(yaw=0.0):
+                rt.handle(m, t)
+            rt.tick(t)
+        assert rt.state is State.POLICY and rt.altitude_m() == 2.0, rt.reason
+        yaw0 = 0.0
+        assert math.isclose(rt.heading, float(yaw_ned_to_heading(yaw0)) + rt._last_action[0] * step)
+        # the vehicle has not turned (yaw still 0) and pitches 0.2 rad up: the command is one
+        # step from the measured attitude, not two steps from the last command
+        for pitch in (0.2, -0.1):
+            t = round(t + 0.1, 6)
+            for m in veh.frame(yaw=yaw0, pitch=pitch):
+                rt.handle(m, t)
+            rt.tick(t)
+            a0, a1 = rt._last_action
+            assert rt.state is State.POLICY and abs(a0) > 0.5
+            assert math.isclose(rt.heading, float(wrap_angle(yaw_ned_to_heading(yaw0) + a0 * step)))
+            assert math.isclose(rt.climb, float(np.clip(pitch + a1 * step, -math.pi / 4, math.pi / 4)))
+        # a gust turns it 15 deg the wrong way: 45 deg behind its command -> hold, counted
+        t = round(t + 0.1, 6)
+        for m in veh.frame(yaw=math.radians(15.0) * np.sign(rt._last_action[0])):  # NED yaw: CW
+            rt.handle(m, t)
+        rt.tick(t)
+        assert rt.state is State.HOLD and rt.reason.startswith("yaw error") and "exceeds 30 deg" in rt.reason
+        assert rt.hold_reasons == {"yaw_error": 1}
+        t = round(t + 0.1, 6)
+        for m in veh.frame(yaw=0.0):
+            rt.handle(m, t)
+        rt.tick(t)
+        assert rt.state is State.POLICY  # resumed from the measured attitude
+    finally:
+        rt.close()
+    import json
+
+    summary = json.loads((tmp_path / "u.json").read_text())
+    assert summary["counts"]["hold_reasons"] == {"yaw_error": 1}
