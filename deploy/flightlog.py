@@ -12,7 +12,7 @@ import numpy as np
 
 CSV_COLUMNS = (
     "t_s", "state", "reason", "pos_n_m", "pos_e_m", "pos_d_m", "yaw_rad",
-    "range_min_m", "range_mean_m", "goal_dist_m", "heading_rad", "climb_rad",
+    "range_min_m", "range_mean_m", "goal_dist_m", "heading_rad", "climb_rad", "yaw_error_rad",
     "action_steer", "action_climb", "sp_vn_m_s", "sp_ve_m_s", "sp_vd_m_s", "sp_yaw_rad",
     "latency_us", "late_us",
 )  # fmt: skip

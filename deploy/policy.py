@@ -202,6 +202,26 @@ class OnnxPolicy:
             out[sel] = a
         return out
 
+    def step_one(self, obs: np.ndarray, agent_id: int) -> np.ndarray:
+        """One agent's decision, the onboard runtime's path: obs (1, obs_dim) -> action (2,) float32.
+
+        The same session call on the same inputs as ``step(obs, [agent_id])`` (the same result,
+        bit for bit), without the batching bookkeeping; carries that agent's h/c."""
+        o = np.ascontiguousarray(obs, dtype=np.float32).reshape(1, -1)
+        if o.shape[1] != self.spec.obs_dim:
+            raise ValueError(f"obs must have shape (1, {self.spec.obs_dim}), got {np.shape(obs)}")
+        i = int(agent_id)
+        if i >= self.n_agents:
+            self._grow(i + 1)
+        sess = self.sessions[i % self.n_files]
+        if not self.recurrent:
+            (a,) = sess.run(None, {"obs": o})
+            return a[0]
+        a, h2, c2 = sess.run(None, {"obs": o, "h": self._h[i : i + 1], "c": self._c[i : i + 1]})
+        self._h[i] = h2[0]
+        self._c[i] = c2[0]
+        return a[0]
+
     def _grow(self, n: int) -> None:
         h = np.zeros((n, self.hidden_size), np.float32)
         c = np.zeros((n, self.hidden_size), np.float32)

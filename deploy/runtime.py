@@ -460,7 +460,8 @@ class Runtime:
             if self.state is S.LINK_LOST or (self.state is S.HOLD and self._pose_stale(now)):
                 # inputs are not arriving: our setpoints may not be arriving either
                 self.link_suspect_t = now
-        self._log_row(now, late_s, wall_start)
+        # the latency ends with the setpoint out; the log row is bookkeeping after it
+        self._log_row(now, late_s, time.monotonic() - wall_start)
 
     def _left_offboard(self, now: float) -> None:
         """The autopilot is no longer armed in OFFBOARD/GUIDED: failsafe (re-engage) or pilot (stand by)."""
@@ -726,11 +727,13 @@ class Runtime:
         except ValueError as e:
             self._enter_fault(S.HOLD, f"observation refused: {e}", now)
             return
-        ids = np.array([self.cfg.uav_index])
         if getattr(self.policy, "needs_pose", False):  # memplan / the shield: deploy.planner
+            ids = np.array([self.cfg.uav_index])
             a = self.policy.step(obs, ids, pos_m=pos_sim, goal_m=self.goal_sim)[0]
+        elif hasattr(self.policy, "step_one"):
+            a = self.policy.step_one(obs, self.cfg.uav_index)
         else:
-            a = self.policy.step(obs, ids)[0]
+            a = self.policy.step(obs, np.array([self.cfg.uav_index]))[0]
         a = a.astype(np.float64)
         self._last_action = (float(a[0]), float(a[1]))
         if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
@@ -851,7 +854,7 @@ class Runtime:
             self.exit_code = 0
 
     # ------------------------------------------------------------------ log and exit
-    def _log_row(self, now: float, late_s: float, wall_start: float) -> None:
+    def _log_row(self, now: float, late_s: float, latency_s: float) -> None:
         s = self.sensors
         r = self.range_frame(now).range_m
         pos = s.pos_ned
@@ -866,7 +869,7 @@ class Runtime:
             "heading_rad": self.heading, "climb_rad": self.climb, "yaw_error_rad": self.yaw_error_rad,
             "action_steer": self._last_action[0], "action_climb": self._last_action[1],
             "sp_vn_m_s": self._sp[0], "sp_ve_m_s": self._sp[1], "sp_vd_m_s": self._sp[2], "sp_yaw_rad": self._sp[3],
-            "latency_us": (time.monotonic() - wall_start) * 1e6, "late_us": late_s * 1e6,
+            "latency_us": latency_s * 1e6, "late_us": late_s * 1e6,
         })  # fmt: skip
 
     def _policy_kind(self) -> str:

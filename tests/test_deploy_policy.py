@@ -116,3 +116,19 @@ def test_fly_bad_input_is_one_line(tmp_path):
                         "--goal", "1,2,-3", "--range-sigma", "0.5"], cwd=ROOT,
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 2 and "it needs --shield" in r.stderr
+
+
+def test_step_one_is_step_bit_for_bit():
+    """The runtime's one-agent path gives the batched step's actions and LSTM state exactly."""
+    from deploy.policy import OnnxPolicy
+
+    model = ROOT / "onnx_models" / "mardpg"
+    a, b = OnnxPolicy(model), OnnxPolicy(model)
+    a.reset_n(3)
+    b.reset_n(3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        obs = rng.uniform(-1, 1, (1, a.spec.obs_dim)).astype(np.float32)
+        for agent in (1, 2):
+            assert np.array_equal(a.step(obs, np.array([agent]))[0], b.step_one(obs, agent))
+    assert all(np.array_equal(x, y) for x, y in zip(a.state, b.state))
