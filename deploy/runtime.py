@@ -80,6 +80,9 @@ FENCE_BRAKE_M_S2 = 2.5
 # ArduPilot's per-port defaults (SRn_EXTRA1 / SRn_POSITION) and PX4's "Normal" MAVLink mode send
 # them slower than the 10 Hz the policy needs
 _POSE_STREAMS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
+# set-up states in which the runtime asks for HOME_POSITION until it has one (altitudes above home)
+_SETUP = frozenset({State.WAIT_LINK, State.PREFLIGHT, State.SET_MODE, State.ARMING, State.CLIMB,
+                    State.TAKEOFF})  # fmt: skip
 
 
 @dataclass
@@ -214,9 +217,11 @@ class Runtime:
         self.standby_until_handback = False  # STANDBY entered in OFFBOARD: wait for a mode change
         self.exit_hold_sent = False
         self.climb_xy: np.ndarray | None = None
-        # ATTITUDE, LOCAL_POSITION_NED (interval) and HOME_POSITION (once): (command, message id)
+        # ATTITUDE, LOCAL_POSITION_NED rates: (command, message id); then HOME_POSITION until it comes
         self.requests = [(mio.MAV_CMD_SET_MESSAGE_INTERVAL, m) for m in _POSE_STREAMS]
-        self.requests.append((mio.MAV_CMD_REQUEST_MESSAGE, mio.MSG_ID_HOME_POSITION))
+        # (time sent, commanded heading) of the last few setpoints: the yaw error compares ATTITUDE
+        # with the command the vehicle was executing when it sent it (a lost ATTITUDE is older)
+        self._cmd_hist: list[tuple[float, float]] = []
         # offboard-loss failsafe vs pilot: when the runtime last saw the link fail (stale pose,
         # LINK_LOST, a HEARTBEAT gap) and when a HEARTBEAT last confirmed armed + OFFBOARD/GUIDED
         self.link_suspect_t = -math.inf
@@ -392,6 +397,7 @@ class Runtime:
 
     def _reset_policy_state(self) -> None:
         self.policy.reset_n(self.cfg.uav_index + 1)
+        self._cmd_hist.clear()
         yaw = self.sensors.yaw_rad if math.isfinite(self.sensors.yaw_rad) else self.hold_yaw
         self.heading = float(yaw_ned_to_heading(yaw))
         self.climb = 0.0
@@ -488,13 +494,14 @@ class Runtime:
         One request of a kind in flight at a time: a COMMAND_ACK names the command, not the
         message. An autopilot that refuses (or never answers) is warned about and flown as it
         streams (without HOME_POSITION, altitudes are above the position at arming)."""
-        if not self.requests or self.commands.in_flight(self.requests[0][0]):
+        if self.requests:
+            if not self.commands.in_flight(self.requests[0][0]):
+                cmd, msg_id = self.requests.pop(0)
+                self.command(cmd, msg_id, round(self.period_s / 2 * 1e6), now=now)
             return
-        cmd, msg_id = self.requests.pop(0)
-        if cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
-            self.command(cmd, msg_id, round(self.period_s / 2 * 1e6), now=now)
-        else:
-            self.command(cmd, msg_id, now=now)
+        if not math.isfinite(self.sensors.home_t) and self.state in _SETUP:
+            # the ACK and the message travel apart: ask again (every 1 s) until HOME_POSITION arrives
+            self.command_every(mio.MAV_CMD_REQUEST_MESSAGE, mio.MSG_ID_HOME_POSITION, now=now)
 
     # ------------------------------------------------------------------ set-up states
     def _tick_wait_link(self, now: float) -> None:
@@ -712,7 +719,7 @@ class Runtime:
             return
         # the observation is the airframe's attitude, where the rays point; not what was commanded
         heading_m, climb_m = self.measured_heading_climb()
-        self.yaw_error_rad = float(wrap_angle(self.heading - heading_m))
+        self.yaw_error_rad = float(wrap_angle(self._commanded_at(s.att_t) - heading_m))
         if abs(self.yaw_error_rad) > self.yaw_error_max_rad:
             self.hold_reasons["yaw_error"] = self.hold_reasons.get("yaw_error", 0) + 1
             self._enter_fault(S.HOLD, f"yaw error {math.degrees(self.yaw_error_rad):.0f} deg "
@@ -754,7 +761,16 @@ class Runtime:
             self._fence_stop(breach, now)
             return
         self.send_velocity(vel, float(heading_to_yaw_ned(self.heading)), now)
+        self._cmd_hist.append((now, self.heading))
+        if len(self._cmd_hist) > 8:
+            del self._cmd_hist[0]
 
+    def _commanded_at(self, t: float) -> float:
+        """The heading commanded last before ``t`` (the last one if none is that old)."""
+        for ts, h in reversed(self._cmd_hist):
+            if ts < t:
+                return h
+        return self.heading
     def _fence_breach(self, pos_ned: np.ndarray, vel_ned: np.ndarray) -> str | None:
         """Why flying ``vel_ned`` from ``pos_ned`` would leave the fence (None: it stays inside).
 
