@@ -28,6 +28,7 @@ from .spec import (
     DEFAULT_SPEC,
     Spec,
     add_range_noise,
+    beam_directions,
     build_observation,
     ray_directions_world,
     step_kinematics,
@@ -173,9 +174,21 @@ class MultiUAVSim:
         k, r = dirs.shape[:2]
         origins = np.broadcast_to(self.pos[idx][:, None, :], dirs.shape).reshape(-1, 3)
         owner = np.broadcast_to(idx[:, None], (k, r)).reshape(-1)
-        ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(k, r)
+        if self.spec.ray_cone_half_angle_deg > 0.0:  # cone beams: nearest hit of each sub-ray bundle
+            ranges = self._cast_beams(dirs, idx)
+        else:
+            ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(k, r)
         self.ranges_m[idx] = ranges
         self.ray_dirs[idx] = dirs
+
+    def _cast_beams(self, dirs: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """(k, n_rays) beam readings: :func:`beam_directions` sub-rays, one batch, min per beam."""
+        sub = beam_directions(dirs, self.spec)  # (k, r, s, 3)
+        k, r, n_sub = sub.shape[:3]
+        origins = np.broadcast_to(self.pos[idx][:, None, None, :], sub.shape).reshape(-1, 3)
+        owner = np.broadcast_to(idx[:, None, None], (k, r, n_sub)).reshape(-1)
+        hits = self.world.cast_rays(origins, sub.reshape(-1, 3), owner)
+        return hits.reshape(k, r, n_sub).min(axis=-1)
 
     def _observe(self) -> np.ndarray:
         ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)

@@ -69,6 +69,10 @@ class Spec:
     """Goal distance normalisation, m."""
     goal_dist_clip: float = 3.0
     """Upper clip of the normalised goal distance."""
+    ray_cone_half_angle_deg: float = 0.0
+    """Half-angle of each rangefinder's beam, deg: a reading is the nearest hit inside the
+    cone (0 = a thin ray). The simulator casts :func:`beam_directions`; the point-cloud
+    source reduces by the same cone. Left out of the JSON (and hash) when 0."""
     version: int = SPEC_VERSION
 
     # derived, not serialised
@@ -79,6 +83,10 @@ class Spec:
         if self.range_max_m <= self.range_min_m:
             raise ValueError(
                 f"range_max_m={self.range_max_m} must exceed range_min_m={self.range_min_m}"
+            )
+        if not 0.0 <= self.ray_cone_half_angle_deg < 45.0:
+            raise ValueError(
+                f"ray_cone_half_angle_deg must be in [0, 45) deg, got {self.ray_cone_half_angle_deg}"
             )
 
     @property
@@ -102,6 +110,8 @@ class Spec:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         d["ray_yaw_deg"] = list(self.ray_yaw_deg)
         d["ray_pitch_deg"] = list(self.ray_pitch_deg)
+        if d["ray_cone_half_angle_deg"] == 0.0:  # thin rays: the spec (and its hash) as before cones
+            del d["ray_cone_half_angle_deg"]
         return d
 
     def to_json(self) -> str:
@@ -169,6 +179,32 @@ def ray_directions_world(heading_rad: np.ndarray, spec: Spec = DEFAULT_SPEC) -> 
     out[..., 1] = s * body[:, 0] + c * body[:, 1]
     out[..., 2] = body[:, 2]
     return out
+
+
+BEAM_RIM_RAYS = 8
+"""Sub-rays on a beam's rim (45° apart) around its centre ray: 1 + 8 per beam."""
+
+
+def beam_directions(dirs: np.ndarray, spec: Spec = DEFAULT_SPEC) -> np.ndarray:
+    """(..., 3) unit ray directions -> (..., n_sub, 3) sub-rays of each ray's cone beam.
+
+    With ``spec.ray_cone_half_angle_deg`` = 0 the bundle is the ray itself (n_sub 1);
+    otherwise the centre ray and :data:`BEAM_RIM_RAYS` rays on the cone's rim. A beam's
+    reading is the minimum over its sub-rays (the nearest hit).
+    """
+    d = np.asarray(dirs, dtype=np.float64)
+    a = math.radians(spec.ray_cone_half_angle_deg)
+    if a == 0.0:
+        return d[..., None, :]
+    # an orthonormal pair (e1, e2) perpendicular to each direction: e1 horizontal
+    e1 = np.stack([-d[..., 1], d[..., 0], np.zeros(d.shape[:-1])], axis=-1)
+    n1 = np.linalg.norm(e1, axis=-1, keepdims=True)
+    e1 = np.where(n1 > 1e-9, e1 / np.maximum(n1, 1e-12), np.array([0.0, 1.0, 0.0]))
+    e2 = np.cross(d, e1)
+    phi = np.arange(BEAM_RIM_RAYS) * (2 * np.pi / BEAM_RIM_RAYS)
+    rim = (math.cos(a) * d[..., None, :]
+           + math.sin(a) * (np.cos(phi)[:, None] * e1[..., None, :] + np.sin(phi)[:, None] * e2[..., None, :]))  # fmt: skip
+    return np.concatenate([d[..., None, :], rim], axis=-2)
 
 
 def validate_action(action: np.ndarray, name: str = "action") -> np.ndarray:

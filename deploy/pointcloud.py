@@ -1,0 +1,237 @@
+"""The ``pointcloud`` range source: a point cloud on the companion computer becomes the readings.
+
+Frame: points are in the vehicle's body frame FLU (x forward, y left, z up; ROS REP 103
+``base_link``), metres, relative to the vehicle's centre — the frame of the spec's rays
+(:func:`mardpg_sim.spec.ray_directions_body`). A sensor mounted elsewhere is transformed
+by its driver (a ROS 2 static transform) before it publishes.
+
+Reduction (:func:`cone_ranges`): reading k is the distance to the nearest return whose
+direction lies within the cone of ray k, half-angle ``spec.ray_cone_half_angle_deg``.
+No return inside the cone (or only returns at or beyond ``range_max_m``) reads
+``range_max_m``, the model's "nothing seen". Returns at or below ``range_min_m`` (a
+depth camera's 0 = no depth) are no returns. A thin ray (half-angle 0, the simulator's
+default) meets almost no point of a discrete cloud exactly, so the cone is never
+narrower than ``min_cone_deg`` (default :data:`MIN_CONE_DEG` = 1.5°). That tolerance
+must be at least half the cloud's angular spacing, or a ray can fall between two scan
+lines and read open space: 1.5° covers scanners with up to 3° between lines.
+
+Bad input is a hold with a counted reason, never a reading (:class:`PointCloudSource`):
+a non-finite point, a PointCloud2 whose x/y/z fields are missing or not FLOAT32/FLOAT64,
+a data buffer of the wrong size, fewer than ``min_points`` points, a stamp older than
+``max_age_s`` (or in the future by more), or no cloud at all.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+from deploy.rangesource import RangeFrame, hold_frame
+from mardpg_sim.spec import Spec, ray_directions_body
+
+MIN_CONE_DEG = 1.5
+"""Narrowest cone a point-cloud reading uses, deg (the thin ray's tolerance)."""
+
+# sensor_msgs/PointField datatypes (ROS 2 message definition)
+INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
+_NP_TYPES = {INT8: "i1", UINT8: "u1", INT16: "i2", UINT16: "u2", INT32: "i4", UINT32: "u4",
+             FLOAT32: "f4", FLOAT64: "f8"}  # fmt: skip
+_CHUNK = 1 << 15  # points per matrix product: bounds the (points, rays) temporaries
+
+
+class CloudError(ValueError):
+    """A point cloud that must not become readings; ``kind`` is its counted name."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(message)
+        self.kind = kind
+
+
+def cone_half_angle_rad(spec: Spec, min_cone_deg: float = MIN_CONE_DEG) -> float:
+    return math.radians(max(float(spec.ray_cone_half_angle_deg), float(min_cone_deg)))
+
+
+def cone_ranges(
+    points_flu: np.ndarray,
+    ray_dirs_flu: np.ndarray,
+    half_angle_rad: float,
+    range_min_m: float,
+    range_max_m: float,
+) -> np.ndarray:
+    """(n_rays,) nearest return inside each ray's cone, m; ``range_max_m`` where there is none.
+
+    points_flu (n, 3) finite, body FLU, m; ray_dirs_flu (n_rays, 3) unit vectors.
+    Batched: one (points, rays) cosine matrix per chunk of points, no per-point loop.
+    """
+    p = np.asarray(points_flu, dtype=np.float64).reshape(-1, 3)
+    d = np.asarray(ray_dirs_flu, dtype=np.float64)
+    out = np.full(d.shape[0], np.inf)
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
+    keep = (r > max(range_min_m, 1e-9)) & (r < range_max_m)
+    p, r = p[keep], r[keep]
+    cos_lim = math.cos(half_angle_rad)
+    for k in range(0, len(r), _CHUNK):
+        pk, rk = p[k : k + _CHUNK], r[k : k + _CHUNK]
+        cos = (pk @ d.T) / rk[:, None]  # (m, n_rays)
+        dist = np.where(cos >= cos_lim, rk[:, None], np.inf)
+        np.minimum(out, dist.min(axis=0), out=out)
+    out[~np.isfinite(out)] = range_max_m
+    return out
+
+
+def pointcloud2_xyz(msg) -> np.ndarray:
+    """(n, 3) float64 x, y, z of a ``sensor_msgs/PointCloud2`` (any object with its fields).
+
+    Reads ``fields`` (name, offset, datatype, count), ``point_step``, ``row_step``,
+    ``height``, ``width``, ``is_bigendian`` and ``data``; raises :class:`CloudError`
+    ('field_layout') when x, y, z are missing, not one FLOAT32/FLOAT64 each, or do not fit
+    the point, or the data buffer is not ``row_step * height`` bytes.
+    """
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in ("x", "y", "z") if n not in fields]
+    if missing:
+        names = [f.name for f in msg.fields]
+        raise CloudError("field_layout", f"PointCloud2 has no field {', '.join(missing)} "
+                         f"(fields {names}); expected FLOAT32 or FLOAT64 x, y, z")  # fmt: skip
+    step, w, h = int(msg.point_step), int(msg.width), int(msg.height)
+    order = ">" if msg.is_bigendian else "<"
+    fmts, offs = [], []
+    for n in ("x", "y", "z"):
+        f = fields[n]
+        if int(f.datatype) not in (FLOAT32, FLOAT64) or int(f.count) != 1:
+            raise CloudError("field_layout", f"PointCloud2 field {n} has datatype {int(f.datatype)} "
+                             f"count {int(f.count)}; expected FLOAT32 (7) or FLOAT64 (8), count 1")  # fmt: skip
+        size = 4 if int(f.datatype) == FLOAT32 else 8
+        if int(f.offset) + size > step:
+            raise CloudError("field_layout", f"PointCloud2 field {n} at offset {int(f.offset)} "
+                             f"does not fit point_step {step}")  # fmt: skip
+        fmts.append(order + _NP_TYPES[int(f.datatype)])
+        offs.append(int(f.offset))
+    data = bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview)) else msg.data
+    row = int(msg.row_step)
+    if row < w * step or len(data) != row * h:
+        raise CloudError("field_layout", f"PointCloud2 data is {len(data)} bytes; expected "
+                         f"row_step {row} x height {h} with row_step >= width {w} x point_step {step}")  # fmt: skip
+    if w * h == 0:
+        return np.zeros((0, 3))
+    dt = np.dtype({"names": ["x", "y", "z"], "formats": fmts, "offsets": offs, "itemsize": step})
+    buf = np.frombuffer(data, dtype=np.uint8).reshape(h, row)[:, : w * step]
+    pts = np.ascontiguousarray(buf).view(dt).reshape(-1)
+    return np.stack([pts["x"], pts["y"], pts["z"]], axis=-1).astype(np.float64)
+
+
+def stamp_seconds(msg) -> float:
+    """``header.stamp`` (builtin_interfaces/Time) in s."""
+    st = msg.header.stamp
+    return float(st.sec) + float(st.nanosec) * 1e-9
+
+
+class PointCloudSource:
+    """Range source fed with point clouds (:meth:`push_cloud` / :meth:`push_points`).
+
+    ``clock`` returns the current time in the stamps' timebase (ROS time: the system
+    clock, ``time.time``; lock-step HIL: the simulator's clock). A frame whose stamp is
+    more than ``max_age_s`` old when the runtime asks for it is a hold.
+    """
+
+    def __init__(
+        self,
+        spec: Spec,
+        max_age_s: float,
+        clock: Callable[[], float] = time.time,
+        min_points: int = 1,
+        min_cone_deg: float = MIN_CONE_DEG,
+        frame_id: str | None = None,
+    ):
+        if not (math.isfinite(max_age_s) and max_age_s > 0):
+            raise ValueError(f"max_age_s must be a positive time in s, got {max_age_s}")
+        if min_points < 1:
+            raise ValueError(f"min_points must be >= 1, got {min_points}")
+        self.spec = spec
+        self.max_age_s = float(max_age_s)
+        self.clock = clock
+        self.min_points = int(min_points)
+        self.half_angle_rad = cone_half_angle_rad(spec, min_cone_deg)
+        self.frame_id = frame_id
+        self.dirs = ray_directions_body(spec)
+        self.hold_counts: Counter = Counter()
+        self.clouds = 0
+        self.no_returns = 0  # readings with no return inside the cone (range_max_m)
+        self._ready = False
+        self._frame = hold_frame(spec, "no point cloud received yet", "no_cloud")
+
+    # ------------------------------------------------------------------ input
+    def push_cloud(self, msg) -> RangeFrame:
+        """A ``sensor_msgs/PointCloud2`` (the IDL type of :mod:`deploy.dds`, or alike)."""
+        try:
+            stamp = stamp_seconds(msg)
+            if self.frame_id is not None and msg.header.frame_id != self.frame_id:
+                raise CloudError("frame_id", f"PointCloud2 frame_id {msg.header.frame_id!r}; "
+                                 f"expected {self.frame_id!r}")  # fmt: skip
+            pts = pointcloud2_xyz(msg)
+        except CloudError as e:
+            return self._reject(e)
+        return self.push_points(pts, stamp)
+
+    def push_points(self, points_flu: np.ndarray, stamp_s: float) -> RangeFrame:
+        """(n, 3) points in body FLU, m, taken at ``stamp_s`` (the ``clock``'s timebase)."""
+        self.clouds += 1
+        p = np.asarray(points_flu, dtype=np.float64)
+        try:
+            if p.ndim != 2 or p.shape[1] != 3:
+                raise CloudError("shape", f"point cloud must have shape (n, 3), got {p.shape}")
+            if not math.isfinite(stamp_s):
+                raise CloudError("stamp", f"point cloud stamp {stamp_s} is not finite")
+            bad = ~np.isfinite(p).all(axis=1)
+            if bad.any():
+                raise CloudError("nonfinite_points", f"point cloud has {int(bad.sum())} non-finite "
+                                 f"points of {len(p)}")  # fmt: skip
+            if len(p) < self.min_points:
+                raise CloudError("too_few_points", f"point cloud has {len(p)} points; "
+                                 f"at least {self.min_points} expected")  # fmt: skip
+        except CloudError as e:
+            return self._reject(e, stamp_s)
+        sp = self.spec
+        r = cone_ranges(p, self.dirs, self.half_angle_rad, sp.range_min_m, sp.range_max_m)
+        self.no_returns += int(np.count_nonzero(r >= sp.range_max_m))
+        self._frame = RangeFrame(r, float(stamp_s), True, "")
+        self._ready = True
+        return self._frame
+
+    def _reject(self, e: CloudError, stamp_s: float = math.nan) -> RangeFrame:
+        self._frame = hold_frame(self.spec, str(e), e.kind, stamp_s)
+        return self._frame
+
+    # ------------------------------------------------------------------ RangeSource
+    def poll(self) -> None:
+        """Take what the transport received (none here: clouds are pushed)."""
+
+    def latest(self, now_s: float) -> RangeFrame:
+        self.poll()
+        f = self._frame
+        if f.ok:
+            age = self.clock() - f.stamp_s
+            if age > self.max_age_s or age < -self.max_age_s:
+                f = hold_frame(self.spec, f"point cloud stamp {age:+.2f} s old; at most "
+                               f"{self.max_age_s:.2f} s expected (stale)", "stale", f.stamp_s)  # fmt: skip
+        if not f.ok:
+            self.hold_counts[f.kind] += 1
+        return f
+
+    @property
+    def ready(self) -> bool:
+        return self._ready
+
+    @property
+    def setup_error(self) -> str | None:
+        return None
+
+    def missing(self) -> str:
+        return f"point cloud ({self._frame.reason})" if not self._ready else ""
+
+    def close(self) -> None:
+        pass
