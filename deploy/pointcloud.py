@@ -167,6 +167,7 @@ class PointCloudSource:
     # ------------------------------------------------------------------ input
     def push_cloud(self, msg) -> RangeFrame:
         """A ``sensor_msgs/PointCloud2`` (the IDL type of :mod:`deploy.dds`, or alike)."""
+        stamp = math.nan
         try:
             stamp = stamp_seconds(msg)
             if self.frame_id is not None and msg.header.frame_id != self.frame_id:
@@ -174,7 +175,7 @@ class PointCloudSource:
                                  f"expected {self.frame_id!r}")  # fmt: skip
             pts = pointcloud2_xyz(msg)
         except CloudError as e:
-            return self._reject(e)
+            return self._reject(e, stamp)
         return self.push_points(pts, stamp)
 
     def push_points(self, points_flu: np.ndarray, stamp_s: float) -> RangeFrame:
