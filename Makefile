@@ -14,7 +14,7 @@ $(BIN)/python:
 # torch first, pinned: on these machines that takes the CPU wheel; unpinned it pulls a CUDA build.
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e ".[sim,train,orca,plot,distributed,dev]"
+	$(BIN)/pip install -q -e ".[sim,train,orca,plot,distributed,ros2,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)

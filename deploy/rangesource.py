@@ -144,3 +144,26 @@ class SourcedSensorState(SensorState):
     @ignored_ids.setter
     def ignored_ids(self, value) -> None:
         pass
+
+
+SOURCES = ("mavlink", "pointcloud")
+
+
+def make_sensor_state(cfg, spec: Spec, max_age_s: float) -> SensorState:
+    """The runtime's :class:`SensorState` with its ranges from the source ``cfg.sensors`` names.
+
+    ``cfg`` is a :class:`deploy.runtime.FlyConfig` (``sensors``, ``sensor_connect``,
+    ``cloud_topic``, ``cloud_min_points``)."""
+    kind = getattr(cfg, "sensors", "mavlink")
+    if kind == "mavlink":
+        from deploy.distance_sensors import MavlinkRangeSource
+
+        src = MavlinkRangeSource(spec, max_age_s, connect=getattr(cfg, "sensor_connect", None))
+    elif kind == "pointcloud":
+        from deploy.dds import DdsPointCloudSource
+
+        src = DdsPointCloudSource(spec, max_age_s, topic=getattr(cfg, "cloud_topic", "points"),
+                                  min_points=getattr(cfg, "cloud_min_points", 1))  # fmt: skip
+    else:
+        raise ValueError(f"--sensors must be one of {', '.join(SOURCES)}, got {kind!r}")
+    return SourcedSensorState(spec, src)

@@ -41,7 +41,7 @@ from deploy import mavlink_io as mio
 from deploy.flightlog import FlightLog
 from deploy.planner import load_runtime_policy, parse_geofence
 from deploy.policy import OnnxPolicy
-from deploy.sensors import SensorState
+from deploy.rangesource import make_sensor_state
 from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
 from mardpg_sim.spec import build_observation, wrap_angle
 
@@ -86,6 +86,10 @@ class FlyConfig:
     shield: bool = False  # fly the ONNX model under memplan's safety shield (deploy.planner)
     geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m) for memplan / the shield
     range_sigma_m: float = 0.0  # the rangefinders' noise sigma, m, for memplan / the shield
+    sensors: str = "mavlink"  # range source: mavlink | pointcloud (deploy.rangesource)
+    sensor_connect: str | None = None  # mavlink: a second link carrying DISTANCE_SENSOR
+    cloud_topic: str = "points"  # pointcloud: ROS 2 PointCloud2 topic
+    cloud_min_points: int = 1  # pointcloud: fewer points in a cloud = hold
     extra: dict = field(default_factory=dict)
 
 
@@ -115,7 +119,7 @@ class Runtime:
             cfg.start_alt_m if cfg.start_alt_m is not None else max(-float(self.goal_ned[2]), 1.0)
         )
         self.goal_sim = ned_to_sim(self.goal_ned)[None, :]
-        self.sensors = SensorState(self.spec)
+        self.sensors = make_sensor_state(cfg, self.spec, self.max_age_s)
         self.conn = mio.connect(
             cfg.connect,
             source_system=cfg.target_sysid,
@@ -399,7 +403,7 @@ class Runtime:
                 return
             self.set_state(
                 "PREFLIGHT",
-                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.spec.n_rays} rangefinders match spec {self.spec.hash()}",
+                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.cfg.sensors} ranges fill the {self.spec.n_rays} rays of spec {self.spec.hash()}",
                 now,
             )
             self.hold_yaw = s.yaw_rad
@@ -412,8 +416,7 @@ class Runtime:
             if now - s.lpos_t > self.max_age_s:
                 missing.append("LOCAL_POSITION_NED")
             if not s.layout_complete:
-                ids = np.nonzero(~s.layout_checked)[0].tolist()
-                missing.append(f"DISTANCE_SENSOR ids {ids[:8]}{'…' if len(ids) > 8 else ''}")
+                missing.append(s.missing_ranges())
             self.fail(
                 f"no {', '.join(missing)} from system {self.cfg.target_sysid} within {self.cfg.setup_timeout_s:.0f} s",
                 now,
@@ -695,6 +698,8 @@ class Runtime:
             self.counts["shield_vetoes"] = int(self.policy.vetoes)
             self.counts["shield_decisions"] = int(self.policy.decisions)
         self.counts["no_return_readings"] = int(self.sensors.no_returns)
+        self.counts["range_holds"] = dict(self.sensors.source.hold_counts)
+        self.sensors.source.close()
         summary = {
             "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
             "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,

@@ -57,6 +57,17 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--setup-timeout", type=float, default=30.0,
                    help="give up when HEARTBEAT, pose and all rangefinders are not seen within this many s")  # fmt: skip
+    g = p.add_argument_group("range source (docs/DEPLOY.md, Sensor sources)")
+    g.add_argument("--sensors", choices=("mavlink", "pointcloud"), default="mavlink",
+                   help="where the rays' readings come from: DISTANCE_SENSOR mapped onto the rays by "
+                        "direction, or a ROS 2 PointCloud2 topic over DDS (needs the ros2 extra)")  # fmt: skip
+    g.add_argument("--sensor-connect", default=None, metavar="URL",
+                   help="mavlink: a second pymavlink link that carries DISTANCE_SENSOR (a rangefinder "
+                        "array on its own port), besides the autopilot link")  # fmt: skip
+    g.add_argument("--cloud-topic", default="points",
+                   help="pointcloud: the ROS 2 topic (DDS topic rt/<name>), points in body FLU (base_link)")  # fmt: skip
+    g.add_argument("--cloud-min-points", type=int, default=1,
+                   help="pointcloud: a cloud with fewer points is a hold")  # fmt: skip
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
 
 
@@ -102,6 +113,19 @@ def setup_from_args(args: argparse.Namespace):
     if sigma > 0.0 and not getattr(args, "shield", False):
         raise ValueError("--range-sigma tells the shield the sensor noise: it needs --shield")
     check_model_args(args.model, getattr(args, "shield", False))
+    sensors = getattr(args, "sensors", "mavlink")
+    if sensors != "mavlink" and getattr(args, "sensor_connect", None):
+        raise ValueError("--sensor-connect is a second DISTANCE_SENSOR link: it needs --sensors mavlink")
+    if getattr(args, "cloud_min_points", 1) < 1:
+        raise ValueError(f"--cloud-min-points must be >= 1, got {args.cloud_min_points}")
+    if sensors == "pointcloud":
+        import importlib.util
+
+        if importlib.util.find_spec("cyclonedds") is None:
+            raise ValueError("--sensors pointcloud reads ROS 2 topics over DDS: pip install 'mardpg-nav[ros2]'")
+        from deploy.dds import ros2_topic
+
+        ros2_topic(args.cloud_topic)  # a clear error for a bad topic name
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
     signal.signal(
@@ -127,6 +151,10 @@ def setup_from_args(args: argparse.Namespace):
         shield=bool(getattr(args, "shield", False)),
         geofence=getattr(args, "geofence", None),
         range_sigma_m=sigma,
+        sensors=sensors,
+        sensor_connect=getattr(args, "sensor_connect", None),
+        cloud_topic=getattr(args, "cloud_topic", "points"),
+        cloud_min_points=getattr(args, "cloud_min_points", 1),
     )
 
 
