@@ -46,6 +46,23 @@ from mardpg_sim.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ne
 from mardpg_sim.metrics import EpisodeRecord
 
 
+def cloud_grid(spec, step_deg: float) -> np.ndarray:
+    """(g, 3) body-FLU unit directions of a yaw x pitch grid, ``step_deg`` apart, that spans the
+    spec's ray fan plus its cone (at least the point-cloud tolerance) and one step."""
+    from deploy.pointcloud import MIN_CONE_DEG
+
+    if not 0.1 <= step_deg <= 10.0:
+        raise ValueError(f"cloud grid spacing must be in [0.1, 10] deg, got {step_deg}")
+    margin = max(spec.ray_cone_half_angle_deg, MIN_CONE_DEG) + step_deg
+    ymax = max(abs(y) for y in spec.ray_yaw_deg) + margin
+    pmax = min(max(abs(p) for p in spec.ray_pitch_deg) + margin, 89.0)
+    yaw = np.arange(-math.floor(ymax / step_deg), math.floor(ymax / step_deg) + 1) * step_deg
+    pitch = np.arange(-math.floor(pmax / step_deg), math.floor(pmax / step_deg) + 1) * step_deg
+    p, y = np.deg2rad(pitch)[:, None], np.deg2rad(yaw)[None, :]
+    d = np.stack(np.broadcast_arrays(np.cos(p) * np.cos(y), np.cos(p) * np.sin(y), np.sin(p)), -1)
+    return d.reshape(-1, 3)
+
+
 class HilSim(MultiUAVSim):
     """MultiUAVSim whose UAVs are moved from outside (by the vehicles) through
     :meth:`MultiUAVSim.advance`, not by actions."""
@@ -71,6 +88,11 @@ class BridgeConfig:
     """Episode-clock s allowed for take-off/mode/arming before the episode starts anyway."""
     tau_s: float = 0.05
     """Real-time mode: velocity lag of the mock vehicles, s."""
+    sensors: str = "mavlink"
+    """Range source the runtimes fly: ``mavlink`` (DISTANCE_SENSOR) or ``pointcloud`` (the bridge
+    also publishes each UAV's ray grid as a ROS 2 PointCloud2 over DDS, :meth:`Bridge.cloud_topic`)."""
+    cloud_grid_deg: float = 2.0
+    """Point-cloud mode: angular spacing of the ray grid, deg (yaw and pitch)."""
 
 
 class Endpoint:
@@ -164,6 +186,43 @@ class Bridge:
         self.vclock = 0.0
         self.endpoints: list[Endpoint] = []
         self.alive_check = None  # callable(i) -> bool: is runtime i's process still running
+        self.cloud_pubs: list = []
+        self.cloud_grid_body = cloud_grid(self.spec, cfg.cloud_grid_deg) if cfg.sensors == "pointcloud" else None
+
+    def cloud_topic(self, i: int) -> str:
+        """ROS 2 topic of UAV ``i``'s point cloud (the base port keeps concurrent bridges apart)."""
+        return f"hil{self.cfg.base_port}/uav{i}/points"
+
+    @property
+    def cloud_points_per_uav(self) -> int:
+        return 0 if self.cloud_grid_body is None else len(self.cloud_grid_body)
+
+    def _publish_clouds(self, stamp_s: float) -> None:
+        """Every UAV's ray grid in one batched cast; hits at their range, no hit at range_max_m (body FLU)."""
+        if self.cloud_grid_body is None:
+            return
+        from deploy.dds import PointCloud2Publisher, make_pointcloud2
+
+        sim, grid = self.sim, self.cloud_grid_body
+        n, g = sim.n_uavs, len(grid)
+        while len(self.cloud_pubs) < n:
+            self.cloud_pubs.append(PointCloud2Publisher(self.cloud_topic(len(self.cloud_pubs))))
+        h = sim.heading
+        c, s_ = np.cos(h)[:, None], np.sin(h)[:, None]
+        dirs = np.empty((n, g, 3))
+        dirs[..., 0] = c * grid[:, 0] - s_ * grid[:, 1]
+        dirs[..., 1] = s_ * grid[:, 0] + c * grid[:, 1]
+        dirs[..., 2] = grid[:, 2]
+        origins = np.broadcast_to(sim.pos[:, None, :], dirs.shape).reshape(-1, 3)
+        owner = np.repeat(np.arange(n), g)
+        ranges = sim.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(n, g)
+        for i in range(n):
+            self.cloud_pubs[i].publish(make_pointcloud2(grid * ranges[i][:, None], stamp_s))
+
+    def _clouds_matched(self) -> bool:
+        return self.cloud_grid_body is None or (
+            len(self.cloud_pubs) == self.sim.n_uavs and all(p.matched() > 0 for p in self.cloud_pubs)
+        )
 
     def clock(self) -> float:
         return self.vclock if self.cfg.lockstep else time.monotonic()
@@ -241,6 +300,7 @@ class Bridge:
             self.vclock = now
             self._set_now(now)
             self._flush(now)
+            self._publish_clouds(now)  # point-cloud mode: the tick's clouds before its beacon
             if k > 0:
                 for ep in self.endpoints:
                     ep.veh.publish(now + 1e-6)  # HEARTBEAT, SYS_STATUS when due (1 Hz)
@@ -280,6 +340,7 @@ class Bridge:
         t_end = time.monotonic() + self.cfg.startup_timeout_s
         resend = False
         while True:
+            self._publish_clouds(0.0)
             for ep in self.endpoints:
                 if ep.acked_ms < 0:
                     ep.veh.publish(0.0, force=resend)
@@ -290,7 +351,7 @@ class Bridge:
             while time.monotonic() < t_next:
                 mio.wait_readable([ep.conn for ep in self.endpoints], 0.05)
                 self._drain()
-                if all(ep.acked_ms >= 0 for ep in self.endpoints):
+                if all(ep.acked_ms >= 0 for ep in self.endpoints) and self._clouds_matched():
                     return
             for ep in self.endpoints:
                 if ep.acked_ms < 0 and self.alive_check is not None and not self.alive_check(ep.i):
@@ -366,6 +427,7 @@ class Bridge:
                 break
             for ep in self.endpoints:
                 ep.veh.publish(now)
+            self._publish_clouds(time.time())  # ROS time: the system clock
             self._flush(now)
             deadline += period
             if time.monotonic() > deadline:

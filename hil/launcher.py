@@ -65,6 +65,10 @@ class HilConfig:
     runtime_log_level: str = "WARNING"
     shield: bool = False
     """Fly the ONNX model under memplan's safety shield (``mardpg fly --shield``)."""
+    sensors: str = "mavlink"
+    """Range source of the runtimes (``mardpg fly --sensors``): mavlink | pointcloud."""
+    cloud_grid_deg: float = 2.0
+    """pointcloud: the bridge's ray-grid spacing, deg."""
 
     @property
     def is_planner(self) -> bool:
@@ -85,6 +89,10 @@ class HilConfig:
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
         if not (math.isfinite(self.noise) and self.noise >= 0.0):
             raise ValueError(f"--noise must be a sigma >= 0 in m, got {self.noise}")
+        if self.sensors not in ("mavlink", "pointcloud"):
+            raise ValueError(f"--sensors must be mavlink or pointcloud, got {self.sensors!r}")
+        if not 0.1 <= self.cloud_grid_deg <= 10.0:
+            raise ValueError(f"--cloud-grid must be in [0.1, 10] deg, got {self.cloud_grid_deg}")
         if not (math.isfinite(self.offboard_timeout_s) and self.offboard_timeout_s > 0):
             raise ValueError(f"--offboard-timeout must be > 0 s, got {self.offboard_timeout_s}")
         from deploy.planner import check_model_args
@@ -151,7 +159,8 @@ class RuntimeGroup:
 
 
 def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, stem: str,
-                  log_dir: Path, geofence_ned: np.ndarray | None = None) -> list[str]:  # fmt: skip
+                  log_dir: Path, geofence_ned: np.ndarray | None = None,
+                  cloud: tuple[str, int] | None = None) -> list[str]:  # fmt: skip
     port = cfg.base_port + i
     common = [
         "--connect", f"udpin:0.0.0.0:{port}", "--model", str(cfg.model),
@@ -165,6 +174,8 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
         common += ["--shield", "--range-sigma", repr(float(cfg.noise))]  # the bridge's noise
     if geofence_ned is not None:  # the world box, for memplan / the shield
         common.append("--geofence=" + ",".join(repr(float(x)) for x in np.ravel(geofence_ned)))
+    if cloud is not None:  # the bridge's PointCloud2 topic and its points per cloud
+        common += ["--sensors", "pointcloud", "--cloud-topic", cloud[0], "--cloud-min-points", str(cloud[1])]
     if cfg.realtime:
         return [sys.executable, "-m", "mardpg_nav.cli", "fly", *common]
     return [sys.executable, "-m", "hil.lockstep_runtime", *common]
@@ -263,7 +274,8 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     bcfg = BridgeConfig(sim=sim_cfg, lockstep=not cfg.realtime, base_port=cfg.base_port,
                         sensor_hz=cfg.sensor_hz, autopilot=cfg.autopilot,
                         offboard_timeout_s=cfg.offboard_timeout_s, faults=cfg.faults,
-                        fault_seed=cfg.fault_seed)  # fmt: skip
+                        fault_seed=cfg.fault_seed, sensors=cfg.sensors,
+                        cloud_grid_deg=cfg.cloud_grid_deg)  # fmt: skip
     log_root = Path(cfg.log_dir)
     flight_dir = log_root / "flight_logs"
     old_term = _install_signal_handlers()
@@ -284,8 +296,11 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
                 fence = sim_to_ned(np.asarray(bridge.sim.world.bounds_m, dtype=np.float64))
             stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]
             for i in range(cfg.uavs):
+                cloud = None
+                if cfg.sensors == "pointcloud":
+                    cloud = (bridge.cloud_topic(i), bridge.cloud_points_per_uav)
                 argv = _runtime_argv(
-                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir, fence
+                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir, fence, cloud
                 )
                 group.start(argv, flight_dir / f"{stems[i]}.stderr")
             bridge.alive_check = group.alive

@@ -39,6 +39,7 @@ class LockstepRuntime(Runtime):
         self.state_t = 0.0
         self.next_hb_t = 0.0
         self.idle_timeout_s = idle_timeout_s
+        self.cloud_wait_s = 1.0  # wall s to wait for a tick's point cloud (DDS) after its beacon
         self._tick_wall = time.monotonic()
         row = self.flog.row
 
@@ -47,6 +48,11 @@ class LockstepRuntime(Runtime):
             row(values)
 
         self.flog.row = _row
+        src = getattr(self.sensors, "source", None)
+        # a point cloud stamped on the simulator's clock: wait for the tick's cloud, age it in virtual time
+        self.cloud_source = src if hasattr(src, "wait_for") else None
+        if self.cloud_source is not None:
+            self.cloud_source.clock = lambda: self.vnow
 
     def _msg_now(self, msg) -> float:
         if msg.get_type() in _STAMPED:
@@ -68,6 +74,8 @@ class LockstepRuntime(Runtime):
                         t_ms = int(msg.time_boot_ms)
                         self.vnow = t_ms / 1000.0
                         self._tick_wall = time.monotonic()
+                        if self.cloud_source is not None:
+                            self.cloud_source.wait_for(self.vnow, self.cloud_wait_s)
                         self.tick(self.vnow, 0.0)
                         self.mav.system_time_send(0, t_ms)
                     else:

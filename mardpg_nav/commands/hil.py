@@ -64,6 +64,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--base-port", type=int, default=14540, help="UDP port of UAV 0; UAV i uses base + i"
     )
     p.add_argument("--max-steps", type=int, default=400, help="time limit, decision steps")
+    p.add_argument("--sensors", choices=("mavlink", "pointcloud"), default="mavlink",
+                   help="range source the runtimes fly (`mardpg fly --sensors`): the mock's DISTANCE_SENSOR, "
+                        "or a ray grid cast in PyBullet, published as ROS 2 PointCloud2 over DDS (ros2 extra)")  # fmt: skip
+    p.add_argument("--cloud-grid", type=float, default=2.0, metavar="DEG",
+                   help="--sensors pointcloud: angular spacing of the bridge's ray grid, deg")  # fmt: skip
     p.add_argument(
         "--log-dir", default="hil_logs", help="folder for flight logs and runtime stderr"
     )
@@ -104,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
                     sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
                     fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
                     offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
-                    shield=args.shield, noise=args.noise)  # fmt: skip
+                    shield=args.shield, noise=args.noise, sensors=args.sensors,
+                    cloud_grid_deg=args.cloud_grid)  # fmt: skip
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(
