@@ -128,7 +128,7 @@ class DdsPointCloudSource(PointCloudSource):
         self.topic = ros2_topic(topic)
         self.received = 0
 
-    def poll(self) -> None:
+    def poll(self, now_s: float | None = None) -> None:
         samples = self.reader.take(N=SENSOR_DATA_DEPTH)
         valid = [s for s in samples if s is not None and hasattr(s, "header")]
         if valid:

@@ -208,11 +208,11 @@ class PointCloudSource:
         return self._frame
 
     # ------------------------------------------------------------------ RangeSource
-    def poll(self) -> None:
+    def poll(self, now_s: float | None = None) -> None:
         """Take what the transport received (none here: clouds are pushed)."""
 
     def latest(self, now_s: float) -> RangeFrame:
-        self.poll()
+        self.poll(now_s)
         f = self._frame
         if f.ok:
             age = self.clock() - f.stamp_s

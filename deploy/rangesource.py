@@ -58,6 +58,10 @@ class RangeSource(Protocol):
 
     def latest(self, now_s: float) -> RangeFrame: ...
 
+    def poll(self, now_s: float) -> None:
+        """Take what the transport has received (called whenever the runtime drains its link)."""
+        ...
+
     @property
     def ready(self) -> bool:
         """The source can fly: a first sound frame (point cloud) or a covered fan (mavlink)."""
@@ -96,6 +100,10 @@ class SourcedSensorState(SensorState):
         fn = getattr(self.source, "on_distance_sensor", None)
         if fn is not None:
             fn(m, now)
+
+    def poll(self, now: float) -> None:
+        """Drain the source's own transport (a second MAVLink link, the DDS reader)."""
+        self.source.poll(now)
 
     def _poll(self, now: float) -> RangeFrame:
         self.frame = self.source.latest(now)

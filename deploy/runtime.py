@@ -215,6 +215,7 @@ class Runtime:
         """Dispatch every message already received."""
         for msg in mio.drain(self.conn):
             self.handle(msg, now)
+        self.sensors.poll(now)  # the range source's own transport (DDS, a second link)
 
     # ------------------------------------------------------------------ outbound
     def _t(self, now: float) -> float:
