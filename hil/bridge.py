@@ -91,8 +91,9 @@ class BridgeConfig:
     sensors: str = "mavlink"
     """Range source the runtimes fly: ``mavlink`` (DISTANCE_SENSOR) or ``pointcloud`` (the bridge
     also publishes each UAV's ray grid as a ROS 2 PointCloud2 over DDS, :meth:`Bridge.cloud_topic`)."""
-    cloud_grid_deg: float = 2.0
-    """Point-cloud mode: angular spacing of the ray grid, deg (yaw and pitch)."""
+    cloud_grid_deg: float = 2.5
+    """Point-cloud mode: angular spacing of the ray grid, deg (yaw and pitch). 2.5° puts a grid
+    point on every ray of the default spec (yaw 30° and pitch 22.5° apart)."""
 
 
 class Endpoint:

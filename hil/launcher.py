@@ -67,7 +67,7 @@ class HilConfig:
     """Fly the ONNX model under memplan's safety shield (``mardpg fly --shield``)."""
     sensors: str = "mavlink"
     """Range source of the runtimes (``mardpg fly --sensors``): mavlink | pointcloud."""
-    cloud_grid_deg: float = 2.0
+    cloud_grid_deg: float = 2.5
     """pointcloud: the bridge's ray-grid spacing, deg."""
 
     @property

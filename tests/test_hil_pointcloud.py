@@ -32,12 +32,15 @@ def goal_seeker(tmp_path_factory) -> str:
 
 
 def test_cloud_grid_spans_the_fan_and_its_cone():
-    g = cloud_grid(DEFAULT_SPEC, 2.0)
+    g = cloud_grid(DEFAULT_SPEC, 2.5)
     assert np.allclose(np.linalg.norm(g, axis=1), 1.0)
-    # every thin ray has a grid point within the point-cloud tolerance (1.5 deg)
+    # 2.5 deg (the default) puts a grid point on every ray of the default spec
     cos = ray_directions_body(DEFAULT_SPEC) @ g.T
-    assert np.degrees(np.arccos(np.clip(cos.max(axis=1), -1, 1))).max() <= 1.5
-    wide = cloud_grid(Spec(ray_cone_half_angle_deg=10.0), 2.0)
+    assert np.allclose(cos.max(axis=1), 1.0) and len(g) == 51 * 39
+    # 2 deg: the +-22.5 and +-45 deg rows lie 0.5 and 1 deg from the nearest grid points (tolerance 1.5)
+    cos2 = ray_directions_body(DEFAULT_SPEC) @ cloud_grid(DEFAULT_SPEC, 2.0).T
+    assert np.degrees(np.arccos(np.clip(cos2.max(axis=1), -1, 1))).max() == pytest.approx(1.0, abs=1e-6)
+    wide = cloud_grid(Spec(ray_cone_half_angle_deg=10.0), 2.5)
     assert len(wide) > len(g)
     with pytest.raises(ValueError, match="cloud grid spacing"):
         cloud_grid(DEFAULT_SPEC, 0.0)

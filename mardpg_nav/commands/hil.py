@@ -67,7 +67,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", choices=("mavlink", "pointcloud"), default="mavlink",
                    help="range source the runtimes fly (`mardpg fly --sensors`): the mock's DISTANCE_SENSOR, "
                         "or a ray grid cast in PyBullet, published as ROS 2 PointCloud2 over DDS (ros2 extra)")  # fmt: skip
-    p.add_argument("--cloud-grid", type=float, default=2.0, metavar="DEG",
+    p.add_argument("--cloud-grid", type=float, default=2.5, metavar="DEG",
                    help="--sensors pointcloud: angular spacing of the bridge's ray grid, deg")  # fmt: skip
     p.add_argument(
         "--log-dir", default="hil_logs", help="folder for flight logs and runtime stderr"
