@@ -110,6 +110,14 @@ class PointCloud2Publisher(_Endpoint):
     def publish(self, msg) -> None:
         self.writer.write(msg)
 
+    def close(self) -> None:
+        """Delete the DDS entities now (deleting a participant blocks for a moment: do it here,
+        not whenever the garbage collector gets to it)."""
+        import gc
+
+        self.writer = self.topic = self.participant = None
+        gc.collect()
+
     def matched(self) -> int:
         """Subscriptions discovered so far."""
         return len(self.writer.get_matched_subscriptions())
@@ -150,5 +158,7 @@ class DdsPointCloudSource(PointCloudSource):
         return (f"PointCloud2 on {self.topic} ({self._frame.reason})" if not self.ready else "")
 
     def close(self) -> None:
-        self.reader = None
-        self.endpoint = None
+        import gc
+
+        self.reader = self.endpoint = None
+        gc.collect()

@@ -83,6 +83,8 @@ class MavlinkRangeSource:
         self.reading_m = np.zeros(0)
         self.read_t = np.zeros(0)
         self.bad: list[tuple[str, str] | None] = []
+        self._uncovered = np.arange(n)  # rays no sensor covers
+        self._unread = 0  # covering sensors without a reading yet
         self.ignored: dict[str, str] = {}  # label -> why
         self._layout_errors: list[str] = []
         self.first_t = math.inf
@@ -97,8 +99,10 @@ class MavlinkRangeSource:
 
     # ------------------------------------------------------------------ input
     def on_distance_sensor(self, m, now: float, link: int = MAIN) -> None:
-        self.now = max(self.now, now)
-        key = (link, m.get_srcSystem(), m.get_srcComponent(), int(m.id))
+        if now > self.now:
+            self.now = now
+        h = m._header
+        key = (link, h.srcSystem, h.srcComponent, m.id)
         row = self.keys.get(key)
         if row is None:
             if self._label(key) in self.ignored:
@@ -154,6 +158,8 @@ class MavlinkRangeSource:
         self.reading_m = np.append(self.reading_m, np.nan)
         self.read_t = np.append(self.read_t, -np.inf)
         self.bad.append(None)
+        self._uncovered = np.flatnonzero(~self.cover.any(axis=0))
+        self._unread += 1
         return row
 
     def _reading(self, row: int, m, now: float) -> None:
@@ -172,6 +178,8 @@ class MavlinkRangeSource:
             bad = ("below_min", f"{label} reading {cm} cm is below its minimum {dmin} cm")
         self.bad[row] = bad
         self.reading_m[row] = r
+        if self.read_t[row] == -np.inf:
+            self._unread -= 1
         self.read_t[row] = now
 
     def poll(self, now: float) -> None:
@@ -185,11 +193,11 @@ class MavlinkRangeSource:
     # ------------------------------------------------------------------ coverage
     def uncovered(self) -> np.ndarray:
         """Indices of the rays no sensor covers (yet)."""
-        return np.flatnonzero(~self.cover.any(axis=0)) if len(self.labels) else np.arange(self.spec.n_rays)
+        return self._uncovered
 
     @property
     def ready(self) -> bool:
-        return self.uncovered().size == 0 and np.isfinite(self.read_t).all()
+        return self._uncovered.size == 0 and self._unread == 0
 
     @property
     def setup_error(self) -> str | None:
@@ -239,9 +247,9 @@ class MavlinkRangeSource:
         if ages[worst] > self.max_age_s:
             return hold_frame(self.spec, f"{self.labels[worst]} stale ({min(float(ages[worst]), 999.0):.2f} s "
                               f"> {self.max_age_s:.2f} s)", "stale")  # fmt: skip
-        for b in self.bad:
-            if b is not None:
-                return hold_frame(self.spec, b[1], b[0])
+        if any(self.bad):
+            b = next(b for b in self.bad if b is not None)
+            return hold_frame(self.spec, b[1], b[0])
         ranges = np.where(self.cover, self.reading_m[:, None], np.inf).min(axis=0)
         return RangeFrame(ranges, float(self.read_t.min()), True, "")
 

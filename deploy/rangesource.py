@@ -95,11 +95,9 @@ class SourcedSensorState(SensorState):
         super().__init__(spec)
         self.source = source
         self.frame = hold_frame(spec, "no range frame yet", "none")
-
-    def on_distance_sensor(self, m, now: float) -> None:
-        fn = getattr(self.source, "on_distance_sensor", None)
-        if fn is not None:
-            fn(m, now)
+        fn = getattr(source, "on_distance_sensor", None)
+        # the runtime's dispatcher binds this attribute: hand it the source's method itself
+        self.on_distance_sensor = fn if fn is not None else (lambda m, now: None)
 
     def poll(self, now: float) -> None:
         """Drain the source's own transport (a second MAVLink link, the DDS reader)."""

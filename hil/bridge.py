@@ -469,4 +469,7 @@ class Bridge:
 
     def close(self) -> None:
         self.close_links()
+        for pub in self.cloud_pubs:
+            pub.close()
+        self.cloud_pubs = []
         self.sim.close()

@@ -98,3 +98,4 @@ def test_cloud_from_another_process_becomes_25_readings(tmp_path):
     src.max_age_s = 0.05
     f = src.latest(time.monotonic())
     assert not f.ok and f.kind == "stale" and src.hold_counts["stale"] == 1
+    src.close()

@@ -108,6 +108,8 @@ def test_flies_from_a_ros2_point_cloud(models, tmp_path):
             assert wait_until(lambda: first_flying_after(mock, t1), 3.0), fly.output[-2000:]
         finally:
             stop.set()
+            th.join()
+            pub.close()
             fly.stop()
     assert "state POLICY -> HOLD: point cloud stamp" in fly.output and "(stale)" in fly.output
     s = fly.summary()
