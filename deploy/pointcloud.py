@@ -2,8 +2,11 @@
 
 Frame: points are in the vehicle's body frame FLU (x forward, y left, z up; ROS REP 103
 ``base_link``), metres, relative to the vehicle's centre — the frame of the spec's rays
-(:func:`mardpg_sim.spec.ray_directions_body`). A sensor mounted elsewhere is transformed
-by its driver (a ROS 2 static transform) before it publishes.
+(:func:`mardpg_sim.spec.ray_directions_body`) — or, with ``frame='optical'``, in a
+forward-facing camera's optical frame (z forward, x right, y down), as depth-camera drivers
+publish. A sensor mounted elsewhere is transformed by its driver (a ROS 2 static
+transform) before it publishes. A depth image becomes points by its pinhole intrinsics
+(:func:`depth_image_points`, :meth:`PointCloudSource.push_depth`).
 
 Reduction (:func:`cone_ranges`): reading k is the distance to the nearest return whose
 direction lies within the cone of ray k, half-angle ``spec.ray_cone_half_angle_deg``.
@@ -41,6 +44,29 @@ INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
 _NP_TYPES = {INT8: "i1", UINT8: "u1", INT16: "i2", UINT16: "u2", INT32: "i4", UINT32: "u4",
              FLOAT32: "f4", FLOAT64: "f8"}  # fmt: skip
 _CHUNK = 1 << 15  # points per matrix product: bounds the (points, rays) temporaries
+
+
+FRAMES = ("flu", "optical")
+"""Point frames the source takes: body FLU (REP 103 ``base_link``) or a camera's optical frame
+(``*_optical_frame``: z forward, x right, y down), mounted facing forward at the vehicle's centre."""
+
+
+def optical_to_flu(points: np.ndarray) -> np.ndarray:
+    """(n, 3) camera optical frame (z forward, x right, y down) -> body FLU."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.stack([p[..., 2], -p[..., 0], -p[..., 1]], axis=-1)
+
+
+def depth_image_points(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """(h, w) depth image, m along the optical axis (0 = no depth) -> (h·w, 3) optical-frame points.
+
+    The pinhole model of ``sensor_msgs/CameraInfo`` (K = [fx 0 cx; 0 fy cy; 0 0 1]); a pixel
+    with depth 0 becomes the origin, which the reduction takes as no return."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"depth image must have shape (h, w), got {d.shape}")
+    v, u = np.indices(d.shape, dtype=np.float64)
+    return np.stack([(u - cx) / fx * d, (v - cy) / fy * d, d], axis=-1).reshape(-1, 3)
 
 
 class CloudError(ValueError):
@@ -146,6 +172,7 @@ class PointCloudSource:
         min_points: int = 1,
         min_cone_deg: float = MIN_CONE_DEG,
         frame_id: str | None = None,
+        frame: str = "flu",
     ):
         if not (math.isfinite(max_age_s) and max_age_s > 0):
             raise ValueError(f"max_age_s must be a positive time in s, got {max_age_s}")
@@ -157,6 +184,9 @@ class PointCloudSource:
         self.min_points = int(min_points)
         self.half_angle_rad = cone_half_angle_rad(spec, min_cone_deg)
         self.frame_id = frame_id
+        if frame not in FRAMES:
+            raise ValueError(f"point frame must be one of {', '.join(FRAMES)}, got {frame!r}")
+        self.frame = frame
         self.dirs = ray_directions_body(spec)
         self.hold_counts: Counter = Counter()
         self.clouds = 0
@@ -196,12 +226,23 @@ class PointCloudSource:
                                  f"at least {self.min_points} expected")  # fmt: skip
         except CloudError as e:
             return self._reject(e, stamp_s)
+        if self.frame == "optical":
+            p = optical_to_flu(p)
         sp = self.spec
         r = cone_ranges(p, self.dirs, self.half_angle_rad, sp.range_min_m, sp.range_max_m)
         self.no_returns += int(np.count_nonzero(r >= sp.range_max_m))
         self._frame = RangeFrame(r, float(stamp_s), True, "")
         self._ready = True
         return self._frame
+
+    def push_depth(self, depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                   stamp_s: float) -> RangeFrame:  # fmt: skip
+        """A forward-facing depth camera's image (m, 0 = no depth) with its pinhole intrinsics.
+
+        Needs ``frame='optical'`` (the image's own frame)."""
+        if self.frame != "optical":
+            raise ValueError("a depth image is in the camera's optical frame: build the source with frame='optical'")
+        return self.push_points(depth_image_points(depth_m, fx, fy, cx, cy), stamp_s)
 
     def _reject(self, e: CloudError, stamp_s: float = math.nan) -> RangeFrame:
         self._frame = hold_frame(self.spec, str(e), e.kind, stamp_s)

@@ -169,7 +169,8 @@ def make_sensor_state(cfg, spec: Spec, max_age_s: float) -> SensorState:
         from deploy.dds import DdsPointCloudSource
 
         src = DdsPointCloudSource(spec, max_age_s, topic=getattr(cfg, "cloud_topic", "points"),
-                                  min_points=getattr(cfg, "cloud_min_points", 1))  # fmt: skip
+                                  min_points=getattr(cfg, "cloud_min_points", 1),
+                                  frame=getattr(cfg, "cloud_frame", "flu"))  # fmt: skip
     else:
         raise ValueError(f"--sensors must be one of {', '.join(SOURCES)}, got {kind!r}")
     return SourcedSensorState(spec, src)

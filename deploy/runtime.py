@@ -90,6 +90,7 @@ class FlyConfig:
     sensor_connect: str | None = None  # mavlink: a second link carrying DISTANCE_SENSOR
     cloud_topic: str = "points"  # pointcloud: ROS 2 PointCloud2 topic
     cloud_min_points: int = 1  # pointcloud: fewer points in a cloud = hold
+    cloud_frame: str = "flu"  # pointcloud: flu (base_link) | optical (a forward camera's optical frame)
     extra: dict = field(default_factory=dict)
 
 

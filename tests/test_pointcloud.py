@@ -146,3 +146,25 @@ def test_cone_spec_hash_unchanged_at_zero():
     assert Spec.from_json(c.to_json()) == c and c.hash() != DEFAULT_SPEC.hash()
     with pytest.raises(ValueError, match="ray_cone_half_angle_deg"):
         Spec(ray_cone_half_angle_deg=-1.0)
+
+
+def test_depth_image_of_a_wall_in_the_optical_frame():
+    # a 160 x 120 depth camera (90 deg horizontal field of view) 3 m from a wall across its axis;
+    # the top third sees nothing (depth 0 = no depth): above 14 deg up
+    w, h, f = 160, 120, 80.0
+    depth = np.full((h, w), 3.0)
+    depth[:40] = 0.0
+    t = [0.0]
+    src = PointCloudSource(SPEC, max_age_s=0.3, clock=lambda: t[0], frame="optical")
+    fr = src.push_depth(depth, f, f, w / 2 - 0.5, h / 2 - 0.5, 0.0)
+    assert fr.ok
+    # inside the camera's view the reading is the wall along the ray: 3 / cos(angle to the axis)
+    k_ahead = 12
+    assert fr.ranges_m[k_ahead] == pytest.approx(3.0, abs=0.01)
+    d = DIRS[13]  # 30 deg left, level: x = 3 m, y = tan(30) * 3
+    assert fr.ranges_m[13] == pytest.approx(3.0 / d[0], rel=0.02)
+    assert fr.ranges_m[0] == SPEC.range_max_m  # 60 deg right, 45 down: outside the camera's view
+    assert fr.ranges_m[17] == SPEC.range_max_m  # 22.5 deg up: in view, but in the rows without depth
+    assert fr.ranges_m[7] == pytest.approx(3.0 / DIRS[7][0], rel=0.02)  # 22.5 deg down: the wall
+    with pytest.raises(ValueError, match="optical"):
+        PointCloudSource(SPEC, max_age_s=0.3).push_depth(depth, f, f, 80, 60, 0.0)

@@ -68,6 +68,9 @@ def configure(p: argparse.ArgumentParser) -> None:
                    help="pointcloud: the ROS 2 topic (DDS topic rt/<name>), points in body FLU (base_link)")  # fmt: skip
     g.add_argument("--cloud-min-points", type=int, default=1,
                    help="pointcloud: a cloud with fewer points is a hold")  # fmt: skip
+    g.add_argument("--cloud-frame", choices=("flu", "optical"), default="flu",
+                   help="pointcloud: the points' frame: body FLU (base_link), or a forward-facing "
+                        "camera's optical frame (z forward, x right, y down)")  # fmt: skip
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
 
 
@@ -155,6 +158,7 @@ def setup_from_args(args: argparse.Namespace):
         sensor_connect=getattr(args, "sensor_connect", None),
         cloud_topic=getattr(args, "cloud_topic", "points"),
         cloud_min_points=getattr(args, "cloud_min_points", 1),
+        cloud_frame=getattr(args, "cloud_frame", "flu"),
     )
 
 
