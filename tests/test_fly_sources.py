@@ -116,3 +116,24 @@ def test_flies_from_a_ros2_point_cloud(models, tmp_path):
     assert "pointcloud ranges fill the 25 rays" in s["transitions"][0]["reason"]
     assert s["counts"]["range_holds"]["stale"] >= 1
     assert s["counts"]["no_return_readings"] >= 25 * 10  # open space: every ray at the maximum range
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--sensors", "pointcloud", "--sensor-connect", "udpin:0.0.0.0:14660"], "--sensor-connect is a second"),
+        (["--cloud-min-points", "0"], "--cloud-min-points must be >= 1"),
+        (["--sensors", "pointcloud", "--cloud-topic", "/"], "ROS 2 topic name must be non-empty"),
+    ],
+)
+def test_bad_source_arguments_one_line(tmp_path, extra, message):
+    import argparse
+
+    from mardpg_nav.commands import fly
+
+    p = argparse.ArgumentParser()
+    fly.configure(p)
+    args = p.parse_args(["--model", "memplan", "--goal", "1,2,-3", "--geofence=-50,-50,-30,50,50,0",
+                         *extra])  # fmt: skip
+    with pytest.raises(ValueError, match=message):
+        fly.setup_from_args(args)
