@@ -87,9 +87,18 @@ def make_pointcloud2(points_xyz: np.ndarray, stamp_s: float, frame_id: str = "ba
     )  # fmt: skip
 
 
+def ros_domain_id() -> int:
+    """``ROS_DOMAIN_ID`` (ROS 2's DDS domain, default 0)."""
+    text = os.environ.get("ROS_DOMAIN_ID", "0") or "0"
+    if not text.isdigit() or int(text) > 232:
+        raise ValueError(f"ROS_DOMAIN_ID must be an integer in 0..232, got {text!r}")
+    return int(text)
+
+
 class _Endpoint:
-    def __init__(self, topic: str, domain_id: int = 0):
+    def __init__(self, topic: str, domain_id: int | None = None):
         loopback_config()
+        domain_id = ros_domain_id() if domain_id is None else domain_id
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.topic import Topic
 
@@ -101,7 +110,7 @@ class _Endpoint:
 class PointCloud2Publisher(_Endpoint):
     """Publishes PointCloud2 on ``rt/<topic>`` (what a ROS 2 driver does; HIL and tests use it)."""
 
-    def __init__(self, topic: str, domain_id: int = 0):
+    def __init__(self, topic: str, domain_id: int | None = None):
         super().__init__(topic, domain_id)
         from cyclonedds.pub import DataWriter
 
@@ -127,7 +136,7 @@ class DdsPointCloudSource(PointCloudSource):
     """:class:`PointCloudSource` fed from a ROS 2 PointCloud2 topic: each ``latest`` takes
     every sample received since the last and reduces the newest."""
 
-    def __init__(self, spec, max_age_s: float, topic: str = "points", domain_id: int = 0, **kw):
+    def __init__(self, spec, max_age_s: float, topic: str = "points", domain_id: int | None = None, **kw):
         super().__init__(spec, max_age_s, **kw)
         from cyclonedds.sub import DataReader
 
