@@ -91,20 +91,21 @@ def cone_ranges(
     """(n_rays,) nearest return inside each ray's cone, m; ``range_max_m`` where there is none.
 
     points_flu (n, 3) finite, body FLU, m; ray_dirs_flu (n_rays, 3) unit vectors.
-    Batched: one (points, rays) cosine matrix per chunk of points, no per-point loop.
+    Batched: one float32 (points, rays) dot-product matrix per chunk of points, compared with
+    cos(half-angle) · range (no division), then a scatter-min of the pairs inside a cone.
     """
     p = np.asarray(points_flu, dtype=np.float64).reshape(-1, 3)
-    d = np.asarray(ray_dirs_flu, dtype=np.float64)
-    out = np.full(d.shape[0], np.inf)
+    d32 = np.asarray(ray_dirs_flu, dtype=np.float64).T.astype(np.float32)
+    out = np.full(d32.shape[1], np.inf)
     r = np.sqrt(np.einsum("ij,ij->i", p, p))
     keep = (r > max(range_min_m, 1e-9)) & (r < range_max_m)
     p, r = p[keep], r[keep]
     cos_lim = math.cos(half_angle_rad)
     for k in range(0, len(r), _CHUNK):
         pk, rk = p[k : k + _CHUNK], r[k : k + _CHUNK]
-        cos = (pk @ d.T) / rk[:, None]  # (m, n_rays)
-        dist = np.where(cos >= cos_lim, rk[:, None], np.inf)
-        np.minimum(out, dist.min(axis=0), out=out)
+        inside = (pk.astype(np.float32) @ d32) >= (cos_lim * rk).astype(np.float32)[:, None]
+        i, j = np.nonzero(inside)
+        np.minimum.at(out, j, rk[i])
     out[~np.isfinite(out)] = range_max_m
     return out
 

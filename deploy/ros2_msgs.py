@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import cyclonedds.idl.annotations as annotate
 from cyclonedds.idl import IdlStruct
+from cyclonedds.idl._machinery import PlainCdrV2SequenceOfPrimitiveMachine
 from cyclonedds.idl.types import int32, sequence, uint8, uint32
 
 
@@ -49,3 +50,32 @@ class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
     row_step: uint32 = 0
     data: sequence[uint8] = field(default_factory=bytes)
     is_dense: bool = False
+
+
+class _RawUint8Sequence(PlainCdrV2SequenceOfPrimitiveMachine):
+    """``sequence<uint8>`` written and read as one ``bytes`` block: the same bytes on the wire and
+    the same type information, without a Python int per byte (a 2 000-point cloud is 24 kB)."""
+
+    def __init__(self):
+        super().__init__(uint8)
+
+    def serialize(self, buffer, value, *args, **kwargs):
+        buffer.align(4)
+        buffer.write("I", 4, len(value))
+        if len(value):
+            buffer.write_bytes(value if isinstance(value, bytes) else bytes(value))
+
+    def deserialize(self, buffer, *args, **kwargs):
+        buffer.align(4)
+        n = buffer.read("I", 4)
+        return buffer.read_bytes(n) if n else b""
+
+
+def _raw_bytes_field(cls, name: str) -> None:
+    idl = cls.__idl__
+    idl.populate()
+    for machine in (idl.v1_machine, idl.v2_machine):
+        machine.members_machines[name] = _RawUint8Sequence()
+
+
+_raw_bytes_field(PointCloud2, "data")
