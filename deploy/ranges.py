@@ -34,11 +34,22 @@ log and a short key that is counted). A source is anything with this shape:
     block and should cost microseconds: it runs in every control period.
 ``stats() -> dict[str, int]``
     Counters for the flight log summary (merged into its ``counts``).
+``close() -> None`` (optional)
+    Release the source's own transport; the runtime calls it when it closes.
 
 All times are the runtime's clock (``now_s`` as passed in: monotonic in flight, the
-simulator's in lock-step). :class:`DistanceSensorSource` is the source for DISTANCE_SENSOR
-messages on the autopilot link, one per ray (ids ``0..n_rays-1``, orientation 100 with the
-ray's quaternion).
+simulator's in lock-step). The sources (``mardpg fly --sensors``, :func:`make_range_source`):
+
+* ``mavlink`` (:class:`deploy.distance_sensors.MavlinkRangeSource`, the default):
+  DISTANCE_SENSOR from any component of the vehicle or from a second link, the
+  MAV_SENSOR_ORIENTATION enum or a custom quaternion, mapped onto the rays by direction;
+  a set that leaves rays uncovered is refused in one line naming them;
+* ``pointcloud`` (:class:`deploy.dds.DdsPointCloudSource`): a ROS 2 ``sensor_msgs/PointCloud2``
+  over DDS, each reading the nearest return inside its ray's cone (:mod:`deploy.pointcloud`).
+
+:class:`DistanceSensorSource` is the strict one-message-per-ray source (ids ``0..n_rays-1``,
+orientation 100 with the ray's own quaternion, anything else refused); pass it as
+``Runtime(..., ranges=DistanceSensorSource(spec))`` to fly only that layout.
 """
 
 from __future__ import annotations
@@ -58,7 +69,8 @@ _LAYOUT_TOL_RAD = math.radians(1.0)
 UINT16_MAX = 65535
 
 HOLD_KEYS = ("stale", "unknown", "invalid", "below_min", "non_finite", "out_of_range", "layout",
-             "too_few_points", "missing")  # fmt: skip
+             "too_few_points", "missing", "not_ready", "no_cloud", "nonfinite_points", "field_layout",
+             "frame_id", "shape", "stamp")  # fmt: skip
 """The counted reasons a frame is not valid (``counts["range_holds"][key]`` in the flight log)."""
 
 
@@ -70,6 +82,8 @@ class RangeFrame:
     valid: bool
     reason: str = ""
     key: str = ""
+    stamp_s: float = -math.inf
+    """When the readings were taken, in the source's timebase (-inf: unknown or never)."""
 
     @property
     def stale(self) -> bool:
@@ -218,3 +232,32 @@ class DistanceSensorSource:
                 f"the model's spec [{self.min_cm}, {self.max_cm}] cm"
             )
         return None
+
+
+SOURCES = ("mavlink", "pointcloud")
+"""``mardpg fly --sensors`` choices."""
+
+
+def make_range_source(cfg, spec: Spec) -> RangeSource:
+    """The range source ``cfg.sensors`` names (``cfg``: a :class:`deploy.runtime.FlyConfig`).
+
+    ``mavlink``: :class:`deploy.distance_sensors.MavlinkRangeSource` on the autopilot link
+    and ``cfg.sensor_connect`` if set; ``pointcloud``: :class:`deploy.dds.DdsPointCloudSource`
+    on ``cfg.cloud_topic`` (needs the ``ros2`` extra)."""
+    kind = getattr(cfg, "sensors", "mavlink")
+    if kind == "mavlink":
+        from deploy.distance_sensors import MavlinkRangeSource
+
+        return MavlinkRangeSource(spec, connect=getattr(cfg, "sensor_connect", None))
+    if kind == "pointcloud":
+        from deploy.dds import DdsPointCloudSource
+
+        return DdsPointCloudSource(spec, topic=getattr(cfg, "cloud_topic", "points"),
+                                   min_points=getattr(cfg, "cloud_min_points", 1),
+                                   frame=getattr(cfg, "cloud_frame", "flu"))  # fmt: skip
+    raise ValueError(f"--sensors must be one of {', '.join(SOURCES)}, got {kind!r}")
+
+
+def hold_frame(spec: Spec, reason: str, key: str, stamp_s: float = -math.inf) -> RangeFrame:
+    """A frame that must not be fed: NaN readings, ``reason`` and its counted ``key``."""
+    return RangeFrame(np.full(spec.n_rays, np.nan), False, reason, key, stamp_s)

@@ -54,7 +54,7 @@ from deploy.commands import CommandSender
 from deploy.flightlog import FlightLog
 from deploy.planner import load_runtime_policy, parse_geofence
 from deploy.policy import OnnxPolicy
-from deploy.ranges import RangeFrame, RangeSource
+from deploy.ranges import RangeFrame, RangeSource, make_range_source
 from deploy.sensors import SensorState
 from deploy.states import FLYING, TERMINAL, State, StateMachine
 from mardpg_sim.frames import (
@@ -117,6 +117,11 @@ class FlyConfig:
     # hold when the commanded heading and ATTITUDE yaw differ by more than this, rad; None: the
     # spacing of the spec's ray columns (30 deg; see Runtime.yaw_error_max_rad)
     yaw_error_max_rad: float | None = None
+    sensors: str = "mavlink"  # range source: mavlink | pointcloud (deploy.ranges.make_range_source)
+    sensor_connect: str | None = None  # mavlink: a second link carrying DISTANCE_SENSOR
+    cloud_topic: str = "points"  # pointcloud: ROS 2 PointCloud2 topic
+    cloud_min_points: int = 1  # pointcloud: fewer points in a cloud = hold
+    cloud_frame: str = "flu"  # pointcloud: flu (base_link) | optical (a forward camera's optical frame)
     extra: dict = field(default_factory=dict)
 
 
@@ -166,6 +171,8 @@ class Runtime:
         if not (math.isfinite(self.yaw_error_max_rad) and self.yaw_error_max_rad > 0):
             raise ValueError(f"yaw_error_max_rad must be > 0 rad, got {self.yaw_error_max_rad}")
         self.fence = parse_geofence(cfg.geofence)  # (lo, hi) in the sim frame, or None
+        if ranges is None:
+            ranges = make_range_source(cfg, self.spec)
         self.sensors = SensorState(self.spec, ranges)
         self.ranges = self.sensors.ranges
         if self.ranges.n_rays != self.spec.n_rays:
@@ -534,7 +541,7 @@ class Runtime:
                 return
             self.set_state(
                 S.PREFLIGHT,
-                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.spec.n_rays} rangefinders match spec {self.spec.hash()}",
+                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.cfg.sensors} ranges fill the {self.spec.n_rays} rays of spec {self.spec.hash()}",
                 now,
             )
             self.hold_yaw = s.yaw_rad
@@ -922,6 +929,9 @@ class Runtime:
             "model_metadata": {k: v for k, v in self.policy.metadata.items() if k != "train_config"},
         }  # fmt: skip
         self.flog.close(summary)
+        close = getattr(self.ranges, "close", None)
+        if close is not None:
+            close()  # the source's own transport (a second link, the DDS reader)
         try:
             self.conn.close()
         except OSError:

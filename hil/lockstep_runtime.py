@@ -14,7 +14,10 @@ world advances only when every runtime has answered:
   SYSTEM_TIME of the same ``time_boot_ms``: "tick done". MAVLink over UDP on one host keeps
   order, so the setpoints of the tick reach the bridge before the answer.
 
-Sensor messages are stamped with their own ``time_boot_ms``. The flight log's
+Sensor messages are stamped with their own ``time_boot_ms``. A point-cloud range source
+(``--sensors pointcloud``: the bridge publishes each tick's cloud over DDS before its beacon,
+stamped in virtual time) ages its clouds on the :class:`SteppedClock` and, on each beacon,
+waits up to ``cloud_wait_s`` wall-clock s for the tick's cloud. The flight log's
 ``latency_us`` is the wall time of the tick. Same arguments as ``mardpg fly``.
 Run as ``python -m hil.lockstep_runtime --connect … --model … --goal …``.
 """
@@ -44,7 +47,8 @@ class SteppedClock:
         return self.t_s
 
 
-def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0) -> int:
+def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0,
+                 cloud_wait_s: float = 1.0) -> int:  # fmt: skip
     """Tick ``rt`` once per clock beacon from its vehicle until it is done or the bridge is silent.
 
     ``rt`` must have been built with ``clock`` (its start time is the clock's). The runtime
@@ -52,6 +56,10 @@ def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0)
     ``idle_timeout_s`` wall-clock s without traffic.
     """
     last_rx = time.monotonic()
+    # a point cloud stamped on the simulator's clock: wait for the tick's cloud, age it in virtual time
+    cloud = rt.ranges if hasattr(rt.ranges, "wait_for") else None
+    if cloud is not None:
+        cloud.clock = clock
     try:
         while rt.exit_code is None:
             mio.wait_readable([rt.conn], 0.5)
@@ -62,6 +70,8 @@ def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0)
                     t_ms = int(msg.time_boot_ms)
                     clock.t_s = t_ms / 1000.0
                     wall = time.monotonic()
+                    if cloud is not None:
+                        cloud.wait_for(clock.t_s, cloud_wait_s)
                     rt.ranges.poll(clock.t_s)
                     rt.tick(clock.t_s, 0.0, wall_start=wall)
                     rt.mav.system_time_send(0, t_ms)

@@ -120,6 +120,28 @@ def test_distance_sensor_source_frames_and_counted_reasons():
     assert "sensor layout mismatch" in src.refusal() and src.read(1.3, 0.3).key == "layout"
 
 
+def test_one_range_seam_every_source_and_the_default():
+    from types import SimpleNamespace as NS
+
+    from deploy.distance_sensors import MavlinkRangeSource
+    from deploy.pointcloud import PointCloudSource
+    from deploy.ranges import make_range_source
+
+    src = make_range_source(NS(sensors="mavlink"), DEFAULT_SPEC)  # FlyConfig's default
+    assert type(src) is MavlinkRangeSource and isinstance(src, RangeSource)
+    assert set(src.handlers()) == {"DISTANCE_SENSOR"} and src.missing().startswith("DISTANCE_SENSOR for rays")
+    t = [0.0]
+    cloud = PointCloudSource(DEFAULT_SPEC, clock=lambda: t[0])
+    assert isinstance(cloud, RangeSource) and cloud.handlers() == {} and cloud.refusal() is None
+    for f in (src.read(0.0, 0.3), cloud.read(0.0, 0.3), cloud.push_points(np.full((1, 3), np.nan), 0.0)):
+        assert not f.valid and f.key in HOLD_KEYS and np.isnan(f.range_m).all()
+    assert cloud.push_points(np.array([[4.0, 0.0, 0.0]]), 0.0).valid and cloud.missing() is None
+    t[0] = 0.5
+    assert cloud.read(0.5, 0.3).key == "stale"
+    with pytest.raises(ValueError, match="--sensors must be one of mavlink, pointcloud, got 'lidar'"):
+        make_range_source(NS(sensors="lidar"), DEFAULT_SPEC)
+
+
 def test_hil_imports_neither_the_cli_nor_torch():
     code = ("import sys, hil.lockstep_runtime, hil.launcher, hil.bridge, hil.mock_autopilot; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & {'mardpg_nav', 'torch', 'mardpg_train'}))")  # fmt: skip
