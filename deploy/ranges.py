@@ -71,7 +71,7 @@ UINT16_MAX = 65535
 HOLD_KEYS = ("stale", "unknown", "invalid", "below_min", "non_finite", "out_of_range", "layout",
              "too_few_points", "missing", "not_ready", "no_cloud", "nonfinite_points", "field_layout",
              "frame_id", "shape", "stamp")  # fmt: skip
-"""The counted reasons a frame is not valid (``counts["range_holds"][key]`` in the flight log)."""
+"""The counted reasons a frame is not valid (``counts["hold_reasons"][key]`` in the flight log)."""
 
 
 @dataclass(frozen=True)

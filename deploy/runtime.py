@@ -14,7 +14,9 @@ Three parts, each its own unit:
 
 One thread does everything, so nothing waits on a lock or the GIL. Every received message
 passes through one dispatcher (by type, source system checked). The range readings come
-from a :class:`deploy.ranges.RangeSource` (default: DISTANCE_SENSOR on the autopilot link).
+from a :class:`deploy.ranges.RangeSource`, the one ``cfg.sensors`` names
+(:func:`deploy.ranges.make_range_source`; default ``mavlink``: DISTANCE_SENSOR from any component
+or a second link, mapped onto the rays by direction).
 
 Safety: a sensor older than ``stale_periods`` control periods, a non-finite, unknown
 (UINT16_MAX) or invalid reading, a sensor layout that is not the model's, or a non-finite
@@ -130,7 +132,8 @@ class Runtime:
 
     ``clock`` is the runtime's time base (monotonic seconds in flight; the simulator's clock
     in lock-step): every time it stores or compares comes from it or from the ``now`` its
-    callers pass. ``ranges`` is the range source (default: DISTANCE_SENSOR on the link).
+    callers pass. ``ranges`` is the range source (default: the one
+    ``cfg.sensors`` names, :func:`deploy.ranges.make_range_source`).
     """
 
     def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None, *,
