@@ -34,7 +34,7 @@ import numpy as np
 
 from deploy import mavlink_io as mio
 from hil.faults import DOWNLINK, UPLINK, FaultConfig, LinkFaults
-from hil.mock_autopilot import MockVehicle
+from hil.mock_autopilot import OFFBOARD_TIMEOUT_S, MockVehicle
 from mardpg_core.frames import heading_to_yaw_ned, ned_to_sim, sim_to_ned, yaw_ned_to_heading
 from mardpg_sim.core import (
     EVENT_COLLIDED,
@@ -44,6 +44,23 @@ from mardpg_sim.core import (
     SimConfig,
 )
 from mardpg_sim.metrics import EpisodeRecord
+
+
+def cloud_grid(spec, step_deg: float) -> np.ndarray:
+    """(g, 3) body-FLU unit directions of a yaw x pitch grid, ``step_deg`` apart, that spans the
+    spec's ray fan plus its cone (at least the point-cloud tolerance) and one step."""
+    from deploy.pointcloud import MIN_CONE_DEG
+
+    if not 0.1 <= step_deg <= 10.0:
+        raise ValueError(f"cloud grid spacing must be in [0.1, 10] deg, got {step_deg}")
+    margin = max(spec.ray_cone_half_angle_deg, MIN_CONE_DEG) + step_deg
+    ymax = max(abs(y) for y in spec.ray_yaw_deg) + margin
+    pmax = min(max(abs(p) for p in spec.ray_pitch_deg) + margin, 89.0)
+    yaw = np.arange(-math.floor(ymax / step_deg), math.floor(ymax / step_deg) + 1) * step_deg
+    pitch = np.arange(-math.floor(pmax / step_deg), math.floor(pmax / step_deg) + 1) * step_deg
+    p, y = np.deg2rad(pitch)[:, None], np.deg2rad(yaw)[None, :]
+    d = np.stack(np.broadcast_arrays(np.cos(p) * np.cos(y), np.cos(p) * np.sin(y), np.sin(p)), -1)
+    return d.reshape(-1, 3)
 
 
 class HilSim(MultiUAVSim):
@@ -59,7 +76,7 @@ class BridgeConfig:
     sensor_hz: float = 20.0
     """Real-time mode: ATTITUDE/LOCAL_POSITION_NED/DISTANCE_SENSOR rate, Hz (lock-step: 1/step_dt)."""
     autopilot: str = "px4"
-    offboard_timeout_s: float = 0.5
+    offboard_timeout_s: float | None = None  # None: PX4 COM_OF_LOSS_T 1 s / ArduCopter GUID_TIMEOUT 3 s
     """Setpoint-loss timeout of the mock autopilots (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)."""
     faults: FaultConfig = field(default_factory=FaultConfig)
     fault_seed: int = 0
@@ -76,6 +93,12 @@ class BridgeConfig:
     lag-free eq. (1) vehicle in lock-step, ``tau_s`` lag in real time."""
     physics_substeps: int = 10
     """Lock-step with a non-ideal response: physics steps per tick (ideal: one, eq. (1) exactly)."""
+    sensors: str = "mavlink"
+    """Range source the runtimes fly: ``mavlink`` (DISTANCE_SENSOR) or ``pointcloud`` (the bridge
+    also publishes each UAV's ray grid as a ROS 2 PointCloud2 over DDS, :meth:`Bridge.cloud_topic`)."""
+    cloud_grid_deg: float = 2.5
+    """Point-cloud mode: angular spacing of the ray grid, deg (yaw and pitch). 2.5° puts a grid
+    point on every ray of the default spec (yaw 30° and pitch 22.5° apart)."""
 
 
 class Endpoint:
@@ -163,12 +186,50 @@ class Bridge:
     """See the module docstring. ``open(seed)`` builds the world and the links, then a ``run_*``."""
 
     def __init__(self, cfg: BridgeConfig):
+        self.offboard_timeout_s = cfg.offboard_timeout_s or OFFBOARD_TIMEOUT_S[cfg.autopilot]
         self.cfg = cfg
         self.spec = cfg.sim.spec
         self.sim = HilSim(cfg.sim)
         self.vclock = 0.0
         self.endpoints: list[Endpoint] = []
         self.alive_check = None  # callable(i) -> bool: is runtime i's process still running
+        self.cloud_pubs: list = []
+        self.cloud_grid_body = cloud_grid(self.spec, cfg.cloud_grid_deg) if cfg.sensors == "pointcloud" else None
+
+    def cloud_topic(self, i: int) -> str:
+        """ROS 2 topic of UAV ``i``'s point cloud (the base port keeps concurrent bridges apart)."""
+        return f"hil{self.cfg.base_port}/uav{i}/points"
+
+    @property
+    def cloud_points_per_uav(self) -> int:
+        return 0 if self.cloud_grid_body is None else len(self.cloud_grid_body)
+
+    def _publish_clouds(self, stamp_s: float) -> None:
+        """Every UAV's ray grid in one batched cast; hits at their range, no hit at range_max_m (body FLU)."""
+        if self.cloud_grid_body is None:
+            return
+        from deploy.dds import PointCloud2Publisher, make_pointcloud2
+
+        sim, grid = self.sim, self.cloud_grid_body
+        n, g = sim.n_uavs, len(grid)
+        while len(self.cloud_pubs) < n:
+            self.cloud_pubs.append(PointCloud2Publisher(self.cloud_topic(len(self.cloud_pubs))))
+        h = sim.heading
+        c, s_ = np.cos(h)[:, None], np.sin(h)[:, None]
+        dirs = np.empty((n, g, 3))
+        dirs[..., 0] = c * grid[:, 0] - s_ * grid[:, 1]
+        dirs[..., 1] = s_ * grid[:, 0] + c * grid[:, 1]
+        dirs[..., 2] = grid[:, 2]
+        origins = np.broadcast_to(sim.pos[:, None, :], dirs.shape).reshape(-1, 3)
+        owner = np.repeat(np.arange(n), g)
+        ranges = sim.world.cast_rays(origins, dirs.reshape(-1, 3), owner).reshape(n, g)
+        for i in range(n):
+            self.cloud_pubs[i].publish(make_pointcloud2(grid * ranges[i][:, None], stamp_s))
+
+    def _clouds_matched(self) -> bool:
+        return self.cloud_grid_body is None or (
+            len(self.cloud_pubs) == self.sim.n_uavs and all(p.matched() > 0 for p in self.cloud_pubs)
+        )
 
     def clock(self) -> float:
         return self.vclock if self.cfg.lockstep else time.monotonic()
@@ -207,6 +268,7 @@ class Bridge:
             if sp > 1e-6:
                 ep.climb = math.asin(float(np.clip(-v[2] / sp, -1.0, 1.0)))
             climb[k] = ep.climb
+            ep.veh.pitch_rad = ep.climb  # ATTITUDE pitch: where the ray fan it casts points
         return pos, heading, climb
 
     def _ready(self, every: bool = True) -> bool:
@@ -246,6 +308,7 @@ class Bridge:
             self.vclock = now
             self._set_now(now)
             self._flush(now)
+            self._publish_clouds(now)  # point-cloud mode: the tick's clouds before its beacon
             if k > 0:
                 for ep in self.endpoints:
                     ep.veh.publish(now + 1e-6)  # HEARTBEAT, SYS_STATUS when due (1 Hz)
@@ -287,6 +350,7 @@ class Bridge:
         t_end = time.monotonic() + self.cfg.startup_timeout_s
         resend = False
         while True:
+            self._publish_clouds(0.0)
             for ep in self.endpoints:
                 if ep.acked_ms < 0:
                     ep.veh.publish(0.0, force=resend)
@@ -297,7 +361,7 @@ class Bridge:
             while time.monotonic() < t_next:
                 mio.wait_readable([ep.conn for ep in self.endpoints], 0.05)
                 self._drain()
-                if all(ep.acked_ms >= 0 for ep in self.endpoints):
+                if all(ep.acked_ms >= 0 for ep in self.endpoints) and self._clouds_matched():
                     return
             for ep in self.endpoints:
                 if ep.acked_ms < 0 and self.alive_check is not None and not self.alive_check(ep.i):
@@ -373,6 +437,7 @@ class Bridge:
                 break
             for ep in self.endpoints:
                 ep.veh.publish(now)
+            self._publish_clouds(time.time())  # ROS time: the system clock
             self._flush(now)
             deadline += period
             if time.monotonic() > deadline:
@@ -414,4 +479,7 @@ class Bridge:
 
     def close(self) -> None:
         self.close_links()
+        for pub in self.cloud_pubs:
+            pub.close()
+        self.cloud_pubs = []
         self.sim.close()

@@ -29,7 +29,9 @@ first-order lag ``tau_s`` on velocity and yaw with no limits (roll and pitch rep
 level); ``"px4"``, ``"arducopter"`` (or any :class:`~mardpg_sim.vehicle.VehicleResponse`)
 add acceleration, climb/descent and yaw-rate limits with their own lags, and ATTITUDE
 then reports the tilt the acceleration needs. ATTITUDE yaw is always the vehicle's own
-yaw, never the commanded one. The ground is at D = 0 (home).
+yaw, never the commanded one. The ground is at D = 0 (home). With the ideal response, pitch is
+``pitch_rad``, which the vehicle's owner sets (the HIL bridge: the climb its ray fan is cast at;
+0 otherwise).
 """
 
 from __future__ import annotations
@@ -59,12 +61,25 @@ log = logging.getLogger("mardpg.mock")
 RangesProvider = Callable[["MockVehicle"], np.ndarray]
 OutgoingHook = Callable[[object], object]
 
-_SENSORS_OK = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 32768 | (1 << 21)
-_CAPABILITIES = (
-    2 | 4 | 8 | 128 | 256 | 8192
-)  # PARAM_FLOAT, MISSION_INT, COMMAND_INT, SET_POS_LOCAL, SET_POS_GLOBAL, MAVLINK2
-_REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, 520)  # a repeated request sends the message again
-_RATE_MSGS = (30, 32)  # ATTITUDE, LOCAL_POSITION_NED
+_ml = mio.mavlink
+# SYS_STATUS: the sensors present, enabled and healthy (MAVSDK reads position health from them)
+_SENSORS_OK = (
+    _ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | _ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _ml.MAV_SYS_STATUS_SENSOR_3D_MAG | _ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _ml.MAV_SYS_STATUS_SENSOR_GPS | _ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | _ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | _ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | _ml.MAV_SYS_STATUS_AHRS
+)  # fmt: skip
+# a repeated request sends the message again
+_REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)
+_RATE_MSGS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
+_FORCE_DISARM = 21196
+# setpoint-loss timeouts, s: PX4 COM_OF_LOSS_T (default 1 s), ArduCopter GUID_TIMEOUT (default 3 s)
+OFFBOARD_TIMEOUT_S = {"px4": 1.0, "ardupilot": 3.0}
+# PX4 grants OFFBOARD only to a setpoint stream that has run for this long at > 2 Hz
+OFFBOARD_STREAM_S = 1.0
+_STREAM_GAP_S = 0.5  # a gap longer than this (below 2 Hz) ends a setpoint stream  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 
 
 class MockVehicle:
@@ -120,7 +135,7 @@ class MockVehicle:
         self._rp = ResponseParams(self.response)
         self._report_tilt = not self.response.is_ideal
         self.roll_rad = self.pitch_rad = 0.0
-        self.offboard_timeout_s = offboard_timeout_s or (1.0 if self.px4 else 3.0)
+        self.offboard_timeout_s = offboard_timeout_s or OFFBOARD_TIMEOUT_S[personality]
         self.clock = clock
         self.t0 = clock()
         self.quats = ray_quaternions_frd(spec)
@@ -130,6 +145,7 @@ class MockVehicle:
         self.vel_ned = np.zeros(3)
         self.yaw_rad = float(yaw_rad)
         self.yaw_rate = 0.0
+        self.pitch_rad = 0.0  # reported in ATTITUDE; set by the owner (the HIL bridge)
         self.armed = False
         self.custom_mode = mio.PX4_HOLD if self.px4 else mio.AP_COPTER_STABILIZE
         self.sp_vel_ned: np.ndarray | None = None
@@ -137,7 +153,9 @@ class MockVehicle:
         self.sp_yaw: float | None = None
         self.sp_yaw_rate: float | None = None
         self.last_setpoint_t = -math.inf
+        self.stream_start_t = math.inf  # when the current unbroken setpoint stream began
         self.setpoints_received = 0
+        self._ignored_on_ground = False
         self.last_setpoint = None
         self.hold_pos_ned = self.pos_ned.copy()
         self.takeoff_alt_m: float | None = None
@@ -180,8 +198,10 @@ class MockVehicle:
     def mode_name(self) -> str:
         if self.px4:
             return {mio.PX4_OFFBOARD: "OFFBOARD", mio.PX4_HOLD: "HOLD", mio.PX4_LAND: "LAND",
-                    mio.PX4_TAKEOFF: "TAKEOFF"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
-        return {0: "STABILIZE", 4: "GUIDED", 5: "LOITER", 9: "LAND"}.get(
+                    mio.PX4_TAKEOFF: "TAKEOFF", mio.PX4_POSCTL: "POSCTL"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
+        return {mio.AP_COPTER_STABILIZE: "STABILIZE", mio.AP_COPTER_GUIDED: "GUIDED",
+                mio.AP_COPTER_LOITER: "LOITER", mio.AP_COPTER_LAND: "LAND",
+                mio.AP_COPTER_BRAKE: "BRAKE"}.get(  # fmt: skip
             self.custom_mode, f"AP:{self.custom_mode}"
         )
 
@@ -190,15 +210,16 @@ class MockVehicle:
         return self.pos_ned[2] >= self.home_ned[2] - 0.05
 
     def _setpoints_streaming(self) -> bool:
-        return self.now_s() - self.last_setpoint_t < 0.5
+        """An unbroken stream (> 2 Hz) for more than OFFBOARD_STREAM_S: what PX4 takes OFFBOARD on."""
+        now = self.now_s()
+        return (now - self.last_setpoint_t < _STREAM_GAP_S
+                and now - self.stream_start_t > OFFBOARD_STREAM_S)  # fmt: skip
 
-    def _enter_hold(self, why: str) -> None:
+    def _offboard_lost(self, why: str) -> None:
+        """PX4's offboard-loss failsafe with COM_OBL_RC_ACT 0: Position mode, holding where it is."""
         self.hold_pos_ned = self.pos_ned.copy()
-        if self.px4:
-            self.custom_mode = mio.PX4_HOLD
-        else:
-            self.custom_mode = mio.AP_COPTER_LOITER
-        self._event(f"HOLD ({why})")
+        self.custom_mode = mio.PX4_POSCTL
+        self._event(f"POSCTL ({why})")
 
     # ------------------------------------------------------------------ inbound
     def handle(self, msg) -> None:
@@ -248,7 +269,7 @@ class MockVehicle:
         self.commands_executed += 1
         r = mio.MAV_RESULT_UNSUPPORTED
         if cmd == mio.MAV_CMD_COMPONENT_ARM_DISARM:
-            r = self._arm(p[0] > 0.5, force=abs(p[1] - 21196) < 0.5)
+            r = self._arm(p[0] > 0.5, force=abs(p[1] - _FORCE_DISARM) < 0.5)
         elif cmd == mio.MAV_CMD_DO_SET_MODE:
             if not (int(p[0]) & mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
                 r = mio.MAV_RESULT_DENIED
@@ -273,8 +294,8 @@ class MockVehicle:
             r = self._request_message(int(p[0]))
         elif cmd == mio.MAV_CMD_SET_MESSAGE_INTERVAL:
             r = self._set_interval(int(p[0]), float(p[1]))
-        elif cmd == 520:  # MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES (legacy)
-            r = self._request_message(148)
+        elif cmd == mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:  # legacy form of the request
+            r = self._request_message(mio.MSG_ID_AUTOPILOT_VERSION)
         if r == mio.MAV_RESULT_ACCEPTED:
             self._last_cmd[key] = (params, self.now_s())
         else:
@@ -298,11 +319,12 @@ class MockVehicle:
         return mio.MAV_RESULT_ACCEPTED
 
     def _request_message(self, msg_id: int) -> int:
-        if msg_id == 148:
+        if msg_id == mio.MSG_ID_AUTOPILOT_VERSION:
             self._send_autopilot_version()
-        elif msg_id == 242:
+        elif msg_id == mio.MSG_ID_HOME_POSITION:
             self._send_home()
-        elif msg_id in (0, 1, 30, 32, 245):
+        elif msg_id in (mio.MSG_ID_HEARTBEAT, mio.MSG_ID_SYS_STATUS, mio.MSG_ID_ATTITUDE,
+                        mio.MSG_ID_LOCAL_POSITION_NED, mio.MSG_ID_EXTENDED_SYS_STATE):  # fmt: skip
             self.publish(self.clock(), force=True)
         else:
             return mio.MAV_RESULT_UNSUPPORTED
@@ -326,7 +348,7 @@ class MockVehicle:
         if self.px4:
             if custom_mode == mio.PX4_OFFBOARD:
                 if not self._setpoints_streaming():
-                    self._event("OFFBOARD refused: no setpoint stream")
+                    self._event(f"OFFBOARD refused: no setpoint stream for {OFFBOARD_STREAM_S:.0f} s")
                     return False
             elif custom_mode == mio.PX4_HOLD:
                 self.hold_pos_ned = self.pos_ned.copy()
@@ -337,12 +359,13 @@ class MockVehicle:
             ):
                 return False
         else:
-            if custom_mode == mio.AP_COPTER_LOITER:
+            if custom_mode in (mio.AP_COPTER_LOITER, mio.AP_COPTER_BRAKE):
                 self.hold_pos_ned = self.pos_ned.copy()
             elif custom_mode not in (
                 mio.AP_COPTER_GUIDED,
                 mio.AP_COPTER_LAND,
                 mio.AP_COPTER_STABILIZE,
+                mio.AP_COPTER_BRAKE,
             ):
                 return False
             if custom_mode == mio.AP_COPTER_GUIDED:
@@ -385,7 +408,10 @@ class MockVehicle:
         self.sp_vel_ned, self.sp_pos_ned = vel, pos
         self.sp_yaw = None if mask & mio.MASK_YAW_IGNORE else float(m.yaw)
         self.sp_yaw_rate = None if mask & mio.MASK_YAW_RATE_IGNORE else float(m.yaw_rate)
-        self.last_setpoint_t = self.now_s()
+        now = self.now_s()
+        if now - self.last_setpoint_t >= _STREAM_GAP_S:
+            self.stream_start_t = now
+        self.last_setpoint_t = now
         self.last_setpoint = m
         self.setpoints_received += 1
 
@@ -397,7 +423,12 @@ class MockVehicle:
             return zero, None, None
         holding_pos = None
         if self.in_offboard and self.now_s() - self.last_setpoint_t <= self.offboard_timeout_s:
-            if self.sp_vel_ned is not None:
+            if self.sp_vel_ned is not None and not self.px4 and self.on_ground:
+                # ArduCopter runs guided velocity only once flying: on the ground it needs NAV_TAKEOFF
+                if not self._ignored_on_ground:
+                    self._ignored_on_ground = True
+                    self._event("GUIDED velocity ignored on the ground (take off first)")
+            elif self.sp_vel_ned is not None:
                 return self.sp_vel_ned, self.sp_yaw, self.sp_yaw_rate
             if self.sp_pos_ned is not None:
                 holding_pos = self.sp_pos_ned
@@ -416,7 +447,7 @@ class MockVehicle:
         now = self.now_s()
         if self.in_offboard and now - self.last_setpoint_t > self.offboard_timeout_s:
             if self.px4:
-                self._enter_hold(f"offboard setpoints lost for {self.offboard_timeout_s:.1f} s")
+                self._offboard_lost(f"offboard setpoints lost for {self.offboard_timeout_s:.1f} s")
             elif self.sp_vel_ned is not None:
                 self.sp_vel_ned = None
                 self.hold_pos_ned = self.pos_ned.copy()
@@ -477,7 +508,8 @@ class MockVehicle:
             self._next_status = now + 1.0 if not force else self._next_status
             self._send(self.mav.sys_status_encode(_SENSORS_OK, _SENSORS_OK, _SENSORS_OK, 200,
                                                   12600, 500, 90, 0, 0, 0, 0, 0, 0))  # fmt: skip
-            self._send(self.mav.extended_sys_state_encode(0, 1 if self.on_ground else 2))
+            landed = mio.MAV_LANDED_STATE_ON_GROUND if self.on_ground else mio.MAV_LANDED_STATE_IN_AIR
+            self._send(self.mav.extended_sys_state_encode(0, landed))
         if force or now >= self._next_stream:
             if not force:
                 self._next_stream = self._next_stream + self.stream_period_s
@@ -493,7 +525,7 @@ class MockVehicle:
 
     def _send_pose(self, msg_id: int) -> None:
         tb = self._boot_ms()
-        if msg_id == 30:
+        if msg_id == mio.MSG_ID_ATTITUDE:
             self._send(self.mav.attitude_encode(tb, self.roll_rad, self.pitch_rad, self.yaw_rad,
                                                 0.0, 0.0, self.yaw_rate))  # fmt: skip
         else:
@@ -524,18 +556,19 @@ class MockVehicle:
                 0.0, 0.0, [float(x) for x in self.quats[i]], quality))  # fmt: skip
 
     def _send_heartbeat(self) -> None:
-        base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | 8 | 16
+        base = (mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_GUIDED_ENABLED
+                | mio.MAV_MODE_FLAG_STABILIZE_ENABLED)  # fmt: skip
         if self.armed:
             base |= mio.MAV_MODE_FLAG_SAFETY_ARMED
         autopilot = mio.MAV_AUTOPILOT_PX4 if self.px4 else mio.MAV_AUTOPILOT_ARDUPILOTMEGA
-        status = 4 if self.armed else 3  # MAV_STATE_ACTIVE / STANDBY
+        status = mio.MAV_STATE_ACTIVE if self.armed else mio.MAV_STATE_STANDBY
         self._send(self.mav.heartbeat_encode(mio.MAV_TYPE_QUADROTOR, autopilot, base,
                                              self.custom_mode, status, 3))  # fmt: skip
 
     def _send_autopilot_version(self) -> None:
         ver = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (5 << 16) | 255
         self._send(self.mav.autopilot_version_encode(
-            _CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
+            mio.PROTOCOL_CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
 
     def _send_home(self) -> None:
         h = self.home_ned
@@ -623,7 +656,9 @@ class MockThread:
     """A mock autopilot served from a background thread (tests, benchmarks, notebooks).
 
     Records every SET_POSITION_TARGET_LOCAL_NED it accepts in ``setpoints`` as
-    ``(monotonic_s, type_mask, (vx, vy, vz), yaw)``. Use as a context manager.
+    ``(monotonic_s, type_mask, (vx, vy, vz), yaw, (x, y, z))`` and every COMMAND_LONG in
+    ``commands`` as ``(monotonic_s, command, (param1, ..., param7), confirmation)``. Use as a
+    context manager.
     """
 
     def __init__(self, link: str, *, sysid: int = 1, ardupilot: bool = False,
@@ -632,6 +667,7 @@ class MockThread:
                                                signing_key=signing_key, **vehicle_kwargs)  # fmt: skip
         self.setpoints: list[tuple[float, int, tuple[float, float, float], float]] = []
         self.received: list[tuple[float, str, int]] = []  # (t, type, source sysid) of accepted msgs
+        self.commands: list[tuple[float, int, tuple[float, ...], int]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"mock-{sysid}", daemon=True)
         veh = self.vehicle
@@ -640,10 +676,14 @@ class MockThread:
         def handle(msg) -> None:
             now = time.monotonic()
             self.received.append((now, msg.get_type(), msg.get_srcSystem()))
+            if msg.get_type() == "COMMAND_LONG":
+                p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+                self.commands.append((now, msg.command, p, msg.confirmation))
             before = veh.setpoints_received
             inner(msg)
             if veh.setpoints_received != before:
-                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw))
+                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw,
+                                       (msg.x, msg.y, msg.z)))  # fmt: skip
 
         veh.handle = handle  # type: ignore[method-assign]
 

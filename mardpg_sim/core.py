@@ -33,12 +33,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
 from .density import check_density, volume_fraction
+from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
 from .spec import (
     DEFAULT_SPEC,
     Spec,
     add_range_noise,
+    beam_directions,
     observation_unchecked,
     ray_directions_world,
     step_kinematics,
@@ -262,6 +263,11 @@ class MultiUAVSim:
         if idx.size == 0:
             return
         r = self.spec.n_rays
+        if self.spec.ray_cone_half_angle_deg > 0.0:  # cone beams: nearest hit of each sub-ray bundle
+            dirs = ray_directions_world(self.heading[idx], self.spec)
+            self.ranges_m[idx] = self._cast_beams(dirs, idx)
+            self.ray_dirs[idx] = dirs
+            return
         if idx.size == self.n_uavs:  # everyone: no gathers
             dirs = ray_directions_world(self.heading, self.spec)  # (n, 25, 3)
             origins = np.repeat(self.pos, r, axis=0)
@@ -274,6 +280,15 @@ class MultiUAVSim:
         ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), np.repeat(idx, r))
         self.ranges_m[idx] = ranges.reshape(idx.size, r)
         self.ray_dirs[idx] = dirs
+
+    def _cast_beams(self, dirs: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """(k, n_rays) beam readings: :func:`beam_directions` sub-rays, one batch, min per beam."""
+        sub = beam_directions(dirs, self.spec)  # (k, r, s, 3)
+        k, r, n_sub = sub.shape[:3]
+        origins = np.broadcast_to(self.pos[idx][:, None, None, :], sub.shape).reshape(-1, 3)
+        owner = np.broadcast_to(idx[:, None, None], (k, r, n_sub)).reshape(-1)
+        hits = self.world.cast_rays(origins, sub.reshape(-1, 3), owner)
+        return hits.reshape(k, r, n_sub).min(axis=-1)
 
     def _observe(self) -> np.ndarray:
         ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)
