@@ -93,7 +93,7 @@ class TrainConfig:
         "centralized critic shape: agent = one stream per agent (weights shared) that reads "
         "every agent's observation and action ordered from its own, Q_i from its own head; "
         "joint = the paper's single trunk over all agents with one head giving every Q_i "
-        "(5 UAVs: never leaves 0 % training success, see TRAINING.md)",
+        "(with 5 UAVs its training success never left zero, see TRAINING.md)",
         choices=CRITIC_LAYOUTS,
     )
     conv_channels: int = _f(8, "filters of the 2x2 rangefinder conv layer")

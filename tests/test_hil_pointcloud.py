@@ -26,7 +26,7 @@ def _port(offset: int) -> int:
 
 @pytest.fixture(scope="module")
 def goal_seeker(tmp_path_factory) -> str:
-    from hil.models import export_goal_seeker
+    from fixture_models import export_goal_seeker
 
     return str(export_goal_seeker(tmp_path_factory.mktemp("gs") / "actor.onnx"))
 

@@ -35,6 +35,11 @@ THIRD_PARTY_TOP_LEVEL: dict[str, set[str]] = {
     "mardpg_core": {"numpy"},
     "deploy": {"numpy", "onnxruntime", "pymavlink", "serial"},
 }
+# Modules that are an optional extra themselves: imported only lazily (inside a function) by the
+# rest of their layer, so their own module-level imports of the extra are allowed.
+EXTRA_MODULES: dict[str, set[str]] = {
+    "deploy.ros2_msgs": {"cyclonedds"},  # the ROS 2 message types; deploy.dds imports it on first use
+}
 ALIASES = {f"mardpg_sim.{m}": f"mardpg_core.{m}" for m in ("spec", "frames", "primitives")}
 # The hil -> CLI cycle: the lock-step runtime reuses `mardpg fly`'s argument parser. It goes
 # with the Runtime split (an injected clock instead of a subclass); until then this one
@@ -94,7 +99,7 @@ def violations(root: Path = ROOT) -> tuple[list[str], set[tuple[str, str]]]:
                         if (me, mod) not in KNOWN_CYCLE:
                             bad.append(f"{where}: {pkg} imports {mod} (a layer above it)")
                 elif pkg in THIRD_PARTY_TOP_LEVEL and not lazy and top not in stdlib:
-                    if top not in THIRD_PARTY_TOP_LEVEL[pkg]:
+                    if top not in THIRD_PARTY_TOP_LEVEL[pkg] | EXTRA_MODULES.get(me, set()):
                         bad.append(f"{where}: {pkg} imports {mod} at module level")
     return bad, upward
 
