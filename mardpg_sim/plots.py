@@ -269,10 +269,14 @@ def read_training_scalars(
             for tag in acc.Tags().get("scalars", []):
                 if tag_filter in tag.lower():
                     sc = acc.Scalars(tag)
-                    series[tag] = (
-                        np.asarray([s.step for s in sc], float),
-                        np.asarray([s.value for s in sc], float),
-                    )
+                    x = np.asarray([s.step for s in sc], float)
+                    y = np.asarray([s.value for s in sc], float)
+                    if tag in series:  # a resumed run writes one event file per session
+                        x = np.concatenate([series[tag][0], x])
+                        y = np.concatenate([series[tag][1], y])
+                        order = np.argsort(x, kind="stable")
+                        x, y = x[order], y[order]
+                    series[tag] = (x, y)
     return series
 
 
