@@ -24,6 +24,7 @@ demo: install
 
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 # Test tiers (tests/conftest.py): unit, integration (subprocesses, UDP, wall clock), slow.
 test: install lint

@@ -59,8 +59,6 @@ def _types():
     return vars(ros2_msgs)
 
 
-
-
 def sensor_data_qos():
     """ROS 2's sensor-data QoS: best effort, keep last 5, volatile."""
     from cyclonedds.core import Policy
@@ -79,12 +77,21 @@ def make_pointcloud2(points_xyz: np.ndarray, stamp_s: float, frame_id: str = "ba
     pts = np.ascontiguousarray(np.asarray(points_xyz, dtype="<f4").reshape(-1, 3))
     sec = int(np.floor(stamp_s))
     nsec = min(int(round((stamp_s - sec) * 1e9)), 999_999_999)
-    fields = [t["PointField"](name=n, offset=4 * k, datatype=FLOAT32, count=1) for k, n in enumerate("xyz")]
+    fields = [
+        t["PointField"](name=n, offset=4 * k, datatype=FLOAT32, count=1)
+        for k, n in enumerate("xyz")
+    ]
     return t["PointCloud2"](
         header=t["Header"](stamp=t["Time"](sec=sec, nanosec=nsec), frame_id=frame_id),
-        height=1, width=len(pts), fields=fields, is_bigendian=False, point_step=12,
-        row_step=12 * len(pts), data=pts.tobytes(), is_dense=True,
-    )  # fmt: skip
+        height=1,
+        width=len(pts),
+        fields=fields,
+        is_bigendian=False,
+        point_step=12,
+        row_step=12 * len(pts),
+        data=pts.tobytes(),
+        is_dense=True,
+    )
 
 
 def ros_domain_id() -> int:
@@ -104,7 +111,9 @@ class _Endpoint:
 
         self.qos = sensor_data_qos()
         self.participant = DomainParticipant(domain_id)
-        self.topic = Topic(self.participant, ros2_topic(topic), _types()["PointCloud2"], qos=self.qos)
+        self.topic = Topic(
+            self.participant, ros2_topic(topic), _types()["PointCloud2"], qos=self.qos
+        )
 
 
 class PointCloud2Publisher(_Endpoint):
@@ -141,7 +150,9 @@ class DdsPointCloudSource(PointCloudSource):
         from cyclonedds.sub import DataReader
 
         self.endpoint = _Endpoint(topic, domain_id)
-        self.reader = DataReader(self.endpoint.participant, self.endpoint.topic, qos=self.endpoint.qos)
+        self.reader = DataReader(
+            self.endpoint.participant, self.endpoint.topic, qos=self.endpoint.qos
+        )
         self.topic = ros2_topic(topic)
         self.received = 0
 
@@ -153,7 +164,8 @@ class DdsPointCloudSource(PointCloudSource):
             self.push_cloud(valid[-1])
 
     def wait_for(self, stamp_s: float, timeout_s: float) -> RangeFrame:
-        """Lock-step: take samples until one is stamped at or after ``stamp_s`` (at most ``timeout_s`` wall)."""
+        """Lock-step: take samples until one is stamped at or after ``stamp_s`` (at most
+        ``timeout_s`` wall)."""
         import time
 
         t_end = time.monotonic() + timeout_s

@@ -49,7 +49,8 @@ MAIN, SENSOR_LINK = 0, 1
 
 
 def orientation_direction_frd(orientation: int) -> np.ndarray | None:
-    """MAV_SENSOR_ORIENTATION value -> unit direction of the sensor's axis in body FRD (None: unknown)."""
+    """MAV_SENSOR_ORIENTATION value -> unit direction of the sensor's axis in body FRD (None:
+    unknown)."""
     entry = mio.mavlink.enums["MAV_SENSOR_ORIENTATION"].get(int(orientation))
     if entry is None or int(orientation) >= mio.MAV_SENSOR_ROTATION_CUSTOM:
         return None
@@ -61,7 +62,8 @@ def orientation_direction_frd(orientation: int) -> np.ndarray | None:
 
 
 class MavlinkRangeSource:
-    """:class:`deploy.ranges.RangeSource` fed with DISTANCE_SENSOR messages (:meth:`on_distance_sensor`).
+    """:class:`deploy.ranges.RangeSource` fed with DISTANCE_SENSOR messages
+    (:meth:`on_distance_sensor`).
 
     ``connect``: pymavlink URL of a second link carrying DISTANCE_SENSOR (drained at each
     :meth:`poll`), or None. ``settle_s`` is in the runtime's clock.
@@ -91,7 +93,9 @@ class MavlinkRangeSource:
         self.no_returns = 0
         self.conn = None
         if connect:
-            self.conn = mio.connect(connect, source_system=255, source_component=mio.MAV_COMP_ID_ONBOARD_COMPUTER)
+            self.conn = mio.connect(
+                connect, source_system=255, source_component=mio.MAV_COMP_ID_ONBOARD_COMPUTER
+            )
             self.conn.first_byte = False
 
     # ------------------------------------------------------------------ input
@@ -126,8 +130,10 @@ class MavlinkRangeSource:
             q = np.asarray(getattr(m, "quaternion", [0.0] * 4), dtype=np.float64)
             nq = float(np.linalg.norm(q))
             if not np.all(np.isfinite(q)) or nq < 1e-6:
-                self._layout_errors.append(f"{label} has orientation 100 (custom) but no valid "
-                                           f"quaternion (got {q.tolist()})")  # fmt: skip
+                self._layout_errors.append(
+                    f"{label} has orientation 100 (custom) but no valid "
+                    f"quaternion (got {q.tolist()})"
+                )
                 self.ignored[label] = "no valid quaternion"
                 return None
             d = quat_forward_frd(q / nq)
@@ -210,9 +216,12 @@ class MavlinkRangeSource:
         yaw, pitch = yaw.reshape(-1), pitch.reshape(-1)
         rays = ", ".join(f"{k} ({yaw[k]:g}/{pitch[k]:g})" for k in miss)
         n_ign = len(self.ignored)
-        return (f"{len(self.labels)} DISTANCE_SENSOR ids that point at the model's rays"
-                f"{f' (+{n_ign} ignored)' if n_ign else ''} leave {len(miss)} of its {self.spec.n_rays} "
-                f"rays uncovered: ray (yaw/pitch deg) {rays} (spec {self.spec.hash()})")  # fmt: skip
+        return (
+            f"{len(self.labels)} DISTANCE_SENSOR ids that point at the model's rays"
+            f"{f' (+{n_ign} ignored)' if n_ign else ''} leave {len(miss)} of its "
+            f"{self.spec.n_rays} "
+            f"rays uncovered: ray (yaw/pitch deg) {rays} (spec {self.spec.hash()})"
+        )
 
     def missing(self) -> str | None:
         if self.ready:
@@ -244,8 +253,12 @@ class MavlinkRangeSource:
         ages = now - self.read_t
         worst = int(np.argmax(ages))
         if ages[worst] > max_age_s:
-            return hold_frame(self.spec, f"{self.labels[worst]} stale ({min(float(ages[worst]), 999.0):.2f} s "
-                              f"> {max_age_s:.2f} s)", "stale")  # fmt: skip
+            return hold_frame(
+                self.spec,
+                f"{self.labels[worst]} stale ({min(float(ages[worst]), 999.0):.2f} s "
+                f"> {max_age_s:.2f} s)",
+                "stale",
+            )
         if any(self.bad):
             b = next(b for b in self.bad if b is not None)
             return hold_frame(self.spec, b[1], b[0])

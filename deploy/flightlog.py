@@ -11,11 +11,28 @@ from pathlib import Path
 import numpy as np
 
 CSV_COLUMNS = (
-    "t_s", "state", "reason", "pos_n_m", "pos_e_m", "pos_d_m", "yaw_rad",
-    "range_min_m", "range_mean_m", "goal_dist_m", "heading_rad", "climb_rad", "yaw_error_rad",
-    "action_steer", "action_climb", "sp_vn_m_s", "sp_ve_m_s", "sp_vd_m_s", "sp_yaw_rad",
-    "latency_us", "late_us",
-)  # fmt: skip
+    "t_s",
+    "state",
+    "reason",
+    "pos_n_m",
+    "pos_e_m",
+    "pos_d_m",
+    "yaw_rad",
+    "range_min_m",
+    "range_mean_m",
+    "goal_dist_m",
+    "heading_rad",
+    "climb_rad",
+    "yaw_error_rad",
+    "action_steer",
+    "action_climb",
+    "sp_vn_m_s",
+    "sp_ve_m_s",
+    "sp_vd_m_s",
+    "sp_yaw_rad",
+    "latency_us",
+    "late_us",
+)
 
 
 class FlightLog:
@@ -64,8 +81,12 @@ class FlightLog:
             if not a:
                 return {"p50": None, "p99": None, "max": None, "n": 0}
             x = np.asarray(a)
-            return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
-                    "max": float(x.max()), "n": int(x.size)}  # fmt: skip
+            return {
+                "p50": float(np.percentile(x, 50)),
+                "p99": float(np.percentile(x, 99)),
+                "max": float(x.max()),
+                "n": int(x.size),
+            }
 
         return {"latency_us": pct(self.latency_us), "late_us": pct(self.late_us)}
 

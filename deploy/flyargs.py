@@ -10,44 +10,87 @@ import argparse
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", default="udpin:0.0.0.0:14540",
-                   help="pymavlink URL of the autopilot link (PX4 SITL offboard port: udpin:0.0.0.0:14540; "
-                        "serial port: /dev/ttyAMA0,921600 or serial:/dev/ttyUSB0:921600; baud default 921600)")  # fmt: skip
-    p.add_argument("--model", required=True,
-                   help="exported ONNX actor (.onnx), a folder with actor.onnx / actor_<i>.onnx, or memplan "
-                        "(the sensed-memory planner: own readings, local position, goal, --geofence)")  # fmt: skip
-    p.add_argument("--shield", action="store_true",
-                   help="fly the ONNX model under memplan's safety shield: a proposal that the remembered "
-                        "ray hits rate unsafe is replaced by memplan's choice")  # fmt: skip
-    p.add_argument("--fence", "--geofence", dest="geofence", default=None, metavar="N0,E0,D0,N1,E1,D1",
-                   help="geofence, any policy: two opposite corners of a box, local NED, m. A setpoint that "
-                        "would stop the vehicle outside it commands the autopilot's hold mode and stands "
-                        "by; memplan and --shield also plan inside it")  # fmt: skip
-    p.add_argument("--reengage", action="store_true",
-                   help="after the autopilot's setpoint-loss failsafe (it left OFFBOARD/GUIDED after a pose "
-                        "or HEARTBEAT gap), stream setpoints and ask for the mode again; default: stand by")  # fmt: skip
-    p.add_argument("--range-sigma", type=float, default=0.0, metavar="M",
-                   help="the rangefinders' noise sigma, m: the shield takes readings within 3 sigma "
-                        "of the maximum range as no return (default 0)")  # fmt: skip
+    p.add_argument(
+        "--connect",
+        default="udpin:0.0.0.0:14540",
+        help="pymavlink URL of the autopilot link (PX4 SITL offboard port: udpin:0.0.0.0:14540; "
+        "serial port: /dev/ttyAMA0,921600 or serial:/dev/ttyUSB0:921600; baud default 921600)",
+    )
+    p.add_argument(
+        "--model",
+        required=True,
+        help="exported ONNX actor (.onnx), a folder with actor.onnx / actor_<i>.onnx, or memplan "
+        "(the sensed-memory planner: own readings, local position, goal, --geofence)",
+    )
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="fly the ONNX model under memplan's safety shield: a proposal that the remembered "
+        "ray hits rate unsafe is replaced by memplan's choice",
+    )
+    p.add_argument(
+        "--fence",
+        "--geofence",
+        dest="geofence",
+        default=None,
+        metavar="N0,E0,D0,N1,E1,D1",
+        help="geofence, any policy: two opposite corners of a box, local NED, m. A setpoint that "
+        "would stop the vehicle outside it commands the autopilot's hold mode and stands "
+        "by; memplan and --shield also plan inside it",
+    )
+    p.add_argument(
+        "--reengage",
+        action="store_true",
+        help="after the autopilot's setpoint-loss failsafe (it left OFFBOARD/GUIDED after a pose "
+        "or HEARTBEAT gap), stream setpoints and ask for the mode again; default: stand by",
+    )
+    p.add_argument(
+        "--range-sigma",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="the rangefinders' noise sigma, m: the shield takes readings within 3 sigma "
+        "of the maximum range as no return (default 0)",
+    )
     p.add_argument(
         "--goal", required=True, help="goal N,E,D in the local NED frame, m (D negative = up)"
     )
-    p.add_argument("--autopilot", choices=("auto", "px4", "ardupilot"), default="auto",
-                   help="vehicle set-up: PX4 OFFBOARD or ArduPilot GUIDED; auto = from the HEARTBEAT")  # fmt: skip
-    p.add_argument("--rate", type=float, default=None,
-                   help="control rate, Hz (default: the model's decision rate 1/spec.step_dt_s = 10 Hz)")  # fmt: skip
-    p.add_argument("--signing-key", default=None,
-                   help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits); unsigned traffic is rejected")  # fmt: skip
+    p.add_argument(
+        "--autopilot",
+        choices=("auto", "px4", "ardupilot"),
+        default="auto",
+        help="vehicle set-up: PX4 OFFBOARD or ArduPilot GUIDED; auto = from the HEARTBEAT",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="control rate, Hz (default: the model's decision rate 1/spec.step_dt_s = 10 Hz)",
+    )
+    p.add_argument(
+        "--signing-key",
+        default=None,
+        help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits); unsigned "
+        "traffic is rejected",
+    )
     p.add_argument(
         "--sysid",
         type=int,
         default=1,
         help="system id of the autopilot to fly (others are ignored)",
     )
-    p.add_argument("--uav-index", type=int, default=0,
-                   help="this UAV's index in the team; picks actor_<index %% k>.onnx from a folder")  # fmt: skip
-    p.add_argument("--start-alt", type=float, default=None,
-                   help="start altitude above home, m (default: the goal's altitude -D, at least 1 m)")  # fmt: skip
+    p.add_argument(
+        "--uav-index",
+        type=int,
+        default=0,
+        help="this UAV's index in the team; picks actor_<index %% k>.onnx from a folder",
+    )
+    p.add_argument(
+        "--start-alt",
+        type=float,
+        default=None,
+        help="start altitude above home, m (default: the goal's altitude -D, at least 1 m)",
+    )
     p.add_argument(
         "--arrival-radius", type=float, default=2.0, help="arrival radius around the goal, m"
     )
@@ -64,22 +107,45 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--duration", type=float, default=0.0, help="stop after this many s (0 = until interrupted)"
     )
-    p.add_argument("--setup-timeout", type=float, default=30.0,
-                   help="give up when HEARTBEAT, pose and all rangefinders are not seen within this many s")  # fmt: skip
+    p.add_argument(
+        "--setup-timeout",
+        type=float,
+        default=30.0,
+        help="give up when HEARTBEAT, pose and all rangefinders are not seen within this many s",
+    )
     g = p.add_argument_group("range source (docs/DEPLOY.md, Sensor sources)")
-    g.add_argument("--sensors", choices=("mavlink", "pointcloud"), default="mavlink",
-                   help="where the rays' readings come from: DISTANCE_SENSOR mapped onto the rays by "
-                        "direction, or a ROS 2 PointCloud2 topic over DDS (needs the ros2 extra)")  # fmt: skip
-    g.add_argument("--sensor-connect", default=None, metavar="URL",
-                   help="mavlink: a second pymavlink link that carries DISTANCE_SENSOR (a rangefinder "
-                        "array on its own port), besides the autopilot link")  # fmt: skip
-    g.add_argument("--cloud-topic", default="points",
-                   help="pointcloud: the ROS 2 topic (DDS topic rt/<name>), points in body FLU (base_link)")  # fmt: skip
-    g.add_argument("--cloud-min-points", type=int, default=1,
-                   help="pointcloud: a cloud with fewer points is a hold")  # fmt: skip
-    g.add_argument("--cloud-frame", choices=("flu", "optical"), default="flu",
-                   help="pointcloud: the points' frame: body FLU (base_link), or a forward-facing "
-                        "camera's optical frame (z forward, x right, y down)")  # fmt: skip
+    g.add_argument(
+        "--sensors",
+        choices=("mavlink", "pointcloud"),
+        default="mavlink",
+        help="where the rays' readings come from: DISTANCE_SENSOR mapped onto the rays by "
+        "direction, or a ROS 2 PointCloud2 topic over DDS (needs the ros2 extra)",
+    )
+    g.add_argument(
+        "--sensor-connect",
+        default=None,
+        metavar="URL",
+        help="mavlink: a second pymavlink link that carries DISTANCE_SENSOR (a rangefinder "
+        "array on its own port), besides the autopilot link",
+    )
+    g.add_argument(
+        "--cloud-topic",
+        default="points",
+        help="pointcloud: the ROS 2 topic (DDS topic rt/<name>), points in body FLU (base_link)",
+    )
+    g.add_argument(
+        "--cloud-min-points",
+        type=int,
+        default=1,
+        help="pointcloud: a cloud with fewer points is a hold",
+    )
+    g.add_argument(
+        "--cloud-frame",
+        choices=("flu", "optical"),
+        default="flu",
+        help="pointcloud: the points' frame: body FLU (base_link), or a forward-facing "
+        "camera's optical frame (z forward, x right, y down)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
 
 
@@ -127,19 +193,26 @@ def setup_from_args(args: argparse.Namespace):
     check_model_args(args.model, getattr(args, "shield", False))
     sensors = getattr(args, "sensors", "mavlink")
     if sensors != "mavlink" and getattr(args, "sensor_connect", None):
-        raise ValueError("--sensor-connect is a second DISTANCE_SENSOR link: it needs --sensors mavlink")
+        raise ValueError(
+            "--sensor-connect is a second DISTANCE_SENSOR link: it needs --sensors mavlink"
+        )
     if getattr(args, "cloud_min_points", 1) < 1:
         raise ValueError(f"--cloud-min-points must be >= 1, got {args.cloud_min_points}")
     if sensors == "pointcloud":
         import importlib.util
 
         if importlib.util.find_spec("cyclonedds") is None:
-            raise ValueError("--sensors pointcloud reads ROS 2 topics over DDS: pip install 'mardpg-nav[ros2]'")
+            raise ValueError(
+                "--sensors pointcloud reads ROS 2 topics over DDS: pip install 'mardpg-nav[ros2]'"
+            )
         from deploy.dds import ros2_topic
 
         ros2_topic(args.cloud_topic)  # a clear error for a bad topic name
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")  # fmt: skip
+    logging.basicConfig(
+        level=args.log_level.upper(),
+        stream=sys.stderr,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
     signal.signal(
         signal.SIGTERM, lambda *_: sys.exit(0)
     )  # run the finally: the flight log is written

@@ -78,10 +78,13 @@ MSG_ID_HOME_POSITION = _m.MAVLINK_MSG_ID_HOME_POSITION
 MSG_ID_EXTENDED_SYS_STATE = _m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 # the MAV_PROTOCOL_CAPABILITY bits the mock autopilot advertises in AUTOPILOT_VERSION
 PROTOCOL_CAPABILITIES = (
-    _m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | _m.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    | _m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | _m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-    | _m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | _m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-)  # fmt: skip
+    _m.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | _m.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | _m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | _m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | _m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | _m.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
 
 # PX4 custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h; not in common.xml)
 PX4_MAIN_POSCTL = 3
@@ -134,14 +137,15 @@ DEFAULT_SERIAL_BAUD = 921600
 
 
 def parse_serial(url: str) -> tuple[str, int] | None:
-    """``/dev/ttyAMA0``, ``/dev/ttyAMA0,921600`` or ``serial:/dev/ttyAMA0:921600`` -> (device, baud).
+    """``/dev/ttyAMA0``, ``/dev/ttyAMA0,921600`` or ``serial:/dev/ttyAMA0:921600`` -> (device,
+    baud).
 
     None for any other (network) URL. The baud defaults to :data:`DEFAULT_SERIAL_BAUD`.
     """
     if url.startswith("serial:"):
-        dev, sep, baud = url[len("serial:"):].rpartition(":")
+        dev, sep, baud = url[len("serial:") :].rpartition(":")
         if not sep or not baud.isdigit():  # serial:/dev/x without a baud
-            dev, baud = url[len("serial:"):], ""
+            dev, baud = url[len("serial:") :], ""
     elif url.startswith("/dev/"):
         dev, _, baud = url.partition(",")
     else:
@@ -170,7 +174,9 @@ def serial_budget(n_rays: int, rate_hz: float, signed: bool = False) -> float:
     att = mavlink.MAVLink_attitude_message(1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1)
     lpn = mavlink.MAVLink_local_position_ned_message(1, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
     hb = mavlink.MAVLink_heartbeat_message(2, 12, 129, 393216, 4, 3)
-    per_period = n_rays * frame_bytes(ds, signed) + 2 * (frame_bytes(att, signed) + frame_bytes(lpn, signed))
+    per_period = n_rays * frame_bytes(ds, signed) + 2 * (
+        frame_bytes(att, signed) + frame_bytes(lpn, signed)
+    )
     return rate_hz * per_period + frame_bytes(hb, signed)
 
 
@@ -182,7 +188,8 @@ def connect(
     signing_key: bytes | None = None,
 ) -> mavutil.mavfile:
     """Open a MAVLink 2 link from a pymavlink URL (``udpin:0.0.0.0:14540``, ``udpout:host:port``)
-    or a serial port (``/dev/ttyAMA0,921600``, ``serial:/dev/ttyUSB0:921600``; :func:`parse_serial`).
+    or a serial port (``/dev/ttyAMA0,921600``, ``serial:/dev/ttyUSB0:921600``;
+    :func:`parse_serial`).
 
     With ``signing_key`` outgoing messages are signed and unsigned incoming ones are
     rejected (pymavlink turns them into BAD_DATA, which every reader here ignores).
@@ -197,14 +204,18 @@ def connect(
         if serial is not None:
             mavutil.set_dialect("common")
             conn = mavutil.mavserial(
-                serial[0], baud=serial[1], source_system=source_system,
+                serial[0],
+                baud=serial[1],
+                source_system=source_system,
                 source_component=source_component,
-            )  # fmt: skip
+            )
         else:
             conn = mavutil.mavlink_connection(
-                url, source_system=source_system, source_component=source_component,
+                url,
+                source_system=source_system,
+                source_component=source_component,
                 dialect="common",
-            )  # fmt: skip
+            )
     except ImportError as e:
         raise ValueError(f"connection {url!r}: a serial port needs pyserial ({e})") from None
     except OSError as e:

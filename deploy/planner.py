@@ -51,8 +51,13 @@ class OnboardPlanner:
 
     needs_pose = True
 
-    def __init__(self, learned=None, geofence_m=None, arrival_radius_m: float = 2.0,
-                 range_sigma_m: float = 0.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        learned=None,
+        geofence_m=None,
+        arrival_radius_m: float = 2.0,
+        range_sigma_m: float = 0.0,
+    ) -> None:
         self.learned = learned
         self.spec = learned.spec if learned is not None else DEFAULT_SPEC
         settings = SHIELD_PLANNER if learned is not None else {}  # memplan alone: hits only
@@ -112,8 +117,13 @@ def check_model_args(model: str, shield: bool) -> None:
         raise ValueError("--shield needs a learned --model (ONNX); memplan is the shield itself")
 
 
-def load_runtime_policy(model: str, shield: bool = False, geofence_m=None,
-                        arrival_radius_m: float = 2.0, range_sigma_m: float = 0.0):  # fmt: skip
+def load_runtime_policy(
+    model: str,
+    shield: bool = False,
+    geofence_m=None,
+    arrival_radius_m: float = 2.0,
+    range_sigma_m: float = 0.0,
+):
     """The runtime's policy for ``--model``: an :class:`OnnxPolicy`, memplan (``--model
     memplan``) or an ONNX policy under memplan's shield (``shield=True``; ``range_sigma_m``:
     the rangefinders' noise σ, so that the shield takes readings within 3σ of the maximum

@@ -40,14 +40,23 @@ MIN_CONE_DEG = 1.5
 
 # sensor_msgs/PointField datatypes (ROS 2 message definition)
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
-_NP_TYPES = {INT8: "i1", UINT8: "u1", INT16: "i2", UINT16: "u2", INT32: "i4", UINT32: "u4",
-             FLOAT32: "f4", FLOAT64: "f8"}  # fmt: skip
+_NP_TYPES = {
+    INT8: "i1",
+    UINT8: "u1",
+    INT16: "i2",
+    UINT16: "u2",
+    INT32: "i4",
+    UINT32: "u4",
+    FLOAT32: "f4",
+    FLOAT64: "f8",
+}
 _CHUNK = 1 << 15  # points per matrix product: bounds the (points, rays) temporaries
 
 
 FRAMES = ("flu", "optical")
 """Point frames the source takes: body FLU (REP 103 ``base_link``) or a camera's optical frame
-(``*_optical_frame``: z forward, x right, y down), mounted facing forward at the vehicle's centre."""
+(``*_optical_frame``: z forward, x right, y down), mounted facing forward at the vehicle's
+centre."""
 
 
 def optical_to_flu(points: np.ndarray) -> np.ndarray:
@@ -56,7 +65,9 @@ def optical_to_flu(points: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 2], -p[..., 0], -p[..., 1]], axis=-1)
 
 
-def depth_image_points(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+def depth_image_points(
+    depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float
+) -> np.ndarray:
     """(h, w) depth image, m along the optical axis (0 = no depth) -> (h·w, 3) optical-frame points.
 
     The pinhole model of ``sensor_msgs/CameraInfo`` (K = [fx 0 cx; 0 fy cy; 0 0 1]); a pixel
@@ -121,27 +132,38 @@ def pointcloud2_xyz(msg) -> np.ndarray:
     missing = [n for n in ("x", "y", "z") if n not in fields]
     if missing:
         names = [f.name for f in msg.fields]
-        raise CloudError("field_layout", f"PointCloud2 has no field {', '.join(missing)} "
-                         f"(fields {names}); expected FLOAT32 or FLOAT64 x, y, z")  # fmt: skip
+        raise CloudError(
+            "field_layout",
+            f"PointCloud2 has no field {', '.join(missing)} "
+            f"(fields {names}); expected FLOAT32 or FLOAT64 x, y, z",
+        )
     step, w, h = int(msg.point_step), int(msg.width), int(msg.height)
     order = ">" if msg.is_bigendian else "<"
     fmts, offs = [], []
     for n in ("x", "y", "z"):
         f = fields[n]
         if int(f.datatype) not in (FLOAT32, FLOAT64) or int(f.count) != 1:
-            raise CloudError("field_layout", f"PointCloud2 field {n} has datatype {int(f.datatype)} "
-                             f"count {int(f.count)}; expected FLOAT32 (7) or FLOAT64 (8), count 1")  # fmt: skip
+            raise CloudError(
+                "field_layout",
+                f"PointCloud2 field {n} has datatype {int(f.datatype)} "
+                f"count {int(f.count)}; expected FLOAT32 (7) or FLOAT64 (8), count 1",
+            )
         size = 4 if int(f.datatype) == FLOAT32 else 8
         if int(f.offset) + size > step:
-            raise CloudError("field_layout", f"PointCloud2 field {n} at offset {int(f.offset)} "
-                             f"does not fit point_step {step}")  # fmt: skip
+            raise CloudError(
+                "field_layout",
+                f"PointCloud2 field {n} at offset {int(f.offset)} does not fit point_step {step}",
+            )
         fmts.append(order + _NP_TYPES[int(f.datatype)])
         offs.append(int(f.offset))
     data = bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview)) else msg.data
     row = int(msg.row_step)
     if row < w * step or len(data) != row * h:
-        raise CloudError("field_layout", f"PointCloud2 data is {len(data)} bytes; expected "
-                         f"row_step {row} x height {h} with row_step >= width {w} x point_step {step}")  # fmt: skip
+        raise CloudError(
+            "field_layout",
+            f"PointCloud2 data is {len(data)} bytes; expected "
+            f"row_step {row} x height {h} with row_step >= width {w} x point_step {step}",
+        )
     if w * h == 0:
         return np.zeros((0, 3))
     dt = np.dtype({"names": ["x", "y", "z"], "formats": fmts, "offsets": offs, "itemsize": step})
@@ -157,7 +179,8 @@ def stamp_seconds(msg) -> float:
 
 
 class PointCloudSource:
-    """:class:`deploy.ranges.RangeSource` fed with point clouds (:meth:`push_cloud` / :meth:`push_points`).
+    """:class:`deploy.ranges.RangeSource` fed with point clouds (:meth:`push_cloud` /
+    :meth:`push_points`).
 
     ``clock`` returns the current time in the stamps' timebase (ROS time: the system
     clock, ``time.time``; lock-step HIL: the simulator's clock). A frame whose stamp is
@@ -197,8 +220,10 @@ class PointCloudSource:
         try:
             stamp = stamp_seconds(msg)
             if self.frame_id is not None and msg.header.frame_id != self.frame_id:
-                raise CloudError("frame_id", f"PointCloud2 frame_id {msg.header.frame_id!r}; "
-                                 f"expected {self.frame_id!r}")  # fmt: skip
+                raise CloudError(
+                    "frame_id",
+                    f"PointCloud2 frame_id {msg.header.frame_id!r}; expected {self.frame_id!r}",
+                )
             pts = pointcloud2_xyz(msg)
         except CloudError as e:
             return self._reject(e, stamp)
@@ -215,11 +240,15 @@ class PointCloudSource:
                 raise CloudError("stamp", f"point cloud stamp {stamp_s} is not finite")
             bad = ~np.isfinite(p).all(axis=1)
             if bad.any():
-                raise CloudError("nonfinite_points", f"point cloud has {int(bad.sum())} non-finite "
-                                 f"points of {len(p)}")  # fmt: skip
+                raise CloudError(
+                    "nonfinite_points",
+                    f"point cloud has {int(bad.sum())} non-finite points of {len(p)}",
+                )
             if len(p) < self.min_points:
-                raise CloudError("too_few_points", f"point cloud has {len(p)} points; "
-                                 f"at least {self.min_points} expected")  # fmt: skip
+                raise CloudError(
+                    "too_few_points",
+                    f"point cloud has {len(p)} points; at least {self.min_points} expected",
+                )
         except CloudError as e:
             return self._reject(e, stamp_s)
         if self.frame == "optical":
@@ -231,13 +260,17 @@ class PointCloudSource:
         self._ready = True
         return self._frame
 
-    def push_depth(self, depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float,
-                   stamp_s: float) -> RangeFrame:  # fmt: skip
+    def push_depth(
+        self, depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float, stamp_s: float
+    ) -> RangeFrame:
         """A forward-facing depth camera's image (m, 0 = no depth) with its pinhole intrinsics.
 
         Needs ``frame='optical'`` (the image's own frame)."""
         if self.frame != "optical":
-            raise ValueError("a depth image is in the camera's optical frame: build the source with frame='optical'")
+            raise ValueError(
+                "a depth image is in the camera's optical frame: build the source with "
+                "frame='optical'"
+            )
         return self.push_points(depth_image_points(depth_m, fx, fy, cx, cy), stamp_s)
 
     def _reject(self, e: CloudError, stamp_s: float = math.nan) -> RangeFrame:
@@ -256,8 +289,13 @@ class PointCloudSource:
         if f.valid:
             age = self.clock() - f.stamp_s
             if age > max_age_s or age < -max_age_s:
-                f = hold_frame(self.spec, f"point cloud stamp {age:+.2f} s old; at most "
-                               f"{max_age_s:.2f} s expected (stale)", "stale", f.stamp_s)  # fmt: skip
+                f = hold_frame(
+                    self.spec,
+                    f"point cloud stamp {age:+.2f} s old; at most "
+                    f"{max_age_s:.2f} s expected (stale)",
+                    "stale",
+                    f.stamp_s,
+                )
         return f
 
     @property

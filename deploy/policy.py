@@ -99,7 +99,8 @@ class OnnxPolicy:
             fs = Spec.from_json(m["spec_json"])
             if m.get("spec_hash", fs.hash()) != fs.hash():
                 raise ValueError(
-                    f"model file {f} says spec hash {m['spec_hash']} but its spec JSON hashes to {fs.hash()}"
+                    f"model file {f} says spec hash {m['spec_hash']} but its spec JSON "
+                    f"hashes to {fs.hash()}"
                 )
             if fs.hash() != self.spec.hash():
                 raise ValueError(f"model file {f} has a different spec from {self.files[0]}")
@@ -130,7 +131,8 @@ class OnnxPolicy:
         if spec.hash() != self.spec.hash():
             diff = [k for k, v in spec.to_dict().items() if self.spec.to_dict().get(k) != v]
             raise ValueError(
-                f"model {self.files[0]} was exported for spec {self.spec.hash()} but the environment "
+                f"model {self.files[0]} was exported for spec {self.spec.hash()} but the "
+                "environment "
                 f"uses spec {spec.hash()} (differs in {', '.join(diff) or 'hash'})"
             )
 
@@ -203,7 +205,8 @@ class OnnxPolicy:
         return out
 
     def step_one(self, obs: np.ndarray, agent_id: int) -> np.ndarray:
-        """One agent's decision, the onboard runtime's path: obs (1, obs_dim) -> action (2,) float32.
+        """One agent's decision, the onboard runtime's path: obs (1, obs_dim) -> action (2,)
+        float32.
 
         The same session call on the same inputs as ``step(obs, [agent_id])`` (the same result,
         bit for bit), without the batching bookkeeping; carries that agent's h/c."""

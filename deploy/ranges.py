@@ -68,9 +68,24 @@ from mardpg_sim.spec import Spec
 _LAYOUT_TOL_RAD = math.radians(1.0)
 UINT16_MAX = 65535
 
-HOLD_KEYS = ("stale", "unknown", "invalid", "below_min", "non_finite", "out_of_range", "layout",
-             "too_few_points", "missing", "not_ready", "no_cloud", "nonfinite_points", "field_layout",
-             "frame_id", "shape", "stamp")  # fmt: skip
+HOLD_KEYS = (
+    "stale",
+    "unknown",
+    "invalid",
+    "below_min",
+    "non_finite",
+    "out_of_range",
+    "layout",
+    "too_few_points",
+    "missing",
+    "not_ready",
+    "no_cloud",
+    "nonfinite_points",
+    "field_layout",
+    "frame_id",
+    "shape",
+    "stamp",
+)
 """The counted reasons a frame is not valid (``counts["hold_reasons"][key]`` in the flight log)."""
 
 
@@ -156,8 +171,13 @@ class DistanceSensorSource:
         ages = now - self.range_t
         worst = int(np.argmax(ages))
         if ages[worst] > max_age_s:
-            return RangeFrame(r, False, f"DISTANCE_SENSOR id {worst} stale "
-                              f"({min(float(ages[worst]), 999.0):.2f} s > {max_age_s:.2f} s)", "stale")  # fmt: skip
+            return RangeFrame(
+                r,
+                False,
+                f"DISTANCE_SENSOR id {worst} stale "
+                f"({min(float(ages[worst]), 999.0):.2f} s > {max_age_s:.2f} s)",
+                "stale",
+            )
         for b in self.range_bad:
             if b is not None:
                 return RangeFrame(r, False, b[0], b[1])
@@ -166,8 +186,12 @@ class DistanceSensorSource:
         lo, hi = self.spec.range_min_m, self.spec.range_max_m
         if np.any(r < lo - 1e-9) or np.any(r > hi + 1e-9):
             k = int(np.argmax((r < lo) | (r > hi)))
-            return RangeFrame(r, False, f"DISTANCE_SENSOR id {k} reading {r[k]:.2f} m is outside "
-                              f"the spec's [{lo}, {hi}] m", "out_of_range")  # fmt: skip
+            return RangeFrame(
+                r,
+                False,
+                f"DISTANCE_SENSOR id {k} reading {r[k]:.2f} m is outside the spec's [{lo}, {hi}] m",
+                "out_of_range",
+            )
         return RangeFrame(r, True)
 
     def stats(self) -> dict[str, int]:
@@ -179,8 +203,16 @@ class DistanceSensorSource:
         return bool(self.layout_checked.all()) and self.layout_error is None
 
     def on_distance_sensor(self, m, now: float) -> None:
-        self._on_distance(int(m.id), int(m.current_distance), m.min_distance, m.max_distance,
-                          m.orientation, m.quaternion, getattr(m, "signal_quality", 0), now)  # fmt: skip
+        self._on_distance(
+            int(m.id),
+            int(m.current_distance),
+            m.min_distance,
+            m.max_distance,
+            m.orientation,
+            m.quaternion,
+            getattr(m, "signal_quality", 0),
+            now,
+        )
 
     def _on_distance(self, i, cm, dmin, dmax, orientation, quat, quality, now: float) -> None:
         if i >= self.n_rays:
@@ -201,9 +233,15 @@ class DistanceSensorSource:
             cm = dmax
             self.no_returns += 1
         elif quality == 1:
-            bad = (f"DISTANCE_SENSOR id {i} reports an invalid reading (signal_quality 1)", "invalid")
+            bad = (
+                f"DISTANCE_SENSOR id {i} reports an invalid reading (signal_quality 1)",
+                "invalid",
+            )
         elif cm < dmin:
-            bad = (f"DISTANCE_SENSOR id {i} reading {cm} cm is below its minimum {dmin} cm", "below_min")
+            bad = (
+                f"DISTANCE_SENSOR id {i} reading {cm} cm is below its minimum {dmin} cm",
+                "below_min",
+            )
         self.range_bad[i] = bad
         self.range_m[i] = cm / 100.0
         self.range_t[i] = now
@@ -223,7 +261,8 @@ class DistanceSensorSource:
         ang = math.acos(float(np.clip(np.dot(fwd, self.ray_dirs_frd[i]), -1.0, 1.0)))
         if ang > _LAYOUT_TOL_RAD:
             return (
-                f"DISTANCE_SENSOR id {i} points {math.degrees(ang):.1f} deg away from ray {i} of the "
+                f"DISTANCE_SENSOR id {i} points {math.degrees(ang):.1f} deg away from ray "
+                f"{i} of the "
                 f"model's spec {self.spec.hash()} (sensor layout mismatch)"
             )
         if dmax != self.max_cm or dmin < self.min_cm:
@@ -252,9 +291,12 @@ def make_range_source(cfg, spec: Spec) -> RangeSource:
     if kind == "pointcloud":
         from deploy.dds import DdsPointCloudSource
 
-        return DdsPointCloudSource(spec, topic=getattr(cfg, "cloud_topic", "points"),
-                                   min_points=getattr(cfg, "cloud_min_points", 1),
-                                   frame=getattr(cfg, "cloud_frame", "flu"))  # fmt: skip
+        return DdsPointCloudSource(
+            spec,
+            topic=getattr(cfg, "cloud_topic", "points"),
+            min_points=getattr(cfg, "cloud_min_points", 1),
+            frame=getattr(cfg, "cloud_frame", "flu"),
+        )
     raise ValueError(f"--sensors must be one of {', '.join(SOURCES)}, got {kind!r}")
 
 

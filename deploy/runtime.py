@@ -83,8 +83,9 @@ FENCE_BRAKE_M_S2 = 2.5
 # them slower than the 10 Hz the policy needs
 _POSE_STREAMS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
 # set-up states in which the runtime asks for HOME_POSITION until it has one (altitudes above home)
-_SETUP = frozenset({State.WAIT_LINK, State.PREFLIGHT, State.SET_MODE, State.ARMING, State.CLIMB,
-                    State.TAKEOFF})  # fmt: skip
+_SETUP = frozenset(
+    {State.WAIT_LINK, State.PREFLIGHT, State.SET_MODE, State.ARMING, State.CLIMB, State.TAKEOFF}
+)
 
 
 @dataclass
@@ -114,7 +115,9 @@ class FlyConfig:
     reengage_timeout_s: float = 15.0  # REENGAGE: STANDBY when the mode is not back by then
     shield: bool = False  # fly the ONNX model under memplan's safety shield (deploy.planner)
     geofence: str | None = None  # N0,E0,D0,N1,E1,D1 box (local NED, m): the fence, any policy
-    reengage: bool = False  # ask for OFFBOARD/GUIDED again after a failsafe that followed a link gap
+    reengage: bool = (
+        False  # ask for OFFBOARD/GUIDED again after a failsafe that followed a link gap
+    )
     range_sigma_m: float = 0.0  # the rangefinders' noise sigma, m, for memplan / the shield
     # hold when the commanded heading and ATTITUDE yaw differ by more than this, rad; None: the
     # spacing of the spec's ray columns (30 deg; see Runtime.yaw_error_max_rad)
@@ -123,7 +126,9 @@ class FlyConfig:
     sensor_connect: str | None = None  # mavlink: a second link carrying DISTANCE_SENSOR
     cloud_topic: str = "points"  # pointcloud: ROS 2 PointCloud2 topic
     cloud_min_points: int = 1  # pointcloud: fewer points in a cloud = hold
-    cloud_frame: str = "flu"  # pointcloud: flu (base_link) | optical (a forward camera's optical frame)
+    cloud_frame: str = (
+        "flu"  # pointcloud: flu (base_link) | optical (a forward camera's optical frame)
+    )
     extra: dict = field(default_factory=dict)
 
 
@@ -136,14 +141,23 @@ class Runtime:
     ``cfg.sensors`` names, :func:`deploy.ranges.make_range_source`).
     """
 
-    def __init__(self, cfg: FlyConfig, policy: OnnxPolicy | None = None, *,
-                 clock: Clock = time.monotonic, ranges: RangeSource | None = None):  # fmt: skip
+    def __init__(
+        self,
+        cfg: FlyConfig,
+        policy: OnnxPolicy | None = None,
+        *,
+        clock: Clock = time.monotonic,
+        ranges: RangeSource | None = None,
+    ):
         self.cfg = cfg
         self.clock = clock
         self.policy = policy or load_runtime_policy(
-            cfg.model, cfg.shield, parse_geofence(cfg.geofence), cfg.arrival_radius_m,
+            cfg.model,
+            cfg.shield,
+            parse_geofence(cfg.geofence),
+            cfg.arrival_radius_m,
             cfg.range_sigma_m,
-        )  # fmt: skip
+        )
         self.spec = self.policy.spec
         if getattr(self.policy, "needs_pose", False) and cfg.geofence is None:
             log.warning("no --geofence: the planner keeps clear of what its rays hit, nothing else")
@@ -152,8 +166,10 @@ class Runtime:
             log.warning(
                 "control rate %.1f Hz differs from the model's decision rate %.1f Hz: "
                 "each steering step still turns by up to %.0f deg",
-                1 / self.period_s, 1 / self.spec.step_dt_s, math.degrees(self.spec.max_steer_rad),
-            )  # fmt: skip
+                1 / self.period_s,
+                1 / self.spec.step_dt_s,
+                math.degrees(self.spec.max_steer_rad),
+            )
         self.max_age_s = cfg.stale_periods * self.period_s
         self.drain_interval_s = min(0.01, self.period_s / 4)
         self.goal_ned = np.asarray(cfg.goal_ned_m, dtype=np.float64)
@@ -179,8 +195,10 @@ class Runtime:
         self.sensors = SensorState(self.spec, ranges)
         self.ranges = self.sensors.ranges
         if self.ranges.n_rays != self.spec.n_rays:
-            raise ValueError(f"range source delivers {self.ranges.n_rays} rays, the model's spec "
-                             f"{self.spec.hash()} needs {self.spec.n_rays}")  # fmt: skip
+            raise ValueError(
+                f"range source delivers {self.ranges.n_rays} rays, the model's spec "
+                f"{self.spec.hash()} needs {self.spec.n_rays}"
+            )
         self.conn = mio.connect(
             cfg.connect,
             source_system=cfg.target_sysid,
@@ -190,13 +208,19 @@ class Runtime:
         self.conn.first_byte = False  # never let a stray first datagram switch the protocol
         serial = mio.parse_serial(cfg.connect)
         if serial is not None:
-            need = mio.serial_budget(self.spec.n_rays, 1 / self.period_s, cfg.signing_key is not None)
+            need = mio.serial_budget(
+                self.spec.n_rays, 1 / self.period_s, cfg.signing_key is not None
+            )
             if serial[1] / 10 < need:  # 8N1: 10 bits a byte
                 log.warning(
                     "serial link at %d baud carries %.0f B/s; %d rays at %.0f Hz need %.0f B/s: "
                     "readings will go stale and the runtime will hold (use 921600 baud)",
-                    serial[1], serial[1] / 10, self.spec.n_rays, 1 / self.period_s, need,
-                )  # fmt: skip
+                    serial[1],
+                    serial[1] / 10,
+                    self.spec.n_rays,
+                    1 / self.period_s,
+                    need,
+                )
         self.mav = self.conn.mav
         self.commands = CommandSender(self.mav, cfg.target_sysid)
         self.flog = FlightLog(cfg.log_dir, cfg.log_stem)
@@ -210,8 +234,13 @@ class Runtime:
             "STATUSTEXT": self._on_statustext,
             **self.ranges.handlers(),
         }
-        self.counts = {"foreign_sysid": 0, "received": 0, "missed_periods": 0, "ticks": 0,
-                       "command_retries": 0}  # fmt: skip
+        self.counts = {
+            "foreign_sysid": 0,
+            "received": 0,
+            "missed_periods": 0,
+            "ticks": 0,
+            "command_retries": 0,
+        }
         self.hold_reasons: dict[str, int] = {}  # ticks held for an invalid range frame / yaw error
         self.t0 = clock()
         self.sm = StateMachine(self.t0, self.flog.transition)
@@ -227,7 +256,8 @@ class Runtime:
         self.standby_until_handback = False  # STANDBY entered in OFFBOARD: wait for a mode change
         self.exit_hold_sent = False
         self.climb_xy: np.ndarray | None = None
-        # ATTITUDE, LOCAL_POSITION_NED rates: (command, message id); then HOME_POSITION until it comes
+        # ATTITUDE, LOCAL_POSITION_NED rates: (command, message id); then HOME_POSITION until it
+        # comes
         self.requests = [(mio.MAV_CMD_SET_MESSAGE_INTERVAL, m) for m in _POSE_STREAMS]
         # (time sent, commanded heading) of the last few setpoints: the yaw error compares ATTITUDE
         # with the command the vehicle was executing when it sent it (a lost ATTITUDE is older)
@@ -243,7 +273,9 @@ class Runtime:
         self.exit_code: int | None = None
         self.exit_reason = ""
         self._frame: RangeFrame | None = None
-        self.yaw_error_rad = math.nan  # commanded heading - ATTITUDE heading at the last POLICY tick
+        self.yaw_error_rad = (
+            math.nan
+        )  # commanded heading - ATTITUDE heading at the last POLICY tick
         self._sp = (math.nan,) * 4
         self._last_action = (math.nan, math.nan)
         self._handlers: dict[State, Callable[[float], None]] = {
@@ -308,7 +340,8 @@ class Runtime:
         log.info("autopilot: %s", getattr(m, "text", ""))
 
     def drain(self, now: float) -> None:
-        """Dispatch every message already received (and whatever the range source's own transport has)."""
+        """Dispatch every message already received (and whatever the range source's own transport
+        has)."""
         for msg in mio.drain(self.conn):
             self.handle(msg, now)
         self.ranges.poll(now)
@@ -343,28 +376,57 @@ class Runtime:
         return now - self.t0
 
     def command(self, cmd: int, *params: float, now: float) -> None:
-        """Send COMMAND_LONG ``cmd``; retried until ACKed (:class:`deploy.commands.CommandSender`)."""
+        """Send COMMAND_LONG ``cmd``; retried until ACKed
+        (:class:`deploy.commands.CommandSender`)."""
         self.commands.send(cmd, *params, now=now)
 
     def command_every(self, cmd: int, *params: float, now: float, every_s: float = 1.0) -> None:
         self.commands.send_every(cmd, *params, now=now, every_s=every_s)
 
-    def send_velocity(self, vel_ned: np.ndarray, yaw_rad: float, now: float, hold: bool = False) -> None:
+    def send_velocity(
+        self, vel_ned: np.ndarray, yaw_rad: float, now: float, hold: bool = False
+    ) -> None:
         if not hold:
             self.hold_latch_ned = None  # flying again: the next hold holds where it begins
         self.mav.set_position_target_local_ned_send(
-            int(self._t(now) * 1000) & 0xFFFFFFFF, self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1,
-            mio.MAV_FRAME_LOCAL_NED, mio.TYPE_MASK_VEL_YAW, 0.0, 0.0, 0.0,
-            float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2]), 0.0, 0.0, 0.0, float(yaw_rad), 0.0,
-        )  # fmt: skip
+            int(self._t(now) * 1000) & 0xFFFFFFFF,
+            self.cfg.target_sysid,
+            mio.MAV_COMP_ID_AUTOPILOT1,
+            mio.MAV_FRAME_LOCAL_NED,
+            mio.TYPE_MASK_VEL_YAW,
+            0.0,
+            0.0,
+            0.0,
+            float(vel_ned[0]),
+            float(vel_ned[1]),
+            float(vel_ned[2]),
+            0.0,
+            0.0,
+            0.0,
+            float(yaw_rad),
+            0.0,
+        )
         self._sp = (float(vel_ned[0]), float(vel_ned[1]), float(vel_ned[2]), float(yaw_rad))
 
     def send_position(self, pos_ned: np.ndarray, yaw_rad: float, now: float) -> None:
         self.mav.set_position_target_local_ned_send(
-            int(self._t(now) * 1000) & 0xFFFFFFFF, self.cfg.target_sysid, mio.MAV_COMP_ID_AUTOPILOT1,
-            mio.MAV_FRAME_LOCAL_NED, mio.TYPE_MASK_POS_YAW, float(pos_ned[0]), float(pos_ned[1]),
-            float(pos_ned[2]), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(yaw_rad), 0.0,
-        )  # fmt: skip
+            int(self._t(now) * 1000) & 0xFFFFFFFF,
+            self.cfg.target_sysid,
+            mio.MAV_COMP_ID_AUTOPILOT1,
+            mio.MAV_FRAME_LOCAL_NED,
+            mio.TYPE_MASK_POS_YAW,
+            float(pos_ned[0]),
+            float(pos_ned[1]),
+            float(pos_ned[2]),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            float(yaw_rad),
+            0.0,
+        )
         self._sp = (0.0, 0.0, 0.0, float(yaw_rad))
 
     def send_hold(self, now: float) -> None:
@@ -443,8 +505,13 @@ class Runtime:
         if np.isfinite(s.pos_ned).all():
             self.last_pos_ned = s.pos_ned.copy()
         if now >= self.next_hb_t:
-            self.mav.heartbeat_send(mio.MAV_TYPE_ONBOARD_CONTROLLER, mio.MAV_AUTOPILOT_INVALID,
-                                    0, 0, mio.MAV_STATE_ACTIVE)  # fmt: skip
+            self.mav.heartbeat_send(
+                mio.MAV_TYPE_ONBOARD_CONTROLLER,
+                mio.MAV_AUTOPILOT_INVALID,
+                0,
+                0,
+                mio.MAV_STATE_ACTIVE,
+            )
             self.next_hb_t = now + 1.0
         self.commands.retry(now)
         self.counts["command_retries"] = self.commands.retries
@@ -480,7 +547,8 @@ class Runtime:
         self._log_row(now, late_s, time.monotonic() - wall_start)
 
     def _left_offboard(self, now: float) -> None:
-        """The autopilot is no longer armed in OFFBOARD/GUIDED: failsafe (re-engage) or pilot (stand by)."""
+        """The autopilot is no longer armed in OFFBOARD/GUIDED: failsafe (re-engage) or pilot (stand
+        by)."""
         s = self.sensors
         name = self.offboard_name
         mode = "disarmed" if not s.armed else f"custom_mode {s.custom_mode}"
@@ -489,11 +557,19 @@ class Runtime:
             # setpoint-loss failsafe (PX4 COM_OF_LOSS_T), not a pilot; ask for the mode again
             self.reengage_to = self.resume_state if self.state is S.HOLD else self.state
             self.reengage_stream_t = now
-            self.set_state(S.REENGAGE, f"autopilot left {name} ({mode}) after a link fault "
-                           f"(setpoint-loss failsafe): streaming setpoints, then {name} again", now)  # fmt: skip
+            self.set_state(
+                S.REENGAGE,
+                f"autopilot left {name} ({mode}) after a link fault "
+                f"(setpoint-loss failsafe): streaming setpoints, then {name} again",
+                now,
+            )
             self.send_hold(now)
             return
-        why = "" if self.cfg.reengage or self.link_suspect_t < self.offboard_hb_t else " (no --reengage)"
+        why = (
+            ""
+            if self.cfg.reengage or self.link_suspect_t < self.offboard_hb_t
+            else " (no --reengage)"
+        )
         self.set_state(S.STANDBY, f"autopilot left {name} ({mode}){why}; runtime stands by", now)
         self.send_hold(now)
 
@@ -510,7 +586,8 @@ class Runtime:
                 self.command(cmd, msg_id, round(self.period_s / 2 * 1e6), now=now)
             return
         if not math.isfinite(self.sensors.home_t) and self.state in _SETUP:
-            # the ACK and the message travel apart: ask again (every 1 s) until HOME_POSITION arrives
+            # the ACK and the message travel apart: ask again (every 1 s) until HOME_POSITION
+            # arrives
             self.command_every(mio.MAV_CMD_REQUEST_MESSAGE, mio.MSG_ID_HOME_POSITION, now=now)
 
     # ------------------------------------------------------------------ set-up states
@@ -532,7 +609,8 @@ class Runtime:
             if self.autopilot == "auto":
                 if ap is None:
                     self.fail(
-                        f"HEARTBEAT autopilot {s.hb_autopilot} is neither PX4 (12) nor ArduPilot (3); pass --autopilot",
+                        f"HEARTBEAT autopilot {s.hb_autopilot} is neither PX4 (12) nor "
+                        "ArduPilot (3); pass --autopilot",
                         now,
                     )
                     return
@@ -544,7 +622,8 @@ class Runtime:
                 return
             self.set_state(
                 S.PREFLIGHT,
-                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.cfg.sensors} ranges fill the {self.spec.n_rays} rays of spec {self.spec.hash()}",
+                f"{self.autopilot} sysid {self.cfg.target_sysid}, {self.cfg.sensors} "
+                f"ranges fill the {self.spec.n_rays} rays of spec {self.spec.hash()}",
                 now,
             )
             self.hold_yaw = s.yaw_rad
@@ -560,7 +639,8 @@ class Runtime:
             if rays is not None:
                 missing.append(rays)
             self.fail(
-                f"no {', '.join(missing)} from system {self.cfg.target_sysid} within {self.cfg.setup_timeout_s:.0f} s",
+                f"no {', '.join(missing)} from system {self.cfg.target_sysid} within "
+                f"{self.cfg.setup_timeout_s:.0f} s",
                 now,
             )
 
@@ -572,7 +652,8 @@ class Runtime:
             self._request_mode(now)
 
     def _request_mode(self, now: float) -> None:
-        """DO_SET_MODE OFFBOARD (PX4) / GUIDED (ArduPilot), unless one is in flight or was sent < 1 s ago."""
+        """DO_SET_MODE OFFBOARD (PX4) / GUIDED (ArduPilot), unless one is in flight or was sent < 1
+        s ago."""
         base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
             mio.MAV_MODE_FLAG_SAFETY_ARMED if self.sensors.armed else 0
         )
@@ -588,8 +669,11 @@ class Runtime:
             if not self.sensors.armed:
                 self.command_every(mio.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now, every_s=1.5)
         elif now - self.state_t > self.cfg.step_timeout_s:
-            self.fail(f"the autopilot did not enter {self.offboard_name} within "
-                      f"{self.cfg.step_timeout_s:.0f} s", now)  # fmt: skip
+            self.fail(
+                f"the autopilot did not enter {self.offboard_name} within "
+                f"{self.cfg.step_timeout_s:.0f} s",
+                now,
+            )
         else:
             self._request_mode(now)
 
@@ -599,8 +683,11 @@ class Runtime:
             self.climb_xy = s.pos_ned[:2].copy()
             self.arm_d_m = float(s.pos_ned[2])
             if not np.isfinite(s.home_ned[2]):
-                log.warning("no HOME_POSITION from the autopilot: altitudes are above the "
-                            "position at arming (D %.2f m)", self.arm_d_m)  # fmt: skip
+                log.warning(
+                    "no HOME_POSITION from the autopilot: altitudes are above the "
+                    "position at arming (D %.2f m)",
+                    self.arm_d_m,
+                )
             if self.px4:
                 self.set_state(S.CLIMB, f"to {self.start_alt_m:.1f} m", now)
                 self._tick_climb(now)
@@ -654,8 +741,9 @@ class Runtime:
         self.send_velocity(v, self.hold_yaw, now)
 
     def _request_takeoff(self, now: float) -> None:
-        self.command_every(mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.start_alt_m, now=now,
-                           every_s=1.5)  # fmt: skip
+        self.command_every(
+            mio.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, self.start_alt_m, now=now, every_s=1.5
+        )
 
     def _tick_takeoff(self, now: float) -> None:
         # ArduCopter flies NAV_TAKEOFF itself; velocity setpoints now would cancel it
@@ -687,7 +775,8 @@ class Runtime:
             self._start_policy(now, "inputs sound again")
 
     def _tick_reengage(self, now: float) -> None:
-        """After the offboard-loss failsafe: stream hold setpoints on a sound link, then ask for the mode."""
+        """After the offboard-loss failsafe: stream hold setpoints on a sound link, then ask for the
+        mode."""
         s = self.sensors
         self.send_hold(now)
         if not s.armed:
@@ -696,8 +785,12 @@ class Runtime:
             self.resume_state = self.reengage_to
             self.set_state(S.HOLD, f"{self.offboard_name} re-engaged", now)
         elif now - self.state_t > self.cfg.reengage_timeout_s:
-            self.set_state(S.STANDBY, f"{self.offboard_name} not re-engaged within "
-                           f"{self.cfg.reengage_timeout_s:.0f} s; runtime stands by", now)  # fmt: skip
+            self.set_state(
+                S.STANDBY,
+                f"{self.offboard_name} not re-engaged within "
+                f"{self.cfg.reengage_timeout_s:.0f} s; runtime stands by",
+                now,
+            )
         elif s.pose_fault(now, self.max_age_s) is not None:
             self.reengage_stream_t = now  # the link is still bad: the pre-stream starts over
         elif now - self.reengage_stream_t >= (self.cfg.preflight_stream_s if self.px4 else 0.0):
@@ -732,15 +825,23 @@ class Runtime:
         self.yaw_error_rad = float(wrap_angle(self._commanded_at(s.att_t) - heading_m))
         if abs(self.yaw_error_rad) > self.yaw_error_max_rad:
             self.hold_reasons["yaw_error"] = self.hold_reasons.get("yaw_error", 0) + 1
-            self._enter_fault(S.HOLD, f"yaw error {math.degrees(self.yaw_error_rad):.0f} deg "
-                              f"(commanded heading vs ATTITUDE) exceeds "
-                              f"{math.degrees(self.yaw_error_max_rad):.0f} deg", now)  # fmt: skip
+            self._enter_fault(
+                S.HOLD,
+                f"yaw error {math.degrees(self.yaw_error_rad):.0f} deg "
+                f"(commanded heading vs ATTITUDE) exceeds "
+                f"{math.degrees(self.yaw_error_max_rad):.0f} deg",
+                now,
+            )
             return
         try:
             obs = build_observation(
-                np.array([heading_m]), np.array([climb_m]), self.range_frame(now).range_m[None, :],
-                pos_sim, self.goal_sim, self.spec,
-            )  # fmt: skip
+                np.array([heading_m]),
+                np.array([climb_m]),
+                self.range_frame(now).range_m[None, :],
+                pos_sim,
+                self.goal_sim,
+                self.spec,
+            )
         except ValueError as e:
             self._enter_fault(S.HOLD, f"observation refused: {e}", now)
             return
@@ -781,6 +882,7 @@ class Runtime:
             if ts < t:
                 return h
         return self.heading
+
     def _fence_breach(self, pos_ned: np.ndarray, vel_ned: np.ndarray) -> str | None:
         """Why flying ``vel_ned`` from ``pos_ned`` would leave the fence (None: it stays inside).
 
@@ -794,7 +896,10 @@ class Runtime:
         here = ned_to_sim(pos_ned)
         for p, what in ((here, "is"), (stop, "would stop")):
             if np.any(p < lo) or np.any(p > hi):
-                return f"geofence: the vehicle {what} outside the fence at NED {np.round(sim_to_ned(p), 1).tolist()} m"
+                return (
+                    f"geofence: the vehicle {what} outside the fence at NED "
+                    f"{np.round(sim_to_ned(p), 1).tolist()} m"
+                )
         return None
 
     def _fence_stop(self, reason: str, now: float) -> None:
@@ -819,24 +924,31 @@ class Runtime:
         self.set_state(S.LANDING, "", now)
         base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
         if self.px4:
-            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LAND, now=now)
+            self.command(
+                mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LAND, now=now
+            )
         else:
             self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_LAND, now=now)
 
     def _command_hold_mode(self, now: float) -> None:
-        """DO_SET_MODE to the autopilot's position hold: PX4 Hold (AUTO.LOITER), ArduCopter BRAKE."""
+        """DO_SET_MODE to the autopilot's position hold: PX4 Hold (AUTO.LOITER), ArduCopter
+        BRAKE."""
         base = mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
         if self.px4:
-            self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LOITER, now=now)
+            self.command(
+                mio.MAV_CMD_DO_SET_MODE, base, mio.PX4_MAIN_AUTO, mio.PX4_SUB_LOITER, now=now
+            )
         else:
             self.command(mio.MAV_CMD_DO_SET_MODE, base, mio.AP_COPTER_BRAKE, now=now)
 
     def in_control(self) -> bool:
-        """The runtime flies the vehicle: armed in OFFBOARD/GUIDED (last HEARTBEAT), not standing by."""
+        """The runtime flies the vehicle: armed in OFFBOARD/GUIDED (last HEARTBEAT), not standing
+        by."""
         return (
-            self.sensors.armed and self.in_offboard()
+            self.sensors.armed
+            and self.in_offboard()
             and self.state not in (S.WAIT_LINK, S.STANDBY, S.LANDING, S.LANDED, S.FAILED)
-        )  # fmt: skip
+        )
 
     def exit_hold(self, wait_s: float = 1.5, clock: Clock = time.monotonic) -> bool:
         """Before the link closes: command the autopilot's hold mode if the runtime is flying.
@@ -847,10 +959,17 @@ class Runtime:
         if not self.in_control():
             return False
         t = self._exit_now()
-        log.warning("t=%7.2fs exit while flying: commanding %s", self._t(t),
-                    "Hold (AUTO.LOITER)" if self.px4 else "BRAKE")  # fmt: skip
-        self.flog.transition(self._t(t), self.state.value, "EXIT_HOLD",
-                             "PX4 Hold" if self.px4 else "ArduCopter BRAKE")  # fmt: skip
+        log.warning(
+            "t=%7.2fs exit while flying: commanding %s",
+            self._t(t),
+            "Hold (AUTO.LOITER)" if self.px4 else "BRAKE",
+        )
+        self.flog.transition(
+            self._t(t),
+            self.state.value,
+            "EXIT_HOLD",
+            "PX4 Hold" if self.px4 else "ArduCopter BRAKE",
+        )
         self.exit_hold_sent = True
         self.send_hold(t)
         self.commands.results.pop(mio.MAV_CMD_DO_SET_MODE, None)  # the OFFBOARD request's ACK
@@ -885,18 +1004,31 @@ class Runtime:
         r = self.range_frame(now).range_m
         pos = s.pos_ned
         finite_r = r[np.isfinite(r)]
-        self.flog.row({
-            "t_s": self._t(now), "state": self.state.value, "reason": self.reason if self.state_t == now else "",
-            "pos_n_m": float(pos[0]), "pos_e_m": float(pos[1]), "pos_d_m": float(pos[2]),
-            "yaw_rad": float(s.yaw_rad),
-            "range_min_m": float(finite_r.min()) if finite_r.size else math.nan,
-            "range_mean_m": float(finite_r.mean()) if finite_r.size else math.nan,
-            "goal_dist_m": float(np.linalg.norm(self.goal_ned - pos)),
-            "heading_rad": self.heading, "climb_rad": self.climb, "yaw_error_rad": self.yaw_error_rad,
-            "action_steer": self._last_action[0], "action_climb": self._last_action[1],
-            "sp_vn_m_s": self._sp[0], "sp_ve_m_s": self._sp[1], "sp_vd_m_s": self._sp[2], "sp_yaw_rad": self._sp[3],
-            "latency_us": latency_s * 1e6, "late_us": late_s * 1e6,
-        })  # fmt: skip
+        self.flog.row(
+            {
+                "t_s": self._t(now),
+                "state": self.state.value,
+                "reason": self.reason if self.state_t == now else "",
+                "pos_n_m": float(pos[0]),
+                "pos_e_m": float(pos[1]),
+                "pos_d_m": float(pos[2]),
+                "yaw_rad": float(s.yaw_rad),
+                "range_min_m": float(finite_r.min()) if finite_r.size else math.nan,
+                "range_mean_m": float(finite_r.mean()) if finite_r.size else math.nan,
+                "goal_dist_m": float(np.linalg.norm(self.goal_ned - pos)),
+                "heading_rad": self.heading,
+                "climb_rad": self.climb,
+                "yaw_error_rad": self.yaw_error_rad,
+                "action_steer": self._last_action[0],
+                "action_climb": self._last_action[1],
+                "sp_vn_m_s": self._sp[0],
+                "sp_ve_m_s": self._sp[1],
+                "sp_vd_m_s": self._sp[2],
+                "sp_yaw_rad": self._sp[3],
+                "latency_us": latency_s * 1e6,
+                "late_us": late_s * 1e6,
+            }
+        )
 
     def _policy_kind(self) -> str:
         kind = "LSTM" if self.policy.recurrent else "feed-forward"
@@ -908,12 +1040,18 @@ class Runtime:
     def log_start(self) -> None:
         log.info(
             "fly: model %s (spec %s, %s), goal NED %s m, start altitude %.1f m, %.1f Hz on %s",
-            self.cfg.model, self.spec.hash(), self._policy_kind(),
-            self.goal_ned.tolist(), self.start_alt_m, 1 / self.period_s, self.cfg.connect,
-        )  # fmt: skip
+            self.cfg.model,
+            self.spec.hash(),
+            self._policy_kind(),
+            self.goal_ned.tolist(),
+            self.start_alt_m,
+            1 / self.period_s,
+            self.cfg.connect,
+        )
 
     def run(self) -> int:
-        """Fly on the monotonic clock until done, ``duration_s`` or an exception (:func:`run_realtime`)."""
+        """Fly on the monotonic clock until done, ``duration_s`` or an exception
+        (:func:`run_realtime`)."""
         return run_realtime(self)
 
     def close(self) -> None:
@@ -924,13 +1062,20 @@ class Runtime:
         if self.hold_reasons:
             self.counts["hold_reasons"] = dict(sorted(self.hold_reasons.items()))
         summary = {
-            "model": str(self.cfg.model), "spec_hash": self.spec.hash(), "autopilot": self.autopilot,
-            "goal_ned_m": self.goal_ned.tolist(), "rate_hz": 1 / self.period_s,
-            "final_state": self.state.value, "final_reason": self.exit_reason or self.reason,
+            "model": str(self.cfg.model),
+            "spec_hash": self.spec.hash(),
+            "autopilot": self.autopilot,
+            "goal_ned_m": self.goal_ned.tolist(),
+            "rate_hz": 1 / self.period_s,
+            "final_state": self.state.value,
+            "final_reason": self.exit_reason or self.reason,
             "arrived_at_ned_m": None if self.arrived_at is None else self.arrived_at.tolist(),
-            "counts": self.counts, "ignored_sensor_ids": sorted(getattr(self.ranges, "ignored_ids", ())),
-            "model_metadata": {k: v for k, v in self.policy.metadata.items() if k != "train_config"},
-        }  # fmt: skip
+            "counts": self.counts,
+            "ignored_sensor_ids": sorted(getattr(self.ranges, "ignored_ids", ())),
+            "model_metadata": {
+                k: v for k, v in self.policy.metadata.items() if k != "train_config"
+            },
+        }
         self.flog.close(summary)
         close = getattr(self.ranges, "close", None)
         if close is not None:
@@ -941,7 +1086,9 @@ class Runtime:
             pass
 
 
-def run_realtime(rt: Runtime, clock: Clock | None = None, sleep: Callable[[float], None] = time.sleep) -> int:
+def run_realtime(
+    rt: Runtime, clock: Clock | None = None, sleep: Callable[[float], None] = time.sleep
+) -> int:
     """The flight loop: tick ``rt`` every ``rt.period_s`` of ``clock`` until it is done.
 
     ``clock`` defaults to the runtime's own (``time.monotonic`` in flight). Between

@@ -21,7 +21,8 @@ from mardpg_core.spec import Spec
 
 
 class SensorState:
-    """Latest HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED (or ODOMETRY), HOME_POSITION; the range source."""
+    """Latest HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED (or ODOMETRY), HOME_POSITION; the range
+    source."""
 
     def __init__(self, spec: Spec, ranges: RangeSource | None = None):
         self.spec = spec
@@ -37,15 +38,25 @@ class SensorState:
         self.pos_ned = np.full(3, np.nan)
         self.vel_ned = np.full(3, np.nan)
         self.home_t = -math.inf
-        self.home_ned = np.full(3, np.nan)  # HOME_POSITION x, y, z: home in the local (EKF origin) frame
+        self.home_ned = np.full(
+            3, np.nan
+        )  # HOME_POSITION x, y, z: home in the local (EKF origin) frame
 
     # the default DISTANCE_SENSOR source's state, for callers that predate the range seam
     def on_distance_sensor(self, m, now: float) -> None:
         self.ranges.on_distance_sensor(m, now)
 
     def __getattr__(self, name: str):
-        if name in ("range_m", "range_t", "layout_checked", "layout_error", "layout_complete",
-                    "ignored_ids", "no_returns", "last_range_t"):  # fmt: skip
+        if name in (
+            "range_m",
+            "range_t",
+            "layout_checked",
+            "layout_error",
+            "layout_complete",
+            "ignored_ids",
+            "no_returns",
+            "last_range_t",
+        ):
             return getattr(self.__dict__["ranges"], name)
         raise AttributeError(name)
 
@@ -71,8 +82,12 @@ class SensorState:
         self.vel_ned = np.array([m.vx, m.vy, m.vz], dtype=np.float64)
 
     def on_odometry(self, m, now: float) -> None:
-        # ODOMETRY (331) in MAV_FRAME_LOCAL_NED (1) or LOCAL_FRD (20) is an alternative position source
-        if getattr(m, "frame_id", mio.MAV_FRAME_LOCAL_NED) not in (mio.MAV_FRAME_LOCAL_NED, mio.MAV_FRAME_LOCAL_FRD):
+        # ODOMETRY (331) in MAV_FRAME_LOCAL_NED (1) or LOCAL_FRD (20) is an alternative position
+        # source
+        if getattr(m, "frame_id", mio.MAV_FRAME_LOCAL_NED) not in (
+            mio.MAV_FRAME_LOCAL_NED,
+            mio.MAV_FRAME_LOCAL_FRD,
+        ):
             return
         self.lpos_t = now
         self.pos_ned = np.array([m.x, m.y, m.z], dtype=np.float64)
@@ -98,7 +113,10 @@ class SensorState:
         if not math.isfinite(self.pitch_rad):
             return "ATTITUDE pitch is not finite"
         if now - self.lpos_t > max_age_s:
-            return f"LOCAL_POSITION_NED stale ({min(now - self.lpos_t, 999.0):.2f} s > {max_age_s:.2f} s)"
+            return (
+                f"LOCAL_POSITION_NED stale ({min(now - self.lpos_t, 999.0):.2f} s > "
+                f"{max_age_s:.2f} s)"
+            )
         if not np.all(np.isfinite(self.pos_ned)):
             return "LOCAL_POSITION_NED position is not finite"
         return None

@@ -2,7 +2,8 @@
 
 ::
 
-    WAIT_LINK -> PREFLIGHT -> SET_MODE -> ARMING -> CLIMB -> POLICY -> ARRIVED [-> LANDING -> LANDED]
+    WAIT_LINK -> PREFLIGHT -> SET_MODE -> ARMING -> CLIMB -> POLICY -> ARRIVED [-> LANDING ->
+    LANDED]
                                         (ArduPilot: ARMING -> TAKEOFF -> POLICY)
     CLIMB/POLICY/ARRIVED <-> HOLD (bad inputs or policy output)   any <-> LINK_LOST (no HEARTBEAT)
     POLICY/HOLD/ARRIVED -> STANDBY (the autopilot left OFFBOARD/GUIDED or disarmed: a pilot took
@@ -50,8 +51,21 @@ S = State
 # states in which the runtime flies the vehicle in OFFBOARD/GUIDED after set-up
 FLYING = frozenset({S.POLICY, S.HOLD, S.ARRIVED})
 # states a link loss can interrupt, and that LINK_LOST returns to when the HEARTBEAT is back
-_LINKED = frozenset({S.PREFLIGHT, S.SET_MODE, S.ARMING, S.CLIMB, S.TAKEOFF, S.POLICY, S.HOLD,
-                     S.ARRIVED, S.LANDING, S.STANDBY, S.REENGAGE})  # fmt: skip
+_LINKED = frozenset(
+    {
+        S.PREFLIGHT,
+        S.SET_MODE,
+        S.ARMING,
+        S.CLIMB,
+        S.TAKEOFF,
+        S.POLICY,
+        S.HOLD,
+        S.ARRIVED,
+        S.LANDING,
+        S.STANDBY,
+        S.REENGAGE,
+    }
+)
 
 TRANSITIONS: dict[State, frozenset[State]] = {
     S.WAIT_LINK: frozenset({S.PREFLIGHT, S.FAILED}),
@@ -84,7 +98,9 @@ class StateMachine:
     ``on_transition(t_s, old, new, reason)`` is called for every change (the flight log).
     """
 
-    def __init__(self, t0: float, on_transition: Callable[[float, str, str, str], None] | None = None):
+    def __init__(
+        self, t0: float, on_transition: Callable[[float, str, str, str], None] | None = None
+    ):
         self.t0 = t0
         self.state = S.WAIT_LINK
         self.reason = ""
@@ -96,7 +112,9 @@ class StateMachine:
         if new is old and reason == self.reason:
             return
         if new is not old and new not in TRANSITIONS[old]:
-            raise IllegalTransition(f"state {old} -> {new} is not a transition of the runtime ({reason})")
+            raise IllegalTransition(
+                f"state {old} -> {new} is not a transition of the runtime ({reason})"
+            )
         t = now - self.t0
         line = f"t={t:7.2f}s state {old} -> {new}" + (f": {reason}" if reason else "")
         (log.warning if new in _WARN else log.info)(line)

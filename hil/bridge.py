@@ -74,9 +74,12 @@ class BridgeConfig:
     lockstep: bool = True
     base_port: int = 14540
     sensor_hz: float = 20.0
-    """Real-time mode: ATTITUDE/LOCAL_POSITION_NED/DISTANCE_SENSOR rate, Hz (lock-step: 1/step_dt)."""
+    """Real-time mode: ATTITUDE/LOCAL_POSITION_NED/DISTANCE_SENSOR rate, Hz (lock-step:
+    1/step_dt)."""
     autopilot: str = "px4"
-    offboard_timeout_s: float | None = None  # None: PX4 COM_OF_LOSS_T 1 s / ArduCopter GUID_TIMEOUT 3 s
+    offboard_timeout_s: float | None = (
+        None  # None: PX4 COM_OF_LOSS_T 1 s / ArduCopter GUID_TIMEOUT 3 s
+    )
     """Setpoint-loss timeout of the mock autopilots (PX4 COM_OF_LOSS_T / ArduPilot GUID_TIMEOUT)."""
     faults: FaultConfig = field(default_factory=FaultConfig)
     fault_seed: int = 0
@@ -95,7 +98,8 @@ class BridgeConfig:
     """Lock-step with a non-ideal response: physics steps per tick (ideal: one, eq. (1) exactly)."""
     sensors: str = "mavlink"
     """Range source the runtimes fly: ``mavlink`` (DISTANCE_SENSOR) or ``pointcloud`` (the bridge
-    also publishes each UAV's ray grid as a ROS 2 PointCloud2 over DDS, :meth:`Bridge.cloud_topic`)."""
+    also publishes each UAV's ray grid as a ROS 2 PointCloud2 over DDS,
+    :meth:`Bridge.cloud_topic`)."""
     cloud_grid_deg: float = 2.5
     """Point-cloud mode: angular spacing of the ray grid, deg (yaw and pitch). 2.5° puts a grid
     point on every ray of the default spec (yaw 30° and pitch 22.5° apart)."""
@@ -109,17 +113,29 @@ class Endpoint:
         self.i = i
         self.sysid = i + 1
         self.port = cfg.base_port + i
-        self.conn = mio.connect(f"udpout:127.0.0.1:{self.port}", source_system=self.sysid,
-                                source_component=mio.MAV_COMP_ID_AUTOPILOT1)  # fmt: skip
+        self.conn = mio.connect(
+            f"udpout:127.0.0.1:{self.port}",
+            source_system=self.sysid,
+            source_component=mio.MAV_COMP_ID_AUTOPILOT1,
+        )
         sim = bridge.sim
         start_ned = sim_to_ned(sim.start[i])
         self.veh = MockVehicle(
-            self.conn.mav, sysid=self.sysid, personality=cfg.autopilot, spec=sim.spec,
-            stream_hz=1e-3 if cfg.lockstep else cfg.sensor_hz,  # lock-step: frames sent per tick by the bridge
-            ranges_provider=lambda _v, i=i: bridge.sim.ranges_m[i], start_ned=start_ned,
-            yaw_rad=float(heading_to_yaw_ned(sim.heading[i])), tau_s=0.0 if cfg.lockstep else cfg.tau_s,
-            offboard_timeout_s=cfg.offboard_timeout_s, clock=bridge.clock, response=cfg.response,
-        )  # fmt: skip
+            self.conn.mav,
+            sysid=self.sysid,
+            personality=cfg.autopilot,
+            spec=sim.spec,
+            stream_hz=1e-3
+            if cfg.lockstep
+            else cfg.sensor_hz,  # lock-step: frames sent per tick by the bridge
+            ranges_provider=lambda _v, i=i: bridge.sim.ranges_m[i],
+            start_ned=start_ned,
+            yaw_rad=float(heading_to_yaw_ned(sim.heading[i])),
+            tau_s=0.0 if cfg.lockstep else cfg.tau_s,
+            offboard_timeout_s=cfg.offboard_timeout_s,
+            clock=bridge.clock,
+            response=cfg.response,
+        )
         self.veh.home_ned = np.array(
             [start_ned[0], start_ned[1], 0.0]
         )  # the ground under the start
@@ -167,10 +183,14 @@ class Endpoint:
 
     def counts(self) -> dict:
         mav = self.conn.mav
-        out = {"packets_sent": int(mav.total_packets_sent), "bytes_sent": int(mav.total_bytes_sent),
-               "packets_received": int(mav.total_packets_received),
-               "bytes_received": int(mav.total_bytes_received),
-               "setpoints_received": int(self.veh.setpoints_received), "missed_ticks": self.missed_ticks}  # fmt: skip
+        out = {
+            "packets_sent": int(mav.total_packets_sent),
+            "bytes_sent": int(mav.total_bytes_sent),
+            "packets_received": int(mav.total_packets_received),
+            "bytes_received": int(mav.total_bytes_received),
+            "setpoints_received": int(self.veh.setpoints_received),
+            "missed_ticks": self.missed_ticks,
+        }
         if self.faults is not None:
             out["faults"] = dict(self.faults.counts)
         return out
@@ -194,7 +214,9 @@ class Bridge:
         self.endpoints: list[Endpoint] = []
         self.alive_check = None  # callable(i) -> bool: is runtime i's process still running
         self.cloud_pubs: list = []
-        self.cloud_grid_body = cloud_grid(self.spec, cfg.cloud_grid_deg) if cfg.sensors == "pointcloud" else None
+        self.cloud_grid_body = (
+            cloud_grid(self.spec, cfg.cloud_grid_deg) if cfg.sensors == "pointcloud" else None
+        )
 
     def cloud_topic(self, i: int) -> str:
         """ROS 2 topic of UAV ``i``'s point cloud (the base port keeps concurrent bridges apart)."""
@@ -205,7 +227,8 @@ class Bridge:
         return 0 if self.cloud_grid_body is None else len(self.cloud_grid_body)
 
     def _publish_clouds(self, stamp_s: float) -> None:
-        """Every UAV's ray grid in one batched cast; hits at their range, no hit at range_max_m (body FLU)."""
+        """Every UAV's ray grid in one batched cast; hits at their range, no hit at range_max_m
+        (body FLU)."""
         if self.cloud_grid_body is None:
             return
         from deploy.dds import PointCloud2Publisher, make_pointcloud2
@@ -228,7 +251,8 @@ class Bridge:
 
     def _clouds_matched(self) -> bool:
         return self.cloud_grid_body is None or (
-            len(self.cloud_pubs) == self.sim.n_uavs and all(p.matched() > 0 for p in self.cloud_pubs)
+            len(self.cloud_pubs) == self.sim.n_uavs
+            and all(p.matched() > 0 for p in self.cloud_pubs)
         )
 
     def clock(self) -> float:
@@ -272,7 +296,8 @@ class Bridge:
         return pos, heading, climb
 
     def _ready(self, every: bool = True) -> bool:
-        """Every (``every``) or any runtime flies a policy setpoint: armed, offboard, non-zero velocity."""
+        """Every (``every``) or any runtime flies a policy setpoint: armed, offboard, non-zero
+        velocity."""
         flying = [
             v.armed
             and v.in_offboard
@@ -371,7 +396,8 @@ class Bridge:
             if time.monotonic() > t_end:
                 missing = [ep.i for ep in self.endpoints if ep.acked_ms < 0]
                 raise RuntimeError(
-                    f"runtimes of UAVs {missing} did not answer within {self.cfg.startup_timeout_s:.0f} s"
+                    f"runtimes of UAVs {missing} did not answer within "
+                    f"{self.cfg.startup_timeout_s:.0f} s"
                 )
 
     def _await_acks(self, t_ms: int) -> None:
@@ -460,17 +486,29 @@ class Bridge:
         outcome[outcome == EVENT_NONE] = EVENT_TRAPPED  # stopped early: still flying = trapped
         steps = np.rint(np.asarray(ticks) * dt / sim.spec.step_dt_s).astype(np.int64)
         return EpisodeRecord(
-            seed=self.seed, scene=str(sim.scene), outcome=outcome, start_m=sim.start.copy(),
-            goal_m=sim.goal.copy(), path_length_m=sim.path_length_m.copy(), steps=steps,
-            episode_return=ret, calc_ms=np.zeros(0), step_dt_s=float(sim.spec.step_dt_s),
-            trajectory_m=np.stack(traj).astype(np.float32), obstacles=list(sim.world.obstacles),
+            seed=self.seed,
+            scene=str(sim.scene),
+            outcome=outcome,
+            start_m=sim.start.copy(),
+            goal_m=sim.goal.copy(),
+            path_length_m=sim.path_length_m.copy(),
+            steps=steps,
+            episode_return=ret,
+            calc_ms=np.zeros(0),
+            step_dt_s=float(sim.spec.step_dt_s),
+            trajectory_m=np.stack(traj).astype(np.float32),
+            obstacles=list(sim.world.obstacles),
             bounds_m=sim.world.bounds_m,
             volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
-            extra={"setup_s": float(t_start), "wall_s": time.monotonic() - wall0,
-                   "links": [ep.counts() for ep in self.endpoints],
-                   "vehicle_t_s": np.asarray(times), "vehicle_ned_m": np.stack(vpos),
-                   "episode_t0_s": float(t_start)},
-        )  # fmt: skip
+            extra={
+                "setup_s": float(t_start),
+                "wall_s": time.monotonic() - wall0,
+                "links": [ep.counts() for ep in self.endpoints],
+                "vehicle_t_s": np.asarray(times),
+                "vehicle_ned_m": np.stack(vpos),
+                "episode_t0_s": float(t_start),
+            },
+        )
 
     def close_links(self) -> None:
         for ep in self.endpoints:

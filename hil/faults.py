@@ -70,7 +70,8 @@ class FaultConfig:
 
 
 class LinkFaults:
-    """The faulty link of one UAV. ``now`` arguments are bridge-clock seconds (virtual in lock-step)."""
+    """The faulty link of one UAV. ``now`` arguments are bridge-clock seconds (virtual in
+    lock-step)."""
 
     def __init__(self, cfg: FaultConfig, rng: np.random.Generator):
         self.cfg = cfg
@@ -78,8 +79,11 @@ class LinkFaults:
         self.episode_t0: float | None = None  # outage window is relative to this
         self._queue: list[tuple[float, int, str, object]] = []
         self._seq = itertools.count()
-        self.counts = {f"{d}_{k}": 0 for d in (UPLINK, DOWNLINK)
-                       for k in ("sent", "dropped", "outage", "delivered")}  # fmt: skip
+        self.counts = {
+            f"{d}_{k}": 0
+            for d in (UPLINK, DOWNLINK)
+            for k in ("sent", "dropped", "outage", "delivered")
+        }
         self.counts["sensor_dropped"] = 0
 
     def in_outage(self, now: float) -> bool:
@@ -90,7 +94,8 @@ class LinkFaults:
         return c.outage_at_s <= t < c.outage_at_s + c.outage_s
 
     def submit(self, direction: str, msg, now: float) -> None:
-        """Hand ``msg`` to the link at ``now``; it is lost or becomes due later (see :meth:`due`)."""
+        """Hand ``msg`` to the link at ``now``; it is lost or becomes due later (see
+        :meth:`due`)."""
         c = self.cfg
         self.counts[f"{direction}_sent"] += 1
         if self.in_outage(now):
@@ -99,8 +104,12 @@ class LinkFaults:
         if c.drop > 0 and self.rng.random() < c.drop:
             self.counts[f"{direction}_dropped"] += 1
             return
-        if (c.sensor_dropout > 0 and direction == DOWNLINK and msg.get_type() == "DISTANCE_SENSOR"
-                and self.rng.random() < c.sensor_dropout):  # fmt: skip
+        if (
+            c.sensor_dropout > 0
+            and direction == DOWNLINK
+            and msg.get_type() == "DISTANCE_SENSOR"
+            and self.rng.random() < c.sensor_dropout
+        ):
             self.counts["sensor_dropped"] += 1
             return
         delay_s = c.delay_ms / 1e3

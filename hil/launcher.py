@@ -60,7 +60,8 @@ class HilConfig:
     """The mock's setpoint-loss timeout, s; None: the autopilot's default (PX4 COM_OF_LOSS_T 1 s,
     ArduCopter GUID_TIMEOUT 3 s)."""
     reengage: bool = False
-    """``mardpg fly --reengage``: ask for OFFBOARD again after a failsafe that followed a link gap."""
+    """``mardpg fly --reengage``: ask for OFFBOARD again after a failsafe that followed a link
+    gap."""
     log_dir: str = "hil_logs"
     obstacles: tuple | None = None
     """Custom world (tests): obstacle dicts with ``starts`` and ``goals``."""
@@ -89,7 +90,8 @@ class HilConfig:
             raise ValueError(f"--uavs must be an integer in 1..200, got {self.uavs!r}")
         if not 1 <= self.base_port <= 65535 - self.uavs:
             raise ValueError(
-                f"--base-port must leave room for {self.uavs} ports below 65536, got {self.base_port}"
+                f"--base-port must leave room for {self.uavs} ports below 65536, got "
+                f"{self.base_port}"
             )
         from mardpg_sim.vehicle import preset
 
@@ -134,8 +136,15 @@ class RuntimeGroup:
             os.pathsep
         )
         env.setdefault("OMP_NUM_THREADS", "1")
-        p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                             cwd=str(REPO_ROOT), env=env, start_new_session=True)  # fmt: skip
+        p = subprocess.Popen(
+            argv,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=str(REPO_ROOT),
+            env=env,
+            start_new_session=True,
+        )
         self.procs.append(p)
         self._logs.append(f)
         return p
@@ -148,7 +157,8 @@ class RuntimeGroup:
         return [p.pid for p in self.procs]
 
     def stop(self, grace_s: float = 5.0) -> list[int | None]:
-        """SIGTERM every group (flight logs get written), then SIGKILL whatever is left; reap all."""
+        """SIGTERM every group (flight logs get written), then SIGKILL whatever is left; reap
+        all."""
         for p in self.procs:
             if p.poll() is None:
                 try:
@@ -175,18 +185,42 @@ class RuntimeGroup:
         return codes
 
 
-def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, stem: str,
-                  log_dir: Path, geofence_ned: np.ndarray | None = None,
-                  cloud: tuple[str, int] | None = None) -> list[str]:  # fmt: skip
+def _runtime_argv(
+    cfg: HilConfig,
+    i: int,
+    goal_ned: np.ndarray,
+    start_z: float,
+    stem: str,
+    log_dir: Path,
+    geofence_ned: np.ndarray | None = None,
+    cloud: tuple[str, int] | None = None,
+) -> list[str]:
     port = cfg.base_port + i
     common = [
-        "--connect", f"udpin:0.0.0.0:{port}", "--model", str(cfg.model),
-        "--goal=" + ",".join(repr(float(x)) for x in goal_ned), "--sysid", str(i + 1),
-        "--uav-index", str(i), "--start-alt", repr(float(start_z)),
-        "--arrival-radius", repr(float(cfg.arrival_radius_m)), "--autopilot", cfg.autopilot,
-        "--log-dir", str(log_dir), "--log-name", stem, "--setup-timeout", "120",
-        "--log-level", cfg.runtime_log_level,
-    ]  # fmt: skip
+        "--connect",
+        f"udpin:0.0.0.0:{port}",
+        "--model",
+        str(cfg.model),
+        "--goal=" + ",".join(repr(float(x)) for x in goal_ned),
+        "--sysid",
+        str(i + 1),
+        "--uav-index",
+        str(i),
+        "--start-alt",
+        repr(float(start_z)),
+        "--arrival-radius",
+        repr(float(cfg.arrival_radius_m)),
+        "--autopilot",
+        cfg.autopilot,
+        "--log-dir",
+        str(log_dir),
+        "--log-name",
+        stem,
+        "--setup-timeout",
+        "120",
+        "--log-level",
+        cfg.runtime_log_level,
+    ]
     if cfg.reengage:
         common.append("--reengage")
     if cfg.shield:
@@ -194,7 +228,14 @@ def _runtime_argv(cfg: HilConfig, i: int, goal_ned: np.ndarray, start_z: float, 
     if geofence_ned is not None:  # the world box, for memplan / the shield
         common.append("--geofence=" + ",".join(repr(float(x)) for x in np.ravel(geofence_ned)))
     if cloud is not None:  # the bridge's PointCloud2 topic and its points per cloud
-        common += ["--sensors", "pointcloud", "--cloud-topic", cloud[0], "--cloud-min-points", str(cloud[1])]
+        common += [
+            "--sensors",
+            "pointcloud",
+            "--cloud-topic",
+            cloud[0],
+            "--cloud-min-points",
+            str(cloud[1]),
+        ]
     if cfg.realtime:
         return [sys.executable, "-m", "mardpg_nav.cli", "fly", *common]
     return [sys.executable, "-m", "hil.lockstep_runtime", *common]
@@ -214,7 +255,8 @@ def check_ports_free(base_port: int, n: int) -> None:
                 sock.bind(("0.0.0.0", base_port + i))
             except OSError:
                 raise ValueError(
-                    f"UDP port {base_port + i} (UAV {i}) is in use (another `mardpg hil`, a SITL or "
+                    f"UDP port {base_port + i} (UAV {i}) is in use (another `mardpg hil`, "
+                    "a SITL or "
                     f"a runtime listens there); pick free ports with --base-port"
                 ) from None
 
@@ -227,9 +269,14 @@ def _flight_summary(log_dir: Path, stem: str) -> dict:
         out["error"] = "flight log JSON missing"
         return out
     s = json.loads(j.read_text())
-    out.update(final_state=s.get("final_state"), final_reason=s.get("final_reason"),
-               counts=s.get("counts"), latency_us=s.get("latency_us"), late_us=s.get("late_us"),
-               states=sorted({t["to"] for t in s.get("transitions", [])}))  # fmt: skip
+    out.update(
+        final_state=s.get("final_state"),
+        final_reason=s.get("final_reason"),
+        counts=s.get("counts"),
+        latency_us=s.get("latency_us"),
+        late_us=s.get("late_us"),
+        states=sorted({t["to"] for t in s.get("transitions", [])}),
+    )
     calc, late = [], []
     c = log_dir / f"{stem}.csv"
     if c.is_file():
@@ -285,16 +332,31 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     except ImportError:  # pragma: no cover - onnxruntime is part of the deploy layer
         spec = DEFAULT_SPEC
     sim_cfg = SimConfig(
-        scene="custom" if cfg.obstacles is not None else cfg.scene, density=float(cfg.density),
-        density_scale=cfg.density_scale, n_uavs=cfg.uavs, noise_sigma=float(cfg.noise), max_steps=cfg.max_steps,
-        arrival_radius_m=float(cfg.arrival_radius_m), spec=spec, obstacles=cfg.obstacles,
-        starts=cfg.starts, goals=cfg.goals,
-    )  # fmt: skip
-    bcfg = BridgeConfig(sim=sim_cfg, lockstep=not cfg.realtime, base_port=cfg.base_port,
-                        sensor_hz=cfg.sensor_hz, autopilot=cfg.autopilot,
-                        offboard_timeout_s=cfg.offboard_timeout_s, faults=cfg.faults,
-                        fault_seed=cfg.fault_seed, response=cfg.response, sensors=cfg.sensors,
-                        cloud_grid_deg=cfg.cloud_grid_deg)  # fmt: skip
+        scene="custom" if cfg.obstacles is not None else cfg.scene,
+        density=float(cfg.density),
+        density_scale=cfg.density_scale,
+        n_uavs=cfg.uavs,
+        noise_sigma=float(cfg.noise),
+        max_steps=cfg.max_steps,
+        arrival_radius_m=float(cfg.arrival_radius_m),
+        spec=spec,
+        obstacles=cfg.obstacles,
+        starts=cfg.starts,
+        goals=cfg.goals,
+    )
+    bcfg = BridgeConfig(
+        sim=sim_cfg,
+        lockstep=not cfg.realtime,
+        base_port=cfg.base_port,
+        sensor_hz=cfg.sensor_hz,
+        autopilot=cfg.autopilot,
+        offboard_timeout_s=cfg.offboard_timeout_s,
+        faults=cfg.faults,
+        fault_seed=cfg.fault_seed,
+        response=cfg.response,
+        sensors=cfg.sensors,
+        cloud_grid_deg=cfg.cloud_grid_deg,
+    )
     log_root = Path(cfg.log_dir)
     flight_dir = log_root / "flight_logs"
     old_term = _install_signal_handlers()
@@ -319,7 +381,14 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
                 if cfg.sensors == "pointcloud":
                     cloud = (bridge.cloud_topic(i), bridge.cloud_points_per_uav)
                 argv = _runtime_argv(
-                    cfg, i, goals[i], float(bridge.sim.start[i, 2]), stems[i], flight_dir, fence, cloud
+                    cfg,
+                    i,
+                    goals[i],
+                    float(bridge.sim.start[i, 2]),
+                    stems[i],
+                    flight_dir,
+                    fence,
+                    cloud,
                 )
                 group.start(argv, flight_dir / f"{stems[i]}.stderr")
             bridge.alive_check = group.alive
@@ -332,15 +401,24 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
                 [x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64
             )
             records.append(res)
-            episodes.append({
-                "seed": int(seed), "outcome": res.outcome.tolist(), "setup_s": res.extra["setup_s"],
-                "wall_s": res.extra["wall_s"], "links": res.extra["links"], "runtimes": fl, "exit_codes": codes,
-                "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
-            })  # fmt: skip
+            episodes.append(
+                {
+                    "seed": int(seed),
+                    "outcome": res.outcome.tolist(),
+                    "setup_s": res.extra["setup_s"],
+                    "wall_s": res.extra["wall_s"],
+                    "links": res.extra["links"],
+                    "runtimes": fl,
+                    "exit_codes": codes,
+                    "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
+                }
+            )
             if progress is not None:
                 m = compute_metrics([res])
-                progress(f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
-                         f"collision {m['collision_rate']:.2f} ({res.extra['wall_s']:.1f} s wall)")  # fmt: skip
+                progress(
+                    f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
+                    f"collision {m['collision_rate']:.2f} ({res.extra['wall_s']:.1f} s wall)"
+                )
     finally:
         group.stop()
         bridge.close()
@@ -353,17 +431,26 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     cpu_child = (ru1_child.ru_utime - ru0_child.ru_utime) + (
         ru1_child.ru_stime - ru0_child.ru_stime
     )
-    cond = Condition(scene=cfg.scene if cfg.obstacles is None else "custom", density=cfg.density,
-                     uavs=cfg.uavs, noise=cfg.noise, max_steps=cfg.max_steps,
-                     density_scale=cfg.density_scale)  # fmt: skip
+    cond = Condition(
+        scene=cfg.scene if cfg.obstacles is None else "custom",
+        density=cfg.density,
+        uavs=cfg.uavs,
+        noise=cfg.noise,
+        max_steps=cfg.max_steps,
+        density_scale=cfg.density_scale,
+    )
     name = f"hil:{Path(cfg.model).name}" + ("+shield" if cfg.shield else "")
     result = condition_result(cond.as_dict(name), records)
     missed = [
         f["counts"]["missed_periods"] for ep in episodes for f in ep["runtimes"] if f.get("counts")
     ]
     ticks = [f["counts"]["ticks"] for ep in episodes for f in ep["runtimes"] if f.get("counts")]
-    late_p99 = [f["late_us"]["p99"] for ep in episodes for f in ep["runtimes"]
-                if f.get("late_us") and f["late_us"]["p99"] is not None]  # fmt: skip
+    late_p99 = [
+        f["late_us"]["p99"]
+        for ep in episodes
+        for f in ep["runtimes"]
+        if f.get("late_us") and f["late_us"]["p99"] is not None
+    ]
     report = {
         "conditions": [result],
         "overall": {"policy": name, **compute_metrics(records)},
@@ -380,7 +467,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
             offboard_timeout_s=bridge.offboard_timeout_s,
             reengage=cfg.reengage,
             base_port=cfg.base_port,
-        ),  # fmt: skip
+        ),
         "hil": {
             "wall_s": wall,
             "flight_wall_s": flight_s,
@@ -403,7 +490,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
                     if f.get("policy_late_p99_us") is not None
                 ),
                 default=None,
-            ),  # fmt: skip
+            ),
             "episodes": episodes,
         },
     }

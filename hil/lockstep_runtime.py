@@ -47,8 +47,9 @@ class SteppedClock:
         return self.t_s
 
 
-def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0,
-                 cloud_wait_s: float = 1.0) -> int:  # fmt: skip
+def run_lockstep(
+    rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0, cloud_wait_s: float = 1.0
+) -> int:
     """Tick ``rt`` once per clock beacon from its vehicle until it is done or the bridge is silent.
 
     ``rt`` must have been built with ``clock`` (its start time is the clock's). The runtime
@@ -56,7 +57,8 @@ def run_lockstep(rt: Runtime, clock: SteppedClock, idle_timeout_s: float = 30.0,
     ``idle_timeout_s`` wall-clock s without traffic.
     """
     last_rx = time.monotonic()
-    # a point cloud stamped on the simulator's clock: wait for the tick's cloud, age it in virtual time
+    # a point cloud stamped on the simulator's clock: wait for the tick's cloud, age it in virtual
+    # time
     cloud = rt.ranges if hasattr(rt.ranges, "wait_for") else None
     if cloud is not None:
         cloud.clock = clock
@@ -99,8 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m hil.lockstep_runtime", description=__doc__.splitlines()[0]
     )
     flyargs.configure(p)
-    p.add_argument("--idle-timeout", type=float, default=30.0,
-                   help="exit when the bridge sends nothing for this many wall-clock s")  # fmt: skip
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        help="exit when the bridge sends nothing for this many wall-clock s",
+    )
     args = p.parse_args(argv)
     cfg = flyargs.setup_from_args(args)
     clock = SteppedClock(0.0)

@@ -64,22 +64,28 @@ OutgoingHook = Callable[[object], object]
 _ml = mio.mavlink
 # SYS_STATUS: the sensors present, enabled and healthy (MAVSDK reads position health from them)
 _SENSORS_OK = (
-    _ml.MAV_SYS_STATUS_SENSOR_3D_GYRO | _ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | _ml.MAV_SYS_STATUS_SENSOR_3D_MAG | _ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | _ml.MAV_SYS_STATUS_SENSOR_GPS | _ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | _ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | _ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | _ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | _ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    _ml.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | _ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | _ml.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | _ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | _ml.MAV_SYS_STATUS_SENSOR_GPS
+    | _ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | _ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | _ml.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | _ml.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | _ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | _ml.MAV_SYS_STATUS_AHRS
-)  # fmt: skip
+)
 # a repeated request sends the message again
 _REQUESTS = (mio.MAV_CMD_REQUEST_MESSAGE, mio.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES)
 _RATE_MSGS = (mio.MSG_ID_ATTITUDE, mio.MSG_ID_LOCAL_POSITION_NED)
-_FORCE_DISARM = 21196
+_FORCE_DISARM = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 # setpoint-loss timeouts, s: PX4 COM_OF_LOSS_T (default 1 s), ArduCopter GUID_TIMEOUT (default 3 s)
 OFFBOARD_TIMEOUT_S = {"px4": 1.0, "ardupilot": 3.0}
 # PX4 grants OFFBOARD only to a setpoint stream that has run for this long at > 2 Hz
 OFFBOARD_STREAM_S = 1.0
-_STREAM_GAP_S = 0.5  # a gap longer than this (below 2 Hz) ends a setpoint stream  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+# a gap longer than this (below 2 Hz) ends a setpoint stream
+_STREAM_GAP_S = 0.5
 
 
 class MockVehicle:
@@ -118,9 +124,16 @@ class MockVehicle:
         # it); without message_hz the request is acknowledged and the pose stays in the frame.
         bad = set(message_hz or {}) - set(_RATE_MSGS)
         if bad:
-            raise ValueError(f"message_hz: only ATTITUDE (30) and LOCAL_POSITION_NED (32) have own rates, got {sorted(bad)}")
-        self._default_period = {m: (1.0 / hz if hz else math.inf) for m, hz in (message_hz or {}).items()}
-        self.msg_period_s: dict[int, float | None] = {m: self._default_period.get(m) for m in _RATE_MSGS}
+            raise ValueError(
+                "message_hz: only ATTITUDE (30) and LOCAL_POSITION_NED (32) have own "
+                f"rates, got {sorted(bad)}"
+            )
+        self._default_period = {
+            m: (1.0 / hz if hz else math.inf) for m, hz in (message_hz or {}).items()
+        }
+        self.msg_period_s: dict[int, float | None] = {
+            m: self._default_period.get(m) for m in _RATE_MSGS
+        }
         self._next_msg = {m: 0.0 for m in _RATE_MSGS}
         self.interval_requests: list[tuple[int, float]] = []  # (message id, interval µs) accepted
         self.ranges_provider = ranges_provider or (
@@ -197,26 +210,37 @@ class MockVehicle:
     @property
     def mode_name(self) -> str:
         if self.px4:
-            return {mio.PX4_OFFBOARD: "OFFBOARD", mio.PX4_HOLD: "HOLD", mio.PX4_LAND: "LAND",
-                    mio.PX4_TAKEOFF: "TAKEOFF", mio.PX4_POSCTL: "POSCTL"}.get(self.custom_mode, f"PX4:{self.custom_mode}")  # fmt: skip
-        return {mio.AP_COPTER_STABILIZE: "STABILIZE", mio.AP_COPTER_GUIDED: "GUIDED",
-                mio.AP_COPTER_LOITER: "LOITER", mio.AP_COPTER_LAND: "LAND",
-                mio.AP_COPTER_BRAKE: "BRAKE"}.get(  # fmt: skip
-            self.custom_mode, f"AP:{self.custom_mode}"
-        )
+            return {
+                mio.PX4_OFFBOARD: "OFFBOARD",
+                mio.PX4_HOLD: "HOLD",
+                mio.PX4_LAND: "LAND",
+                mio.PX4_TAKEOFF: "TAKEOFF",
+                mio.PX4_POSCTL: "POSCTL",
+            }.get(self.custom_mode, f"PX4:{self.custom_mode}")
+        return {
+            mio.AP_COPTER_STABILIZE: "STABILIZE",
+            mio.AP_COPTER_GUIDED: "GUIDED",
+            mio.AP_COPTER_LOITER: "LOITER",
+            mio.AP_COPTER_LAND: "LAND",
+            mio.AP_COPTER_BRAKE: "BRAKE",
+        }.get(self.custom_mode, f"AP:{self.custom_mode}")
 
     @property
     def on_ground(self) -> bool:
         return self.pos_ned[2] >= self.home_ned[2] - 0.05
 
     def _setpoints_streaming(self) -> bool:
-        """An unbroken stream (> 2 Hz) for more than OFFBOARD_STREAM_S: what PX4 takes OFFBOARD on."""
+        """An unbroken stream (> 2 Hz) for more than OFFBOARD_STREAM_S: what PX4 takes OFFBOARD
+        on."""
         now = self.now_s()
-        return (now - self.last_setpoint_t < _STREAM_GAP_S
-                and now - self.stream_start_t > OFFBOARD_STREAM_S)  # fmt: skip
+        return (
+            now - self.last_setpoint_t < _STREAM_GAP_S
+            and now - self.stream_start_t > OFFBOARD_STREAM_S
+        )
 
     def _offboard_lost(self, why: str) -> None:
-        """PX4's offboard-loss failsafe with COM_OBL_RC_ACT 0: Position mode, holding where it is."""
+        """PX4's offboard-loss failsafe with COM_OBL_RC_ACT 0: Position mode, holding where it
+        is."""
         self.hold_pos_ned = self.pos_ned.copy()
         self.custom_mode = mio.PX4_POSCTL
         self._event(f"POSCTL ({why})")
@@ -229,11 +253,25 @@ class MockVehicle:
         if tgt is not None and tgt not in (0, self.sysid):
             return
         if t == "COMMAND_LONG":
-            self._command(msg, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
-                                             msg.param5, msg.param6, msg.param7])  # fmt: skip
+            self._command(
+                msg,
+                msg.command,
+                [
+                    msg.param1,
+                    msg.param2,
+                    msg.param3,
+                    msg.param4,
+                    msg.param5,
+                    msg.param6,
+                    msg.param7,
+                ],
+            )
         elif t == "COMMAND_INT":
-            self._command(msg, msg.command, [msg.param1, msg.param2, msg.param3, msg.param4,
-                                             msg.x, msg.y, msg.z])  # fmt: skip
+            self._command(
+                msg,
+                msg.command,
+                [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z],
+            )
         elif t == "SET_POSITION_TARGET_LOCAL_NED":
             self._setpoint(msg)
         elif t == "SET_MODE":
@@ -241,8 +279,9 @@ class MockVehicle:
             if not ok:
                 self._event(f"SET_MODE {msg.custom_mode} refused")
         elif t in ("PARAM_REQUEST_LIST",):
-            self.mav.param_value_send(b"SYSID_THISMAV" if not self.px4 else b"MAV_SYS_ID",
-                                      float(self.sysid), 6, 1, 0)  # fmt: skip
+            self.mav.param_value_send(
+                b"SYSID_THISMAV" if not self.px4 else b"MAV_SYS_ID", float(self.sysid), 6, 1, 0
+            )
 
     def _ack(self, req, command: int, result: int) -> None:
         self._send(
@@ -261,8 +300,13 @@ class MockVehicle:
         key = (req.get_srcSystem(), req.get_srcComponent(), cmd)
         params = tuple(float(x) for x in p)
         last = self._last_cmd.get(key)
-        if (getattr(req, "confirmation", 0) > 0 and last is not None and last[0] == params
-                and self.now_s() - last[1] < 3.0 and cmd not in _REQUESTS):  # fmt: skip
+        if (
+            getattr(req, "confirmation", 0) > 0
+            and last is not None
+            and last[0] == params
+            and self.now_s() - last[1] < 3.0
+            and cmd not in _REQUESTS
+        ):
             self.command_retransmissions += 1
             self._ack(req, cmd, mio.MAV_RESULT_ACCEPTED)
             return
@@ -323,8 +367,13 @@ class MockVehicle:
             self._send_autopilot_version()
         elif msg_id == mio.MSG_ID_HOME_POSITION:
             self._send_home()
-        elif msg_id in (mio.MSG_ID_HEARTBEAT, mio.MSG_ID_SYS_STATUS, mio.MSG_ID_ATTITUDE,
-                        mio.MSG_ID_LOCAL_POSITION_NED, mio.MSG_ID_EXTENDED_SYS_STATE):  # fmt: skip
+        elif msg_id in (
+            mio.MSG_ID_HEARTBEAT,
+            mio.MSG_ID_SYS_STATUS,
+            mio.MSG_ID_ATTITUDE,
+            mio.MSG_ID_LOCAL_POSITION_NED,
+            mio.MSG_ID_EXTENDED_SYS_STATE,
+        ):
             self.publish(self.clock(), force=True)
         else:
             return mio.MAV_RESULT_UNSUPPORTED
@@ -348,7 +397,9 @@ class MockVehicle:
         if self.px4:
             if custom_mode == mio.PX4_OFFBOARD:
                 if not self._setpoints_streaming():
-                    self._event(f"OFFBOARD refused: no setpoint stream for {OFFBOARD_STREAM_S:.0f} s")
+                    self._event(
+                        f"OFFBOARD refused: no setpoint stream for {OFFBOARD_STREAM_S:.0f} s"
+                    )
                     return False
             elif custom_mode == mio.PX4_HOLD:
                 self.hold_pos_ned = self.pos_ned.copy()
@@ -385,7 +436,8 @@ class MockVehicle:
             self.custom_mode = mio.PX4_TAKEOFF
         elif self.custom_mode != mio.AP_COPTER_GUIDED:
             return mio.MAV_RESULT_DENIED
-        else:  # ArduCopter: NAV_TAKEOFF puts GUIDED in its takeoff submode, dropping earlier targets
+        # ArduCopter: NAV_TAKEOFF puts GUIDED in its takeoff submode, dropping earlier targets
+        else:
             self.sp_vel_ned = self.sp_pos_ned = None
         self.hold_pos_ned = np.array([self.pos_ned[0], self.pos_ned[1], self.home_ned[2] - alt])
         self._event(f"TAKEOFF to {alt:.1f} m")
@@ -424,7 +476,8 @@ class MockVehicle:
         holding_pos = None
         if self.in_offboard and self.now_s() - self.last_setpoint_t <= self.offboard_timeout_s:
             if self.sp_vel_ned is not None and not self.px4 and self.on_ground:
-                # ArduCopter runs guided velocity only once flying: on the ground it needs NAV_TAKEOFF
+                # ArduCopter runs guided velocity only once flying: on the ground it needs
+                # NAV_TAKEOFF
                 if not self._ignored_on_ground:
                     self._ignored_on_ground = True
                     self._event("GUIDED velocity ignored on the ground (take off first)")
@@ -467,9 +520,15 @@ class MockVehicle:
         yaw_sp = math.nan if yaw_t is None else float(yaw_t)
         rate_sp = math.nan if yaw_rate_t is None else float(yaw_rate_t)
         vel, yaw, _rate, acc = response_step(
-            self._rp, self.vel_ned[None, :], np.array([old]), np.array([self.yaw_rate]),
-            v_t[None, :], np.array([yaw_sp]), dt, np.array([rate_sp]),
-        )  # fmt: skip
+            self._rp,
+            self.vel_ned[None, :],
+            np.array([old]),
+            np.array([self.yaw_rate]),
+            v_t[None, :],
+            np.array([yaw_sp]),
+            dt,
+            np.array([rate_sp]),
+        )
         self.vel_ned = vel[0]
         if not self.armed:
             self.vel_ned[:] = 0.0
@@ -506,9 +565,14 @@ class MockVehicle:
             self._send_heartbeat()
         if force or now >= self._next_status:
             self._next_status = now + 1.0 if not force else self._next_status
-            self._send(self.mav.sys_status_encode(_SENSORS_OK, _SENSORS_OK, _SENSORS_OK, 200,
-                                                  12600, 500, 90, 0, 0, 0, 0, 0, 0))  # fmt: skip
-            landed = mio.MAV_LANDED_STATE_ON_GROUND if self.on_ground else mio.MAV_LANDED_STATE_IN_AIR
+            self._send(
+                self.mav.sys_status_encode(
+                    _SENSORS_OK, _SENSORS_OK, _SENSORS_OK, 200, 12600, 500, 90, 0, 0, 0, 0, 0, 0
+                )
+            )
+            landed = (
+                mio.MAV_LANDED_STATE_ON_GROUND if self.on_ground else mio.MAV_LANDED_STATE_IN_AIR
+            )
             self._send(self.mav.extended_sys_state_encode(0, landed))
         if force or now >= self._next_stream:
             if not force:
@@ -526,8 +590,11 @@ class MockVehicle:
     def _send_pose(self, msg_id: int) -> None:
         tb = self._boot_ms()
         if msg_id == mio.MSG_ID_ATTITUDE:
-            self._send(self.mav.attitude_encode(tb, self.roll_rad, self.pitch_rad, self.yaw_rad,
-                                                0.0, 0.0, self.yaw_rate))  # fmt: skip
+            self._send(
+                self.mav.attitude_encode(
+                    tb, self.roll_rad, self.pitch_rad, self.yaw_rad, 0.0, 0.0, self.yaw_rate
+                )
+            )
         else:
             p, v = self.pos_ned, self.vel_ned
             self._send(self.mav.local_position_ned_encode(tb, p[0], p[1], p[2], v[0], v[1], v[2]))
@@ -551,29 +618,64 @@ class MockVehicle:
                 # report max + 1 m (quality unknown); PX4 flags the out-of-bounds reading
                 # invalid (signal_quality 1)
                 cm, quality = dmax + 100, (1 if self.px4 else 0)
-            self._send(self.mav.distance_sensor_encode(
-                tb, dmin, dmax, cm, 0, i, mio.MAV_SENSOR_ROTATION_CUSTOM, 255,
-                0.0, 0.0, [float(x) for x in self.quats[i]], quality))  # fmt: skip
+            self._send(
+                self.mav.distance_sensor_encode(
+                    tb,
+                    dmin,
+                    dmax,
+                    cm,
+                    0,
+                    i,
+                    mio.MAV_SENSOR_ROTATION_CUSTOM,
+                    255,
+                    0.0,
+                    0.0,
+                    [float(x) for x in self.quats[i]],
+                    quality,
+                )
+            )
 
     def _send_heartbeat(self) -> None:
-        base = (mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_GUIDED_ENABLED
-                | mio.MAV_MODE_FLAG_STABILIZE_ENABLED)  # fmt: skip
+        base = (
+            mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | mio.MAV_MODE_FLAG_GUIDED_ENABLED
+            | mio.MAV_MODE_FLAG_STABILIZE_ENABLED
+        )
         if self.armed:
             base |= mio.MAV_MODE_FLAG_SAFETY_ARMED
         autopilot = mio.MAV_AUTOPILOT_PX4 if self.px4 else mio.MAV_AUTOPILOT_ARDUPILOTMEGA
         status = mio.MAV_STATE_ACTIVE if self.armed else mio.MAV_STATE_STANDBY
-        self._send(self.mav.heartbeat_encode(mio.MAV_TYPE_QUADROTOR, autopilot, base,
-                                             self.custom_mode, status, 3))  # fmt: skip
+        self._send(
+            self.mav.heartbeat_encode(
+                mio.MAV_TYPE_QUADROTOR, autopilot, base, self.custom_mode, status, 3
+            )
+        )
 
     def _send_autopilot_version(self) -> None:
         ver = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (5 << 16) | 255
-        self._send(self.mav.autopilot_version_encode(
-            mio.PROTOCOL_CAPABILITIES, ver, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x26AC, 0x11, 1000 + self.sysid))  # fmt: skip
+        self._send(
+            self.mav.autopilot_version_encode(
+                mio.PROTOCOL_CAPABILITIES,
+                ver,
+                0,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0x26AC,
+                0x11,
+                1000 + self.sysid,
+            )
+        )
 
     def _send_home(self) -> None:
         h = self.home_ned
-        self._send(self.mav.home_position_encode(
-            473977420, 85455940, 0, h[0], h[1], h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0))  # fmt: skip
+        self._send(
+            self.mav.home_position_encode(
+                473977420, 85455940, 0, h[0], h[1], h[2], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0
+            )
+        )
 
 
 def serve(
@@ -617,8 +719,12 @@ def open_vehicle(
     **kwargs,
 ) -> tuple[object, MockVehicle]:
     """Connect ``link`` (e.g. ``udpout:127.0.0.1:14540``) and build a vehicle on it."""
-    conn = mio.connect(link, source_system=sysid, source_component=mio.MAV_COMP_ID_AUTOPILOT1,
-                       signing_key=signing_key)  # fmt: skip
+    conn = mio.connect(
+        link,
+        source_system=sysid,
+        source_component=mio.MAV_COMP_ID_AUTOPILOT1,
+        signing_key=signing_key,
+    )
     veh = MockVehicle(
         conn.mav, sysid=sysid, personality="ardupilot" if ardupilot else "px4", **kwargs
     )
@@ -638,13 +744,26 @@ def main(
     response: VehicleResponse | str | None = None,
 ) -> int:
     """The ``mardpg mock-autopilot`` process: one vehicle on one link until interrupted."""
-    conn, veh = open_vehicle(link, sysid=sysid, ardupilot=ardupilot, signing_key=signing_key,
-                             stream_hz=stream_hz, start_ned=start_ned, yaw_rad=yaw_rad, spec=spec,
-                             response=response)  # fmt: skip
+    conn, veh = open_vehicle(
+        link,
+        sysid=sysid,
+        ardupilot=ardupilot,
+        signing_key=signing_key,
+        stream_hz=stream_hz,
+        start_ned=start_ned,
+        yaw_rad=yaw_rad,
+        spec=spec,
+        response=response,
+    )
     log.info(
         "mock %s autopilot sysid %d on %s (streams %.0f Hz, offboard timeout %.1f s, response %s)",
-        veh.personality, sysid, link, stream_hz, veh.offboard_timeout_s, veh.response.name,
-    )  # fmt: skip
+        veh.personality,
+        sysid,
+        link,
+        stream_hz,
+        veh.offboard_timeout_s,
+        veh.response.name,
+    )
     try:
         serve([(conn, veh)], duration_s=duration_s)
     finally:
@@ -661,10 +780,18 @@ class MockThread:
     context manager.
     """
 
-    def __init__(self, link: str, *, sysid: int = 1, ardupilot: bool = False,
-                 signing_key: bytes | None = None, **vehicle_kwargs):  # fmt: skip
-        self.conn, self.vehicle = open_vehicle(link, sysid=sysid, ardupilot=ardupilot,
-                                               signing_key=signing_key, **vehicle_kwargs)  # fmt: skip
+    def __init__(
+        self,
+        link: str,
+        *,
+        sysid: int = 1,
+        ardupilot: bool = False,
+        signing_key: bytes | None = None,
+        **vehicle_kwargs,
+    ):
+        self.conn, self.vehicle = open_vehicle(
+            link, sysid=sysid, ardupilot=ardupilot, signing_key=signing_key, **vehicle_kwargs
+        )
         self.setpoints: list[tuple[float, int, tuple[float, float, float], float]] = []
         self.received: list[tuple[float, str, int]] = []  # (t, type, source sysid) of accepted msgs
         self.commands: list[tuple[float, int, tuple[float, ...], int]] = []
@@ -677,13 +804,22 @@ class MockThread:
             now = time.monotonic()
             self.received.append((now, msg.get_type(), msg.get_srcSystem()))
             if msg.get_type() == "COMMAND_LONG":
-                p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+                p = (
+                    msg.param1,
+                    msg.param2,
+                    msg.param3,
+                    msg.param4,
+                    msg.param5,
+                    msg.param6,
+                    msg.param7,
+                )
                 self.commands.append((now, msg.command, p, msg.confirmation))
             before = veh.setpoints_received
             inner(msg)
             if veh.setpoints_received != before:
-                self.setpoints.append((now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw,
-                                       (msg.x, msg.y, msg.z)))  # fmt: skip
+                self.setpoints.append(
+                    (now, msg.type_mask, (msg.vx, msg.vy, msg.vz), msg.yaw, (msg.x, msg.y, msg.z))
+                )
 
         veh.handle = handle  # type: ignore[method-assign]
 

@@ -1,7 +1,8 @@
 """memplan and the safety shield: motion primitives checked against the UAV's own ray hits.
 
 A deployable local planner (unlike :mod:`mardpg_sim.baselines.oracle`): each UAV uses only what
-it could have on board — its own rangefinder readings (from the observation, noise included), its heading and
+it could have on board — its own rangefinder readings (from the observation, noise included), its
+heading and
 climb (observation), its position (the autopilot's local position estimate) and its goal, plus
 the world box as a geofence. It knows nothing of the map or the other UAVs beyond what its
 rays have hit.
@@ -195,8 +196,9 @@ class MemoryPlannerPolicy:
         sim = self._sim if sim is None else sim
         if sim is None:
             raise RuntimeError("memplan needs the UAVs' positions: call reset(sim) first")
-        return self.plan(obs, sim.pos, sim.goal, sim.active, sim.world.bounds_m,
-                         sim.config.arrival_radius_m)  # fmt: skip
+        return self.plan(
+            obs, sim.pos, sim.goal, sim.active, sim.world.bounds_m, sim.config.arrival_radius_m
+        )
 
     def plan(
         self,
@@ -227,8 +229,9 @@ class MemoryPlannerPolicy:
             return out
         heading = obs[act, 0].astype(np.float64) * np.pi
         climb = obs[act, 1].astype(np.float64) * np.pi
-        pts, first = rollout_primitives(pos[act], heading, climb, self._dyaw, self._pitch,
-                                        self.horizon, s)  # fmt: skip
+        pts, first = rollout_primitives(
+            pos[act], heading, climb, self._dyaw, self._pitch, self.horizon, s
+        )
         k, H, m = pts.shape[:3]
         clouds = [self._hits[i][self._valid[i]] for i in act]
         clr = self._fenced_clearance(clouds, pos[act], pts, bounds_m)
@@ -251,9 +254,15 @@ class MemoryPlannerPolicy:
         return np.clip(out, -1.0, 1.0)
 
     def check(
-        self, proposal: np.ndarray, obs: np.ndarray, pos_m: np.ndarray, active: np.ndarray,
-        bounds_m=None, goal_m=None, arrival_radius_m: float = 2.0,
-    ) -> np.ndarray:  # fmt: skip
+        self,
+        proposal: np.ndarray,
+        obs: np.ndarray,
+        pos_m: np.ndarray,
+        active: np.ndarray,
+        bounds_m=None,
+        goal_m=None,
+        arrival_radius_m: float = 2.0,
+    ) -> np.ndarray:
         """(n,) bool: is each UAV's ``proposal`` (n, 2) action safe against its memory?
 
         The safety shield of a learned policy (:class:`ShieldedPolicy`; ``mardpg fly --shield``):
@@ -342,8 +351,9 @@ class MemoryPlannerPolicy:
             ok &= self._seen(rows, circ).mean(axis=2) >= self.seen_frac
         return ok.any(axis=1)
 
-    def shield(self, proposal, obs, pos_m, goal_m, active, bounds_m=None,
-               arrival_radius_m: float = 2.0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    def shield(
+        self, proposal, obs, pos_m, goal_m, active, bounds_m=None, arrival_radius_m: float = 2.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """One shielded step: store the readings, :meth:`check` the ``proposal`` (n, 2) and
         plan only for the flying UAVs whose proposal failed. Returns (actions (n, 2), vetoed
         (n,) bool)."""
@@ -419,8 +429,15 @@ class ShieldedPolicy:
     def act(self, obs: np.ndarray, sim=None) -> np.ndarray:
         sim = self.planner._sim if sim is None else sim
         proposal = np.asarray(self.inner.act(obs, sim), dtype=np.float64)
-        a, veto = self.planner.shield(proposal, obs, sim.pos, sim.goal, sim.active,
-                                      sim.world.bounds_m, sim.config.arrival_radius_m)  # fmt: skip
+        a, veto = self.planner.shield(
+            proposal,
+            obs,
+            sim.pos,
+            sim.goal,
+            sim.active,
+            sim.world.bounds_m,
+            sim.config.arrival_radius_m,
+        )
         self.vetoes += int(veto.sum())
         self.decisions += int(sim.active.sum())
         return a

@@ -86,7 +86,8 @@ class Spec:
             )
         if not 0.0 <= self.ray_cone_half_angle_deg < 45.0:
             raise ValueError(
-                f"ray_cone_half_angle_deg must be in [0, 45) deg, got {self.ray_cone_half_angle_deg}"
+                "ray_cone_half_angle_deg must be in [0, 45) deg, got "
+                f"{self.ray_cone_half_angle_deg}"
             )
 
     @property
@@ -110,7 +111,9 @@ class Spec:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init}
         d["ray_yaw_deg"] = list(self.ray_yaw_deg)
         d["ray_pitch_deg"] = list(self.ray_pitch_deg)
-        if d["ray_cone_half_angle_deg"] == 0.0:  # thin rays: the spec (and its hash) as before cones
+        if (
+            d["ray_cone_half_angle_deg"] == 0.0
+        ):  # thin rays: the spec (and its hash) as before cones
             del d["ray_cone_half_angle_deg"]
         return d
 
@@ -202,13 +205,15 @@ def beam_directions(dirs: np.ndarray, spec: Spec = DEFAULT_SPEC) -> np.ndarray:
     e1 = np.where(n1 > 1e-9, e1 / np.maximum(n1, 1e-12), np.array([0.0, 1.0, 0.0]))
     e2 = np.cross(d, e1)
     phi = np.arange(BEAM_RIM_RAYS) * (2 * np.pi / BEAM_RIM_RAYS)
-    rim = (math.cos(a) * d[..., None, :]
-           + math.sin(a) * (np.cos(phi)[:, None] * e1[..., None, :] + np.sin(phi)[:, None] * e2[..., None, :]))  # fmt: skip
+    rim = math.cos(a) * d[..., None, :] + math.sin(a) * (
+        np.cos(phi)[:, None] * e1[..., None, :] + np.sin(phi)[:, None] * e2[..., None, :]
+    )
     return np.concatenate([d[..., None, :], rim], axis=-2)
 
 
 def validate_action(action: np.ndarray, name: str = "action") -> np.ndarray:
-    """Return ``action`` as float64 ``(n, 2)``; raise ValueError on NaN/inf or values outside [-1, 1]."""
+    """Return ``action`` as float64 ``(n, 2)``; raise ValueError on NaN/inf or values outside [-1,
+    1]."""
     a = np.asarray(action, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != 2:
         raise ValueError(f"{name} must have shape (n_uavs, 2), got {a.shape}")
@@ -271,7 +276,8 @@ def build_observation(
     goal_m: np.ndarray,
     spec: Spec = DEFAULT_SPEC,
 ) -> np.ndarray:
-    """The one observation builder: raw readings of ``n`` UAVs -> policy input ``(n, obs_dim)`` float32.
+    """The one observation builder: raw readings of ``n`` UAVs -> policy input ``(n, obs_dim)``
+    float32.
 
     heading_rad, climb_rad: (n,); ranges_m: (n, n_rays) in [range_min_m, range_max_m];
     pos_m, goal_m: (n, 3) in the simulator world frame (x east, y north, z up).
@@ -286,10 +292,20 @@ def build_observation(
         raise ValueError(f"ranges_m must have shape ({n}, {spec.n_rays}), got {ranges.shape}")
     pos = np.asarray(pos_m, dtype=np.float64).reshape(n, 3)
     goal = np.asarray(goal_m, dtype=np.float64).reshape(n, 3)
-    # one finite test on the sum (NaN and inf propagate into it); the per-array test only if it fails
+    # one finite test on the sum (NaN and inf propagate into it); the per-array test only if it
+    # fails
     if not math.isfinite(heading.sum() + climb.sum() + ranges.sum() + pos.sum() + goal.sum()):
-        bad = [nm for nm, arr in (("heading_rad", heading), ("climb_rad", climb),
-               ("ranges_m", ranges), ("pos_m", pos), ("goal_m", goal)) if not np.isfinite(arr).all()]  # fmt: skip
+        bad = [
+            nm
+            for nm, arr in (
+                ("heading_rad", heading),
+                ("climb_rad", climb),
+                ("ranges_m", ranges),
+                ("pos_m", pos),
+                ("goal_m", goal),
+            )
+            if not np.isfinite(arr).all()
+        ]
         if bad:  # else the sum merely overflowed
             raise ValueError(f"{', '.join(bad)} contains NaN or inf")
     if ranges.min() < spec.range_min_m - 1e-9 or ranges.max() > spec.range_max_m + 1e-9:
@@ -324,7 +340,8 @@ def observation_unchecked(
 def add_range_noise(
     ranges_m: np.ndarray, sigma_m: float, rng: np.random.Generator, spec: Spec = DEFAULT_SPEC
 ) -> np.ndarray:
-    """Zero-mean Gaussian sensor noise σ (m) on the readings, clipped to [range_min_m, range_max_m]."""
+    """Zero-mean Gaussian sensor noise σ (m) on the readings, clipped to [range_min_m,
+    range_max_m]."""
     if sigma_m <= 0.0:
         return ranges_m
     noisy = ranges_m + rng.normal(0.0, sigma_m, size=ranges_m.shape)

@@ -17,7 +17,10 @@ from . import __version__
 # name -> (module under mardpg_nav.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "fly the shipped model end to end and print the metrics table"),
-    "eval": ("eval", "evaluate a policy (ONNX, checkpoint, orca3d, greedy, gap, oracle) on seeded worlds"),
+    "eval": (
+        "eval",
+        "evaluate a policy (ONNX, checkpoint, orca3d, greedy, gap, oracle) on seeded worlds",
+    ),
     "train": ("train", "train MARDPG / MADDPG / RDPG"),
     "export": ("export", "export a trained actor to ONNX with its spec in the metadata"),
     "fly": ("fly", "onboard runtime: fly one UAV over MAVLink with an ONNX policy"),
@@ -32,7 +35,10 @@ BENCHES: dict[str, tuple[str, str]] = {
     "train": ("bench_train", "learner updates/s and collector agent-steps/s"),
     "policy": ("bench_policy", "one UAV decision in onnxruntime vs torch, µs"),
     "deploy": ("bench_deploy", "sensor frame in -> setpoint out latency with N runtimes"),
-    "wall": ("bench_wall", "HIL flights at a wall across the path against a slow vehicle: wall touches"),
+    "wall": (
+        "bench_wall",
+        "HIL flights at a wall across the path against a slow vehicle: wall touches",
+    ),
     "explore": ("bench_explore", "collision share of training episodes per noise type and scale"),
 }
 
@@ -44,7 +50,8 @@ def _load(mod: str):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mardpg",
-        description="MARDPG-Nav: train multi-UAV navigation in PyBullet, export ONNX, fly over MAVLink.",
+        description="MARDPG-Nav: train multi-UAV navigation in PyBullet, export ONNX, "
+        "fly over MAVLink.",
     )
     p.add_argument("--version", action="version", version=f"mardpg-nav {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")

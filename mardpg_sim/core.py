@@ -84,7 +84,8 @@ class SimConfig:
     density: float = 0.2
     """Obstacle density in [0, 0.5] on ``density_scale`` (:mod:`mardpg_sim.density`)."""
     density_scale: str = "paper"
-    """paper: the paper's density axis (calibrated on ORCA-3D) | volume: occupied volume fraction."""
+    """paper: the paper's density axis (calibrated on ORCA-3D) | volume: occupied volume
+    fraction."""
     n_uavs: int = 5
     noise_sigma: float = 0.0
     """Gaussian rangefinder noise σ, m (clipped to the valid range)."""
@@ -121,14 +122,21 @@ class SimConfig:
         ):
             raise ValueError("a custom world needs obstacles, starts and goals together")
         if self.response not in RESPONSE_CHOICES:
-            raise ValueError(f"response must be one of {', '.join(RESPONSE_CHOICES)}, got {self.response!r}")
-        if not (np.isfinite(self.action_latency_s) and 0.0 <= self.action_latency_s <= self.spec.step_dt_s):
+            raise ValueError(
+                f"response must be one of {', '.join(RESPONSE_CHOICES)}, got {self.response!r}"
+            )
+        if not (
+            np.isfinite(self.action_latency_s)
+            and 0.0 <= self.action_latency_s <= self.spec.step_dt_s
+        ):
             raise ValueError(
                 f"action_latency_s must be in [0, {self.spec.step_dt_s}] s (one decision period), "
                 f"got {self.action_latency_s!r}"
             )
         if not isinstance(self.response_substeps, (int, np.integer)) or self.response_substeps < 1:
-            raise ValueError(f"response_substeps must be an integer >= 1, got {self.response_substeps!r}")
+            raise ValueError(
+                f"response_substeps must be an integer >= 1, got {self.response_substeps!r}"
+            )
         if self.starts is not None and len(self.starts) != self.n_uavs:
             raise ValueError(
                 f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}"
@@ -174,8 +182,14 @@ class MultiUAVSim:
             self.world.close()
         if cfg.obstacles is not None:
             self.scene = "custom"
-            self.world = World(list(cfg.obstacles), np.asarray(cfg.starts), np.asarray(cfg.goals),
-                               scene="custom", spec=self.spec, cfg=cfg.world)  # fmt: skip
+            self.world = World(
+                list(cfg.obstacles),
+                np.asarray(cfg.starts),
+                np.asarray(cfg.goals),
+                scene="custom",
+                spec=self.spec,
+                cfg=cfg.world,
+            )
         else:
             self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
@@ -210,7 +224,9 @@ class MultiUAVSim:
             # its own stream: the same worlds with and without randomised vehicles
             self.response = ResponseParams.sample(np.random.default_rng([seed, 2]), n)
         else:
-            self.response = ResponseParams(preset(cfg.response).replace(latency_s=cfg.action_latency_s), n)
+            self.response = ResponseParams(
+                preset(cfg.response).replace(latency_s=cfg.action_latency_s), n
+            )
         self.vel_ned = np.zeros((n, 3))  # hovering at the start
         self.yaw_ned = np.asarray(heading_to_yaw_ned(self.heading), dtype=np.float64).reshape(n)
         self.yaw_rate = np.zeros(n)
@@ -247,7 +263,9 @@ class MultiUAVSim:
         pos = self.pos.copy()
         pos[idx] += ned_to_sim(disp_ned)
         heading = np.asarray(yaw_ned_to_heading(self.yaw_ned), dtype=np.float64)
-        climb = np.where(np.linalg.norm(self.vel_ned, axis=1) > 1e-6, climb_rad(self.vel_ned), self.climb)
+        climb = np.where(
+            np.linalg.norm(self.vel_ned, axis=1) > 1e-6, climb_rad(self.vel_ned), self.climb
+        )
         return pos, heading, climb
 
     @property
@@ -263,7 +281,9 @@ class MultiUAVSim:
         if idx.size == 0:
             return
         r = self.spec.n_rays
-        if self.spec.ray_cone_half_angle_deg > 0.0:  # cone beams: nearest hit of each sub-ray bundle
+        if (
+            self.spec.ray_cone_half_angle_deg > 0.0
+        ):  # cone beams: nearest hit of each sub-ray bundle
             dirs = ray_directions_world(self.heading[idx], self.spec)
             self.ranges_m[idx] = self._cast_beams(dirs, idx)
             self.ray_dirs[idx] = dirs
@@ -294,7 +314,9 @@ class MultiUAVSim:
         ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)
         # build_observation's arithmetic; its checks hold by construction (finite state from
         # validated actions, ranges from cast_rays or clipped noise)
-        return observation_unchecked(self.heading, self.climb, ranges, self.pos, self.goal, self.spec)
+        return observation_unchecked(
+            self.heading, self.climb, ranges, self.pos, self.goal, self.spec
+        )
 
     def clearance(self) -> np.ndarray:
         """(n,) d_min of each UAV: obstacles, floor/ceiling and other flying UAVs, minus radii."""
@@ -317,7 +339,9 @@ class MultiUAVSim:
             raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
         a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
         if self.response is None:
-            new_pos, new_h, new_c = step_kinematics(self.pos, self.heading, self.climb, a, self.spec)
+            new_pos, new_h, new_c = step_kinematics(
+                self.pos, self.heading, self.climb, a, self.spec
+            )
         else:
             new_pos, new_h, new_c = self._respond(a)
         reward, event = self.advance(new_pos, new_h, new_c)

@@ -56,11 +56,11 @@ def check_density(density: float, scale: str = "paper", name: str = "density") -
 
     ``name``: how the message calls the input (``--density`` on a command line)."""
     if scale not in DENSITY_SCALES:
-        raise ValueError(
-            f"density scale must be one of {', '.join(DENSITY_SCALES)}, got {scale!r}"
-        )
+        raise ValueError(f"density scale must be one of {', '.join(DENSITY_SCALES)}, got {scale!r}")
     lo, hi = DENSITY_RANGES[scale]
-    ok = isinstance(density, (int, float, np.floating, np.integer)) and not isinstance(density, bool)
+    ok = isinstance(density, (int, float, np.floating, np.integer)) and not isinstance(
+        density, bool
+    )
     if not ok or not (lo <= float(density) <= hi):
         raise ValueError(
             f"{name} {density!r} is outside the {scale} density scale's range [{lo:g}, {hi:g}]"
@@ -90,8 +90,12 @@ def orca_success_curve(
     from .evaluation import Condition, eval_seeds, run_sweep
 
     seeds = eval_seeds(seed, episodes)
-    conds = [Condition(scene=scene, density=float(v), uavs=uavs, density_scale="volume") for v in volumes]
-    rep = run_sweep({"orca3d": functools.partial(make_baseline, "orca3d")}, conds, seeds, workers=workers)
+    conds = [
+        Condition(scene=scene, density=float(v), uavs=uavs, density_scale="volume") for v in volumes
+    ]
+    rep = run_sweep(
+        {"orca3d": functools.partial(make_baseline, "orca3d")}, conds, seeds, workers=workers
+    )
     return [
         {"volume": float(v), "success": c["success_rate"], "success_ci95": c["success_ci95"]}
         for v, c in zip(volumes, rep["conditions"], strict=True)
@@ -117,7 +121,11 @@ def crossing(volumes, success, target: float) -> float:
 
 
 def calibrate(
-    episodes: int, seed: int, volumes=CALIBRATION_VOLUMES, targets=CALIBRATION_TARGETS, workers: int = 1
+    episodes: int,
+    seed: int,
+    volumes=CALIBRATION_VOLUMES,
+    targets=CALIBRATION_TARGETS,
+    workers: int = 1,
 ) -> tuple[list[dict], list[tuple[float, float]]]:
     """(success curve, [(paper density, volume fraction)] knots) from a fresh ORCA-3D run."""
     curve = orca_success_curve(volumes, episodes, seed, workers=workers)
@@ -127,12 +135,20 @@ def calibrate(
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m mardpg_sim.density", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--calibrate", action="store_true",
-                   help="re-run the calibration (ORCA-3D on a volume grid) and print the knots")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="python -m mardpg_sim.density",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="re-run the calibration (ORCA-3D on a volume grid) and print the knots",
+    )
     p.add_argument("--episodes", type=int, default=50, help="episodes per grid point")
-    p.add_argument("--seed", type=int, default=9, help="base evaluation seed of the calibration worlds")
+    p.add_argument(
+        "--seed", type=int, default=9, help="base evaluation seed of the calibration worlds"
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     a = p.parse_args(argv)
     print("paper density -> volume fraction (constant map):")

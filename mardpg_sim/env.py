@@ -123,6 +123,15 @@ def make_env(
 
     ``density`` is on ``density_scale``: ``paper`` (the paper's axis) or ``volume``
     (occupied volume fraction), see :mod:`mardpg_sim.density`."""
-    cfg = SimConfig(scene=scene, density=density, density_scale=density_scale, n_uavs=n_uavs, noise_sigma=noise_sigma,
-                    max_steps=max_steps, spec=spec, reward=reward, **kw)  # fmt: skip
+    cfg = SimConfig(
+        scene=scene,
+        density=density,
+        density_scale=density_scale,
+        n_uavs=n_uavs,
+        noise_sigma=noise_sigma,
+        max_steps=max_steps,
+        spec=spec,
+        reward=reward,
+        **kw,
+    )
     return MultiUAVEnv(cfg, seed=seed)

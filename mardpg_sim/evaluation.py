@@ -70,28 +70,44 @@ class Condition:
     def sim_config(self, spec=None, **overrides):
         from .core import SimConfig
 
-        kw = dict(scene=self.scene, density=float(self.density), n_uavs=int(self.uavs),
-                  noise_sigma=float(self.noise), max_steps=int(self.max_steps),
-                  density_scale=self.density_scale, response=self.response)  # fmt: skip
+        kw = dict(
+            scene=self.scene,
+            density=float(self.density),
+            n_uavs=int(self.uavs),
+            noise_sigma=float(self.noise),
+            max_steps=int(self.max_steps),
+            density_scale=self.density_scale,
+            response=self.response,
+        )
         if spec is not None:
             kw["spec"] = spec
         kw.update(overrides)
         return SimConfig(**kw)
 
     def as_dict(self, policy: str) -> dict:
-        d = {"policy": policy, "scene": self.scene, "density": float(self.density),
-             "uavs": int(self.uavs), "noise": float(self.noise),
-             "density_scale": self.density_scale}  # fmt: skip
+        d = {
+            "policy": policy,
+            "scene": self.scene,
+            "density": float(self.density),
+            "uavs": int(self.uavs),
+            "noise": float(self.noise),
+            "density_scale": self.density_scale,
+        }
         if self.response != "none":
             d["response"] = self.response
         return d
 
     @classmethod
     def from_sim_config(cls, config) -> Condition:
-        return cls(scene=config.scene, density=float(config.density), uavs=int(config.n_uavs),
-                   noise=float(config.noise_sigma), max_steps=int(config.max_steps),
-                   density_scale=config.density_scale,
-                   response=getattr(config, "response", "none"))  # fmt: skip
+        return cls(
+            scene=config.scene,
+            density=float(config.density),
+            uavs=int(config.n_uavs),
+            noise=float(config.noise_sigma),
+            max_steps=int(config.max_steps),
+            density_scale=config.density_scale,
+            response=getattr(config, "response", "none"),
+        )
 
 
 def check_policy_spec(policy, spec) -> None:
@@ -126,7 +142,8 @@ def run_episode(sim, policy, seed: int, keep_trajectory: bool = False) -> Episod
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (n, 2):
             raise ValueError(
-                f"policy {getattr(policy, 'name', policy)!r} returned actions of shape {action.shape}, "
+                f"policy {getattr(policy, 'name', policy)!r} returned actions of shape "
+                f"{action.shape}, "
                 f"expected ({n}, 2)"
             )
         action = np.where(active[:, None], action, 0.0)
@@ -170,7 +187,8 @@ def evaluate_records(
 
 
 def evaluate(policy, config, seeds: Sequence[int]) -> dict:
-    """One condition's metrics in the JSON shape of ``conditions[i]`` (policy, scene, ..., calc_time_ms).
+    """One condition's metrics in the JSON shape of ``conditions[i]`` (policy, scene, ...,
+    calc_time_ms).
 
     ``seeds``: world seeds, e.g. :func:`eval_seeds`. For the per-episode records (trajectories
     for plots) use :func:`evaluate_records`.
@@ -290,10 +308,13 @@ def run_sweep(
         for i, (c, name) in enumerate(cells):
             if name != ref_name:
                 ref_i = cells.index((c, ref_name))
-                out_conditions[i]["vs"] = {"policy": ref_name,
-                                           **paired_difference(per_cell[ref_i], per_cell[i])}  # fmt: skip
+                out_conditions[i]["vs"] = {
+                    "policy": ref_name,
+                    **paired_difference(per_cell[ref_i], per_cell[i]),
+                }
         for name in names[1:]:
-            # pool condition by condition: a scene/seed key repeats across densities, noise and teams
+            # pool condition by condition: a scene/seed key repeats across densities, noise and
+            # teams
             ref_recs, oth_recs = [], []
             for i, (c, nm) in enumerate(cells):
                 if nm == name:
@@ -344,8 +365,16 @@ def sweep_meta(**kw) -> dict:
     import subprocess
 
     try:
-        rev = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
-                             cwd=os.path.dirname(__file__), timeout=5).stdout.strip() or None  # fmt: skip
+        rev = (
+            subprocess.run(
+                ["git", "describe", "--always", "--dirty"],
+                capture_output=True,
+                text=True,
+                cwd=os.path.dirname(__file__),
+                timeout=5,
+            ).stdout.strip()
+            or None
+        )
     except Exception:
         rev = None
     meta = {

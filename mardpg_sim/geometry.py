@@ -166,10 +166,13 @@ class ObstacleSet:
         if key not in self._grids:
             tables = self._grid(cutoff)[3]
             self._grids[key] = {
-                shape: {name: (a[tables[shape]] if isinstance(a, np.ndarray) else a)
-                        for name, a in g.items() if name not in ("lo", "hi", "K")}
+                shape: {
+                    name: (a[tables[shape]] if isinstance(a, np.ndarray) else a)
+                    for name, a in g.items()
+                    if name not in ("lo", "hi", "K")
+                }
                 for shape, g in self.groups.items()
-            }  # fmt: skip
+            }
         return self._grids[key]
 
     @staticmethod

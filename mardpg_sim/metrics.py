@@ -96,10 +96,18 @@ class EpisodeRecord:
     def light(self) -> EpisodeRecord:
         """A copy without the trajectory and obstacles (cheap to ship between processes)."""
         return EpisodeRecord(
-            self.seed, self.scene, self.outcome, self.start_m, self.goal_m, self.path_length_m,
-            self.steps, self.episode_return, self.calc_ms, self.step_dt_s,
+            self.seed,
+            self.scene,
+            self.outcome,
+            self.start_m,
+            self.goal_m,
+            self.path_length_m,
+            self.steps,
+            self.episode_return,
+            self.calc_ms,
+            self.step_dt_s,
             volume_fraction=self.volume_fraction,
-        )  # fmt: skip
+        )
 
 
 def _none_if_nan(x: float) -> float | None:
@@ -137,7 +145,9 @@ def bootstrap_ci95(
 
 def _episode_counts(records: Sequence[EpisodeRecord], code: int) -> np.ndarray:
     """(E,) how many agents of each episode ended with outcome ``code``."""
-    return np.array([np.count_nonzero(np.asarray(r.outcome) == code) for r in records], dtype=np.float64)
+    return np.array(
+        [np.count_nonzero(np.asarray(r.outcome) == code) for r in records], dtype=np.float64
+    )
 
 
 def _strata(records: Sequence[EpisodeRecord]) -> list[str]:
@@ -182,7 +192,8 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
     bad = ~np.isin(outcome, (ARRIVED, COLLIDED, TRAPPED))
     if bad.any():
         raise ValueError(
-            f"{int(bad.sum())} agent(s) have no final outcome (values {sorted(set(outcome[bad]))}); "
+            f"{int(bad.sum())} agent(s) have no final outcome (values "
+            f"{sorted(set(outcome[bad]))}); "
             "an evaluated episode must run until every agent has finished"
         )
     straight = np.concatenate(
@@ -230,7 +241,8 @@ def condition_result(condition: dict, records: Sequence[EpisodeRecord]) -> dict:
 
 
 def without_timing(result: dict) -> dict:
-    """A metrics dict (or a whole report) minus ``calc_time_ms``, the one non-deterministic metric."""
+    """A metrics dict (or a whole report) minus ``calc_time_ms``, the one non-deterministic
+    metric."""
     if isinstance(result, dict):
         return {k: without_timing(v) for k, v in result.items() if k != "calc_time_ms"}
     if isinstance(result, list):

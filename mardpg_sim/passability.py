@@ -7,7 +7,8 @@ cells, a cell is free when its centre clears every obstacle, the floor and the c
 through free cells joins the start cell to the goal cell. The grid is a sampling, so a
 passage narrower than about one cell may be missed; halve ``cell_m`` to check.
 
-    python -m mardpg_sim.passability --scene pillars --density 0.5 --uavs 10 --episodes 10 --cell 0.5
+    python -m mardpg_sim.passability --scene pillars --density 0.5 --uavs 10 --episodes 10 \\
+        --cell 0.5
 
 ``--density`` is on ``--density-scale`` (``paper``, the default, or ``volume``; see
 :mod:`mardpg_sim.density`).
@@ -86,12 +87,21 @@ def main(argv=None) -> int:
     from .density import check_density
     from .evaluation import eval_seeds
 
-    p = argparse.ArgumentParser(prog="python -m mardpg_sim.passability", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings"))
+    p = argparse.ArgumentParser(
+        prog="python -m mardpg_sim.passability",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings")
+    )
     p.add_argument("--density", type=float, default=0.2)
-    p.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                   help="paper: the paper's density axis; volume: occupied volume fraction")  # fmt: skip
+    p.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis; volume: occupied volume fraction",
+    )
     p.add_argument("--uavs", type=int, default=5)
     p.add_argument("--episodes", type=int, default=10, help="worlds (evaluation seeds)")
     p.add_argument("--seed", type=int, default=0, help="base seed, as mardpg eval --seed")
@@ -100,12 +110,17 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     try:
         check_density(a.density, a.density_scale, "--density")
-        cfg = SimConfig(scene=a.scene, density=a.density, density_scale=a.density_scale, n_uavs=a.uavs)
+        cfg = SimConfig(
+            scene=a.scene, density=a.density, density_scale=a.density_scale, n_uavs=a.uavs
+        )
         ok, total = passable_pairs(cfg, eval_seeds(a.seed, a.episodes), a.cell, a.clearance)
     except ValueError as e:
         p.exit(2, f"error: {e}\n")
-    print(f"{a.scene} density {a.density} ({a.density_scale} scale) {a.uavs} UAVs, {a.episodes} worlds, cell {a.cell} m: "
-          f"{ok}/{total} start-goal pairs passable ({100.0 * ok / total:.1f} %)")  # fmt: skip
+    print(
+        f"{a.scene} density {a.density} ({a.density_scale} scale) {a.uavs} UAVs, "
+        f"{a.episodes} worlds, cell {a.cell} m: "
+        f"{ok}/{total} start-goal pairs passable ({100.0 * ok / total:.1f} %)"
+    )
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Headless PNG plots: trajectories (Figs. 7/11), metrics vs density (Fig. 9), training curves (Fig. 8).
+"""Headless PNG plots: trajectories (Figs. 7/11), metrics vs density (Fig. 9), training curves (Fig.
+8).
 
 matplotlib is imported lazily with the Agg backend, so importing this module costs nothing.
 """
@@ -135,7 +136,8 @@ def plot_trajectories(
     """Top view and 3-D view of one episode: obstacles, paths coloured by outcome, starts/goals."""
     if record.trajectory_m is None or record.obstacles is None:
         raise ValueError(
-            "plot_trajectories needs a record with trajectory_m and obstacles (keep_trajectories=True)"
+            "plot_trajectories needs a record with trajectory_m and obstacles "
+            "(keep_trajectories=True)"
         )
     plt = _plt()
     from matplotlib.lines import Line2D
@@ -175,8 +177,10 @@ def plot_trajectories(
         Line2D([], [], color=OUTCOME_COLOURS[k], lw=2, label=OUTCOME_LABELS[k])
         for k in (ARRIVED, COLLIDED, TRAPPED)
     ]
-    handles += [Line2D([], [], marker="o", ls="", color="tab:blue", label="start"),
-                Line2D([], [], marker="*", ls="", color="gold", mec="k", ms=10, label="goal")]  # fmt: skip
+    handles += [
+        Line2D([], [], marker="o", ls="", color="tab:blue", label="start"),
+        Line2D([], [], marker="*", ls="", color="gold", mec="k", ms=10, label="goal"),
+    ]
     ax1.legend(handles=handles, loc="upper left", fontsize=8, framealpha=0.8)
     fig.suptitle(title or f"{record.scene}, seed {record.seed}")
     return _save(plt, fig, path)
@@ -210,8 +214,15 @@ def plot_metrics_vs_density(report: dict, path: str | os.PathLike) -> Path:
             )
             xs = [p[0] for p in pts]
             ys = [np.nan if p[1] is None else 100 * p[1] for p in pts]
-            ax.plot(xs, ys, styles[policies.index(pol) % 4], marker="o", ms=4,
-                    color=f"C{scenes.index(scene)}", label=f"{pol} / {scene}")  # fmt: skip
+            ax.plot(
+                xs,
+                ys,
+                styles[policies.index(pol) % 4],
+                marker="o",
+                ms=4,
+                color=f"C{scenes.index(scene)}",
+                label=f"{pol} / {scene}",
+            )
         ax.set_title(title)
         ax.set_xlabel("obstacle density")
         ax.set_ylabel("%")
@@ -280,8 +291,12 @@ def read_training_scalars(
     return series
 
 
-def plot_training_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike,
-                         tag_filter: str = "reward", smooth: int = 10) -> Path:  # fmt: skip
+def plot_training_curves(
+    run_dirs: Sequence[str | os.PathLike],
+    path: str | os.PathLike,
+    tag_filter: str = "reward",
+    smooth: int = 10,
+) -> Path:
     """Fig. 8: reward vs episode for one or more training runs (moving average of ``smooth``)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4.5))
@@ -316,8 +331,13 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
             continue
         t = np.array([float(r["wall_s"]) for r in rows]) / 60.0
         for key, style in (("success_rate", "-"), ("collision_rate", ":")):
-            ax.plot(t, [float(r[key]) for r in rows], style, marker=".",
-                    label=f"{Path(run).name}: {key.replace('_rate', '')}")  # fmt: skip
+            ax.plot(
+                t,
+                [float(r[key]) for r in rows],
+                style,
+                marker=".",
+                label=f"{Path(run).name}: {key.replace('_rate', '')}",
+            )
         n += 1
     if n == 0:
         plt.close(fig)
@@ -328,8 +348,7 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
     return _save(plt, fig, path, ax)
 
 
-def convergence_summary(run_dir: str | os.PathLike, fraction: float = 0.9,
-                        last: int = 10) -> dict:  # fmt: skip
+def convergence_summary(run_dir: str | os.PathLike, fraction: float = 0.9, last: int = 10) -> dict:
     """Fig. 10 figures of one training run (its ``config.json``, ``eval.csv``, ``metrics.csv``).
 
     ``converged_*``: the first held-out evaluation reaching ``fraction`` of the run's best
@@ -372,8 +391,13 @@ def plot_convergence_vs_uavs(summaries: Sequence[dict], path: str | os.PathLike)
         pts = sorted((s for s in summaries if s["algo"] == algo), key=lambda s: s["uavs"])
         n = [s["uavs"] for s in pts]
         (line,) = ax.plot(n, [s["final_return"] for s in pts], "-o", label=f"{algo}: final return")
-        ax2.plot(n, [s["converged_episodes"] for s in pts], "--s", color=line.get_color(),
-                 label=f"{algo}: episodes to converge")  # fmt: skip
+        ax2.plot(
+            n,
+            [s["converged_episodes"] for s in pts],
+            "--s",
+            color=line.get_color(),
+            label=f"{algo}: episodes to converge",
+        )
     ax.set_xlabel("UAVs")
     ax.set_ylabel("final training return (per UAV)")
     ax2.set_ylabel("training episodes to reach 90 % of best eval success")

@@ -46,9 +46,13 @@ def _returns(rewards: list[float], gamma: float) -> tuple[float, float]:
 
 def _sim(reward: RewardConfig, obstacles: tuple, max_steps: int = 1000) -> MultiUAVSim:
     cfg = SimConfig(
-        n_uavs=1, reward=reward, max_steps=max_steps, obstacles=obstacles,
-        starts=(START,), goals=(GOAL,),
-    )  # fmt: skip
+        n_uavs=1,
+        reward=reward,
+        max_steps=max_steps,
+        obstacles=obstacles,
+        starts=(START,),
+        goals=(GOAL,),
+    )
     return MultiUAVSim(cfg)
 
 
@@ -63,9 +67,16 @@ def crash_after(k: int, reward: RewardConfig, gamma: float) -> Trajectory:
     # the UAV's centre reaches x0 + k*step at step k: the wall's near face is within one radius
     face = START[0] + k * step_m + spec.uav_radius_m - 0.25 * step_m
     if face + 2 * half >= GOAL[0] - 2.0:
-        raise ValueError(f"k={k} puts the wall beyond the goal (at most {int((GOAL[0] - START[0]) / step_m) - 6} steps)")
-    wall = {"shape": "box", "position": [face + half, START[1], START[2]],
-            "orientation": [0.0, 0.0, 0.0, 1.0], "half_extents": [half, 20.0, 20.0]}  # fmt: skip
+        raise ValueError(
+            f"k={k} puts the wall beyond the goal (at most "
+            f"{int((GOAL[0] - START[0]) / step_m) - 6} steps)"
+        )
+    wall = {
+        "shape": "box",
+        "position": [face + half, START[1], START[2]],
+        "orientation": [0.0, 0.0, 0.0, 1.0],
+        "half_extents": [half, 20.0, 20.0],
+    }
     sim = _sim(reward, (wall,))
     sim.reset(0)
     rewards, event = [], 0
@@ -106,29 +117,40 @@ def detour_arrive(offset_m: float, reward: RewardConfig, gamma: float) -> Trajec
     ret, disc = _returns(rewards, gamma)
     outcome = {EVENT_COLLIDED: "collided", EVENT_ARRIVED: "arrived"}.get(event, "trapped")
     path = len(rewards) * spec.step_length_m
-    return Trajectory(f"detour {offset_m:g} m aside, {path:.0f} m flown", len(rewards), outcome, ret, disc)
+    return Trajectory(
+        f"detour {offset_m:g} m aside, {path:.0f} m flown", len(rewards), outcome, ret, disc
+    )
 
 
-def audit(reward: RewardConfig, gamma: float, ks=(10, 30, 60, 90, 110),
-          offsets=(0.0, 10.0, 20.0, 30.0)) -> dict:  # fmt: skip
+def audit(
+    reward: RewardConfig, gamma: float, ks=(10, 30, 60, 90, 110), offsets=(0.0, 10.0, 20.0, 30.0)
+) -> dict:
     """Trajectories and the verdict: the best crash return against the worst arrival return."""
     crashes = [crash_after(k, reward, gamma) for k in ks]
     detours = [detour_arrive(o, reward, gamma) for o in offsets]
     best_crash = max(t.ret for t in crashes)
     worst_arrival = min(t.ret for t in detours if t.outcome == "arrived")
-    return {"crashes": crashes, "detours": detours, "best_crash_return": best_crash,
-            "worst_arrival_return": worst_arrival,
-            "crash_pays_less": best_crash < worst_arrival}  # fmt: skip
+    return {
+        "crashes": crashes,
+        "detours": detours,
+        "best_crash_return": best_crash,
+        "worst_arrival_return": worst_arrival,
+        "crash_pays_less": best_crash < worst_arrival,
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(prog="python -m mardpg_sim.reward_audit", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m mardpg_sim.reward_audit", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--gamma", type=float, default=0.9, help="discount of the discounted return")
     args = ap.parse_args(argv)
     setups = {
         "paper (no extras)": RewardConfig(),
-        "training default (arrival +10, collision -10)": RewardConfig(arrival_bonus=10.0, collision_penalty=-10.0),
-    }  # fmt: skip
+        "training default (arrival +10, collision -10)": RewardConfig(
+            arrival_bonus=10.0, collision_penalty=-10.0
+        ),
+    }
     for name, rc in setups.items():
         res = audit(rc, args.gamma)
         print(f"\n## {name}, gamma {args.gamma}")
@@ -137,8 +159,10 @@ def main(argv: list[str] | None = None) -> None:
         for t in res["crashes"] + res["detours"]:
             print(f"| {t.name} | {t.steps} | {t.outcome} | {t.ret:.2f} | {t.ret_discounted:.2f} |")
         verdict = "yes" if res["crash_pays_less"] else "NO"
-        print(f"best crash {res['best_crash_return']:.2f} < worst arrival "
-              f"{res['worst_arrival_return']:.2f}: {verdict}")  # fmt: skip
+        print(
+            f"best crash {res['best_crash_return']:.2f} < worst arrival "
+            f"{res['worst_arrival_return']:.2f}: {verdict}"
+        )
 
 
 if __name__ == "__main__":

@@ -21,26 +21,36 @@ def _table1(scale: str) -> list[Condition]:
 
 def _table2(scale: str) -> list[Condition]:
     # Table II: density 10 % / 50 % x 5 / 10 UAVs; scene not given -> Scene-I (pillars)
-    return [Condition(scene="pillars", density=d, uavs=n, density_scale=scale)
-            for d in (0.1, 0.5) for n in (5, 10)]  # fmt: skip
+    return [
+        Condition(scene="pillars", density=d, uavs=n, density_scale=scale)
+        for d in (0.1, 0.5)
+        for n in (5, 10)
+    ]
 
 
 def _table4(scale: str) -> list[Condition]:
     # Table IV: Scene-I, sigma = 0.1, 6 UAVs, density 10 % / 50 %
-    return [Condition(scene="pillars", density=d, uavs=6, noise=0.1, density_scale=scale)
-            for d in (0.1, 0.5)]  # fmt: skip
+    return [
+        Condition(scene="pillars", density=d, uavs=6, noise=0.1, density_scale=scale)
+        for d in (0.1, 0.5)
+    ]
 
 
 def _table5(scale: str) -> list[Condition]:
     # Table V: Scene-I, density 20 %, 6 UAVs, sigma = 0.1 / 0.5
-    return [Condition(scene="pillars", density=0.2, uavs=6, noise=s, density_scale=scale)
-            for s in (0.1, 0.5)]  # fmt: skip
+    return [
+        Condition(scene="pillars", density=0.2, uavs=6, noise=s, density_scale=scale)
+        for s in (0.1, 0.5)
+    ]
 
 
 def _fig9(scale: str) -> list[Condition]:
     # Fig. 9: success / trapped / collision / path efficiency vs density, each scene, 5 UAVs
-    return [Condition(scene=s, density=d, uavs=5, density_scale=scale)
-            for s in SCENE_FAMILIES for d in FIG9_DENSITIES]  # fmt: skip
+    return [
+        Condition(scene=s, density=d, uavs=5, density_scale=scale)
+        for s in SCENE_FAMILIES
+        for d in FIG9_DENSITIES
+    ]
 
 
 SWEEPS = {
@@ -54,17 +64,43 @@ SWEEPS = {
 # the metrics each sweep's Markdown table shows (the paper's columns), in order
 SWEEP_COLUMNS = {
     "table1": ("success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate"),
-    "table2": ("success_rate", "success_ci95", "collision_rate", "trapped_rate", "path_efficiency",
-               "calc_time_ms"),
-    "table4": ("flight_distance_m", "flight_time_s", "collision_rate", "collision_ci95", "calc_time_ms"),
-    "table5": ("success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate",
-               "path_efficiency"),
+    "table2": (
+        "success_rate",
+        "success_ci95",
+        "collision_rate",
+        "trapped_rate",
+        "path_efficiency",
+        "calc_time_ms",
+    ),
+    "table4": (
+        "flight_distance_m",
+        "flight_time_s",
+        "collision_rate",
+        "collision_ci95",
+        "calc_time_ms",
+    ),
+    "table5": (
+        "success_rate",
+        "success_ci95",
+        "collision_rate",
+        "collision_ci95",
+        "trapped_rate",
+        "path_efficiency",
+    ),
     "fig9": ("success_rate", "success_ci95", "trapped_rate", "collision_rate", "path_efficiency"),
-}  # fmt: skip
+}
 ALL_COLUMNS = (
-    "success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate",
-    "path_efficiency", "mean_reward", "flight_distance_m", "flight_time_s", "calc_time_ms",
-)  # fmt: skip
+    "success_rate",
+    "success_ci95",
+    "collision_rate",
+    "collision_ci95",
+    "trapped_rate",
+    "path_efficiency",
+    "mean_reward",
+    "flight_distance_m",
+    "flight_time_s",
+    "calc_time_ms",
+)
 
 
 def sweep_conditions(name: str, density_scale: str = "paper") -> list[Condition]:
@@ -91,15 +127,22 @@ def _fmt(key: str, v) -> str:
 
 
 HEADERS = {
-    "success_rate": "success", "collision_rate": "collision", "trapped_rate": "trapped",
-    "path_efficiency": "path eff.", "mean_reward": "reward", "flight_distance_m": "flight dist.",
-    "flight_time_s": "flight time", "calc_time_ms": "calc ms (med/p99)",
-    "success_ci95": "success 95% CI", "collision_ci95": "collision 95% CI",
-}  # fmt: skip
+    "success_rate": "success",
+    "collision_rate": "collision",
+    "trapped_rate": "trapped",
+    "path_efficiency": "path eff.",
+    "mean_reward": "reward",
+    "flight_distance_m": "flight dist.",
+    "flight_time_s": "flight time",
+    "calc_time_ms": "calc ms (med/p99)",
+    "success_ci95": "success 95% CI",
+    "collision_ci95": "collision 95% CI",
+}
 
 
 def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
-    """Rows: one per condition and policy (policies of a condition side by side); columns: metrics."""
+    """Rows: one per condition and policy (policies of a condition side by side); columns:
+    metrics."""
     head = ["scene", "density", "UAVs", "σ", "policy", "episodes"] + [HEADERS[c] for c in columns]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in report["conditions"]:
@@ -122,16 +165,32 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     paired = [r for r in report["conditions"] if "vs" in r]
     if paired:
-        lines += ["", "Paired on the same worlds (policy minus the first policy; 95% CI, paired bootstrap):", "",
-                  "| scene | density | UAVs | σ | policy | minus | success diff | 95% CI | collision diff | 95% CI |",
-                  "|" + "---|" * 10]  # fmt: skip
-        rows = [(r["scene"], f"{r['density']:g}", str(r["uavs"]), f"{r['noise']:g}", r) for r in paired]
+        lines += [
+            "",
+            "Paired on the same worlds (policy minus the first policy; 95% CI, paired bootstrap):",
+            "",
+            "| scene | density | UAVs | σ | policy | minus | success diff | 95% CI | "
+            "collision diff | 95% CI |",
+            "|" + "---|" * 10,
+        ]
+        rows = [
+            (r["scene"], f"{r['density']:g}", str(r["uavs"]), f"{r['noise']:g}", r) for r in paired
+        ]
         rows += [("**overall**", "", "", "", o) for o in per_policy if "vs" in o]
         for scene, dens, uavs, noise, r in rows:
             v = r["vs"]
-            cells = [scene, dens, uavs, noise, r["policy"], v["policy"],
-                     _signed(v["success_diff"]), _ci_pts(v["success_diff_ci95"]),
-                     _signed(v["collision_diff"]), _ci_pts(v["collision_diff_ci95"])]  # fmt: skip
+            cells = [
+                scene,
+                dens,
+                uavs,
+                noise,
+                r["policy"],
+                v["policy"],
+                _signed(v["success_diff"]),
+                _ci_pts(v["success_diff_ci95"]),
+                _signed(v["collision_diff"]),
+                _ci_pts(v["collision_diff_ci95"]),
+            ]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

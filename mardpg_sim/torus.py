@@ -35,7 +35,8 @@ NEWTON_MAX_ITER = 60
 
 
 class TorusSet:
-    """Tori (obstacle dicts with ``major_radius`` R > ``minor_radius`` r) as arrays for ray casts."""
+    """Tori (obstacle dicts with ``major_radius`` R > ``minor_radius`` r) as arrays for ray
+    casts."""
 
     def __init__(self, tori: list[dict]):
         self.n = len(tori)
@@ -202,8 +203,9 @@ def _bracketed_newton(coef, lo, hi, flo, fhi):
     s, lo, hi, conv = _newton_steps(a, s, lo, hi, 3)
     left = np.flatnonzero(~conv)
     if left.size:
-        s[left] = _newton_steps([x[left] for x in a], s[left], lo[left], hi[left],
-                                NEWTON_MAX_ITER, stop=True)[0]  # fmt: skip
+        s[left] = _newton_steps(
+            [x[left] for x in a], s[left], lo[left], hi[left], NEWTON_MAX_ITER, stop=True
+        )[0]
     return s
 
 

@@ -51,9 +51,20 @@ from .spec import wrap_angle
 
 G_M_S2 = 9.80665
 
-_FIELDS = ("vel_tau_s", "vel_z_tau_s", "acc_xy_max_m_s2", "acc_up_max_m_s2", "acc_down_max_m_s2",
-           "vel_up_max_m_s", "vel_down_max_m_s", "yaw_tau_s", "yaw_rate_max_rad_s",
-           "yaw_acc_max_rad_s2", "tilt_max_rad", "latency_s")  # fmt: skip
+_FIELDS = (
+    "vel_tau_s",
+    "vel_z_tau_s",
+    "acc_xy_max_m_s2",
+    "acc_up_max_m_s2",
+    "acc_down_max_m_s2",
+    "vel_up_max_m_s",
+    "vel_down_max_m_s",
+    "yaw_tau_s",
+    "yaw_rate_max_rad_s",
+    "yaw_acc_max_rad_s2",
+    "tilt_max_rad",
+    "latency_s",
+)
 
 
 @dataclass(frozen=True)
@@ -91,12 +102,16 @@ class VehicleResponse:
         for f in _FIELDS:
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and not math.isnan(v) and v >= 0):
-                raise ValueError(f"vehicle response {f} must be a number >= 0 (inf = no limit), got {v!r}")
+                raise ValueError(
+                    f"vehicle response {f} must be a number >= 0 (inf = no limit), got {v!r}"
+                )
         for f in ("vel_tau_s", "vel_z_tau_s", "yaw_tau_s", "latency_s"):
             if not math.isfinite(getattr(self, f)):
                 raise ValueError(f"vehicle response {f} must be finite, got {getattr(self, f)!r}")
         if not 0 < self.tilt_max_rad <= math.pi / 2:
-            raise ValueError(f"vehicle response tilt_max_rad must be in (0, π/2], got {self.tilt_max_rad!r}")
+            raise ValueError(
+                f"vehicle response tilt_max_rad must be in (0, π/2], got {self.tilt_max_rad!r}"
+            )
 
     @property
     def is_ideal(self) -> bool:
@@ -152,23 +167,35 @@ ARDUCOPTER_PARAMS = {
 def _px4() -> VehicleResponse:
     p = {k: v for k, (v, _) in PX4_PARAMS.items()}
     return VehicleResponse(
-        name="px4", vel_tau_s=1.0 / p["MPC_XY_VEL_P_ACC"], vel_z_tau_s=1.0 / p["MPC_Z_VEL_P_ACC"],
-        tilt_max_rad=p["MPC_TILTMAX_AIR"] * _DEG, acc_xy_max_m_s2=math.inf,  # tilt caps it: g·tan 45°
-        vel_up_max_m_s=p["MPC_Z_VEL_MAX_UP"], vel_down_max_m_s=p["MPC_Z_VEL_MAX_DN"],
-        yaw_tau_s=1.0 / p["MC_YAW_P"], yaw_rate_max_rad_s=p["MC_YAWRATE_MAX"] * _DEG,
-    )  # fmt: skip
+        name="px4",
+        vel_tau_s=1.0 / p["MPC_XY_VEL_P_ACC"],
+        vel_z_tau_s=1.0 / p["MPC_Z_VEL_P_ACC"],
+        tilt_max_rad=p["MPC_TILTMAX_AIR"] * _DEG,
+        acc_xy_max_m_s2=math.inf,  # tilt caps it: g·tan 45°
+        vel_up_max_m_s=p["MPC_Z_VEL_MAX_UP"],
+        vel_down_max_m_s=p["MPC_Z_VEL_MAX_DN"],
+        yaw_tau_s=1.0 / p["MC_YAW_P"],
+        yaw_rate_max_rad_s=p["MC_YAWRATE_MAX"] * _DEG,
+    )
 
 
 def _arducopter() -> VehicleResponse:
     p = {k: v for k, (v, _) in ARDUCOPTER_PARAMS.items()}
     acc, acc_z = p["WPNAV_ACCEL"] / 100.0, p["WPNAV_ACCEL_Z"] / 100.0
     return VehicleResponse(
-        name="arducopter", vel_tau_s=acc / p["PSC_JERK_XY"], vel_z_tau_s=acc_z / p["PSC_JERK_Z"],
-        acc_xy_max_m_s2=acc, acc_up_max_m_s2=acc_z, acc_down_max_m_s2=acc_z,
-        vel_up_max_m_s=p["WPNAV_SPEED_UP"] / 100.0, vel_down_max_m_s=p["WPNAV_SPEED_DN"] / 100.0,
-        yaw_tau_s=p["ATC_INPUT_TC"], yaw_rate_max_rad_s=p["ATC_SLEW_YAW"] / 100.0 * _DEG,
-        yaw_acc_max_rad_s2=p["ATC_ACCEL_Y_MAX"] / 100.0 * _DEG, tilt_max_rad=p["ANGLE_MAX"] / 100.0 * _DEG,
-    )  # fmt: skip
+        name="arducopter",
+        vel_tau_s=acc / p["PSC_JERK_XY"],
+        vel_z_tau_s=acc_z / p["PSC_JERK_Z"],
+        acc_xy_max_m_s2=acc,
+        acc_up_max_m_s2=acc_z,
+        acc_down_max_m_s2=acc_z,
+        vel_up_max_m_s=p["WPNAV_SPEED_UP"] / 100.0,
+        vel_down_max_m_s=p["WPNAV_SPEED_DN"] / 100.0,
+        yaw_tau_s=p["ATC_INPUT_TC"],
+        yaw_rate_max_rad_s=p["ATC_SLEW_YAW"] / 100.0 * _DEG,
+        yaw_acc_max_rad_s2=p["ATC_ACCEL_Y_MAX"] / 100.0 * _DEG,
+        tilt_max_rad=p["ANGLE_MAX"] / 100.0 * _DEG,
+    )
 
 
 PRESETS: dict[str, VehicleResponse] = {
@@ -176,8 +203,9 @@ PRESETS: dict[str, VehicleResponse] = {
     "px4": _px4(),
     "arducopter": _arducopter(),
     # the vehicle of the wall-crossing check: 0.3 s lag on velocity and yaw, 200 °/s yaw cap
-    "lag03": VehicleResponse(name="lag03", vel_tau_s=0.3, vel_z_tau_s=0.3, yaw_tau_s=0.3,
-                             yaw_rate_max_rad_s=200.0 * _DEG),  # fmt: skip
+    "lag03": VehicleResponse(
+        name="lag03", vel_tau_s=0.3, vel_z_tau_s=0.3, yaw_tau_s=0.3, yaw_rate_max_rad_s=200.0 * _DEG
+    ),
 }
 RESPONSE_NAMES = tuple(PRESETS)
 
@@ -187,7 +215,9 @@ def preset(name: str) -> VehicleResponse:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(f"vehicle response must be one of {', '.join(RESPONSE_NAMES)}, got {name!r}") from None
+        raise ValueError(
+            f"vehicle response must be one of {', '.join(RESPONSE_NAMES)}, got {name!r}"
+        ) from None
 
 
 # Per-episode randomisation for training (uniform per UAV; see docs/SIMULATOR.md).
@@ -204,7 +234,8 @@ RANDOM_RANGES: dict[str, tuple[float, float]] = {
 
 
 class ResponseParams:
-    """The parameters of ``n`` vehicles as ``(n,)`` arrays (one per :class:`VehicleResponse` field)."""
+    """The parameters of ``n`` vehicles as ``(n,)`` arrays (one per :class:`VehicleResponse`
+    field)."""
 
     def __init__(self, responses: VehicleResponse | list[VehicleResponse], n: int | None = None):
         rs = [responses] * (n or 1) if isinstance(responses, VehicleResponse) else list(responses)
@@ -235,13 +266,22 @@ class ResponseParams:
         return self._lag_v, self._lag_y
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, n: int, base: VehicleResponse | None = None,
-               ranges: dict[str, tuple[float, float]] | None = None) -> ResponseParams:  # fmt: skip
-        """``n`` vehicles with each ranged field drawn U(lo, hi) per vehicle (others from ``base``)."""
+    def sample(
+        cls,
+        rng: np.random.Generator,
+        n: int,
+        base: VehicleResponse | None = None,
+        ranges: dict[str, tuple[float, float]] | None = None,
+    ) -> ResponseParams:
+        """``n`` vehicles with each ranged field drawn U(lo, hi) per vehicle (others from
+        ``base``)."""
         base = base or PRESETS["px4"]
         ranges = RANDOM_RANGES if ranges is None else ranges
         draws = {k: rng.uniform(lo, hi, size=n) for k, (lo, hi) in ranges.items()}
-        rs = [base.replace(name="random", **{k: float(v[i]) for k, v in draws.items()}) for i in range(n)]
+        rs = [
+            base.replace(name="random", **{k: float(v[i]) for k, v in draws.items()})
+            for i in range(n)
+        ]
         return cls(rs)
 
 
@@ -305,7 +345,9 @@ def response_step(
     return new_vel, new_yaw, step / dt, dv / dt
 
 
-def tilt_rad(acc_ned: np.ndarray, yaw_rad: np.ndarray, p: ResponseParams) -> tuple[np.ndarray, np.ndarray]:
+def tilt_rad(
+    acc_ned: np.ndarray, yaw_rad: np.ndarray, p: ResponseParams
+) -> tuple[np.ndarray, np.ndarray]:
     """(roll, pitch) (n,) rad of multicopters producing ``acc_ned`` (n, 3) at yaw (n,).
 
     The thrust vector is a − g; pitching the nose down accelerates forward, rolling right
@@ -318,7 +360,9 @@ def tilt_rad(acc_ned: np.ndarray, yaw_rad: np.ndarray, p: ResponseParams) -> tup
     up = np.maximum(G_M_S2 - a[:, 2], 1e-3)  # thrust's vertical share
     pitch = np.arctan2(-fwd, up)
     roll = np.arctan2(right * np.cos(pitch), up)
-    return np.clip(roll, -p.tilt_max_rad, p.tilt_max_rad), np.clip(pitch, -p.tilt_max_rad, p.tilt_max_rad)
+    return np.clip(roll, -p.tilt_max_rad, p.tilt_max_rad), np.clip(
+        pitch, -p.tilt_max_rad, p.tilt_max_rad
+    )
 
 
 def climb_rad(vel_ned: np.ndarray, min_speed_m_s: float = 1e-6) -> np.ndarray:

@@ -86,27 +86,57 @@ def _sample_obstacle(scene: str, rng: np.random.Generator, cfg: WorldConfig) -> 
     H = cfg.height_m
     if scene == "pillars":
         h = float(rng.uniform(1.0, 3.0))
-        return [{"shape": "box", "position": [x, y, H / 2], "orientation": _yaw_quat(float(rng.uniform(0, math.pi / 2))),
-                 "half_extents": [h, h, H / 2]}]  # fmt: skip
+        return [
+            {
+                "shape": "box",
+                "position": [x, y, H / 2],
+                "orientation": _yaw_quat(float(rng.uniform(0, math.pi / 2))),
+                "half_extents": [h, h, H / 2],
+            }
+        ]
     if scene == "cylinders":
         r = float(rng.uniform(1.0, 4.0))
-        return [{"shape": "cylinder", "position": [x, y, H / 2], "orientation": [0.0, 0.0, 0.0, 1.0],
-                 "radius": r, "height": H}]  # fmt: skip
+        return [
+            {
+                "shape": "cylinder",
+                "position": [x, y, H / 2],
+                "orientation": [0.0, 0.0, 0.0, 1.0],
+                "radius": r,
+                "height": H,
+            }
+        ]
     if scene == "forest":
         th = float(rng.uniform(10.0, 50.0))
         tr = float(rng.uniform(0.3, 1.0))
         cr = float(rng.uniform(2.0, 6.0))
         return [
-            {"shape": "cylinder", "position": [x, y, th / 2], "orientation": [0.0, 0.0, 0.0, 1.0],
-             "radius": tr, "height": th},
-            {"shape": "sphere", "position": [x, y, th], "orientation": [0.0, 0.0, 0.0, 1.0], "radius": cr},
-        ]  # fmt: skip
+            {
+                "shape": "cylinder",
+                "position": [x, y, th / 2],
+                "orientation": [0.0, 0.0, 0.0, 1.0],
+                "radius": tr,
+                "height": th,
+            },
+            {
+                "shape": "sphere",
+                "position": [x, y, th],
+                "orientation": [0.0, 0.0, 0.0, 1.0],
+                "radius": cr,
+            },
+        ]
     if scene == "rings":
         R = float(rng.choice(TORUS_MAJOR))
         r = float(rng.choice(TORUS_MINOR))
         z = float(rng.uniform(R + r, H - R - r))
-        return [{"shape": "torus", "position": [x, y, z], "orientation": _random_quat(rng),
-                 "major_radius": R, "minor_radius": r}]  # fmt: skip
+        return [
+            {
+                "shape": "torus",
+                "position": [x, y, z],
+                "orientation": _random_quat(rng),
+                "major_radius": R,
+                "minor_radius": r,
+            }
+        ]
     raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
 
 
@@ -125,7 +155,8 @@ def box_mesh(half_extents) -> tuple[list, list]:
 
 
 def cylinder_mesh(radius: float, height: float, n: int = 64) -> tuple[list, list]:
-    """Capped n-gon prism circumscribing the cylinder (error ≤ r·(1/cos(π/n) − 1), 5 mm at r = 4 m)."""
+    """Capped n-gon prism circumscribing the cylinder (error ≤ r·(1/cos(π/n) − 1), 5 mm at r = 4
+    m)."""
     a = np.arange(n) * 2 * np.pi / n
     rr = radius / np.cos(np.pi / n)
     ring = np.stack([rr * np.cos(a), rr * np.sin(a)], axis=-1)
@@ -170,7 +201,8 @@ def generate_obstacles(
     keep_clear: np.ndarray,
     cfg: WorldConfig = WorldConfig(),
 ) -> tuple[list[dict], float]:
-    """Obstacles of ``scene`` filling ``density`` of the world box; returns (obstacles, measured)."""
+    """Obstacles of ``scene`` filling ``density`` of the world box; returns (obstacles,
+    measured)."""
     vx = cfg.voxel_m
     nx, ny, nz = (int(round(s / vx)) for s in (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
     occ = np.zeros((nx, ny, nz), dtype=bool)
@@ -270,8 +302,16 @@ class World:
         obstacles, measured = generate_obstacles(
             scene, density, rng, np.concatenate([starts, goals]), cfg
         )
-        return cls(obstacles, starts, goals, scene=scene, density_requested=density,
-                   density_measured=measured, spec=spec, cfg=cfg)  # fmt: skip
+        return cls(
+            obstacles,
+            starts,
+            goals,
+            scene=scene,
+            density_requested=density,
+            density_measured=measured,
+            spec=spec,
+            cfg=cfg,
+        )
 
     # -- PyBullet -----------------------------------------------------------------
     def _build(self) -> None:
@@ -371,7 +411,8 @@ class World:
         return self.tori.first_hit(origins, dirs.reshape(m, 1, 3), r0, rmax).reshape(m)
 
     def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
-        """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative inside).
+        """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative
+        inside).
 
         Exact below ``cutoff_m``; farther obstacles are skipped by a bounding-box test, so a
         value ≥ cutoff_m means "at least that far" (the reward's exp(−15·d) is 0 there anyway).

@@ -90,9 +90,14 @@ def build_group(meta: dict[str, Any]) -> ActorGroup:
     drop_retired({k: v for k, v in meta.items() if k == "actor_base"}, "checkpoint")
     spec = Spec.from_json(meta["spec_json"])
     return ActorGroup(
-        spec, meta["n_agents"], meta["sharing"], meta["hidden_size"], meta["recurrent"],
-        meta["conv_channels"], meta["enc_dim"],
-    )  # fmt: skip
+        spec,
+        meta["n_agents"],
+        meta["sharing"],
+        meta["hidden_size"],
+        meta["recurrent"],
+        meta["conv_channels"],
+        meta["enc_dim"],
+    )
 
 
 def load_actors(path: str | os.PathLike):

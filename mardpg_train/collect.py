@@ -58,9 +58,14 @@ class CollectorCore:
         self.k = len(self.envs)
         self.n = cfg.uavs
         self.policy = ActorGroup(
-            sim_config.spec, cfg.uavs, cfg.sharing, cfg.actor_hidden, cfg.recurrent,
-            cfg.conv_channels, cfg.enc_dim,
-        ).requires_grad_(False)  # fmt: skip
+            sim_config.spec,
+            cfg.uavs,
+            cfg.sharing,
+            cfg.actor_hidden,
+            cfg.recurrent,
+            cfg.conv_channels,
+            cfg.enc_dim,
+        ).requires_grad_(False)
         self.recurrent = cfg.recurrent
         self.hs = cfg.actor_hidden if cfg.recurrent else 0
         self.rng = np.random.default_rng([cfg.seed, 3, worker])
@@ -121,8 +126,16 @@ class CollectorCore:
         return episode_seed(self.cfg.seed, ep, self.envs[i], self.n_envs)
 
     def _empty(self, i: int) -> dict[str, list]:
-        return {"obs": [self.obs[i].copy()], "act": [], "rew": [], "term": [], "active": [],
-                "h": [], "c": [], "event": []}  # fmt: skip
+        return {
+            "obs": [self.obs[i].copy()],
+            "act": [],
+            "rew": [],
+            "term": [],
+            "active": [],
+            "h": [],
+            "c": [],
+            "event": [],
+        }
 
     def collect(self, vec_steps: int, sigma: float, actor_state: dict | None, stage: int = 0):
         """Step every world ``vec_steps`` times; episodes that start from now on are of
@@ -165,16 +178,25 @@ class CollectorCore:
                 if not sim.all_done:
                     continue
                 ep = Episode(
-                    np.stack(b["obs"]), np.stack(b["act"]), np.stack(b["rew"]),
-                    np.stack(b["term"]), np.stack(b["active"]),
+                    np.stack(b["obs"]),
+                    np.stack(b["act"]),
+                    np.stack(b["rew"]),
+                    np.stack(b["term"]),
+                    np.stack(b["active"]),
                     np.stack(b["h"]) if self.recurrent else None,
                     np.stack(b["c"]) if self.recurrent else None,
-                )  # fmt: skip
+                )
                 episodes.append(ep)
-                stats.append({"seed": self.seed_of(i), "env": self.envs[i], "length": len(b["act"]),
-                              "return": float(ep.rew[:, sl].sum(0).mean()),
-                              "outcome": np.stack(b["event"]).max(0)[sl],
-                              "stage": int(self.ep_stage[i])})  # fmt: skip
+                stats.append(
+                    {
+                        "seed": self.seed_of(i),
+                        "env": self.envs[i],
+                        "length": len(b["act"]),
+                        "return": float(ep.rew[:, sl].sum(0).mean()),
+                        "outcome": np.stack(b["event"]).max(0)[sl],
+                        "stage": int(self.ep_stage[i]),
+                    }
+                )
                 self.ep_idx[i] += 1
                 self._reset_world(i)
                 self.h[i] = 0.0
@@ -196,12 +218,19 @@ class CollectorCore:
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "stage": self.stage, "ep_stage": self.ep_stage.copy(), "noise": self.noise.copy(),
-            "envs": list(self.envs), "ep_idx": self.ep_idx.copy(), "obs": self.obs.copy(),
-            "h": self.h.copy(), "c": self.c.copy(), "active": self.active.copy(),
-            "env_steps": self.env_steps, "rng": self.rng.bit_generator.state,
+            "stage": self.stage,
+            "ep_stage": self.ep_stage.copy(),
+            "noise": self.noise.copy(),
+            "envs": list(self.envs),
+            "ep_idx": self.ep_idx.copy(),
+            "obs": self.obs.copy(),
+            "h": self.h.copy(),
+            "c": self.c.copy(),
+            "active": self.active.copy(),
+            "env_steps": self.env_steps,
+            "rng": self.rng.bit_generator.state,
             "bufs": [{k: [np.asarray(x) for x in v] for k, v in b.items()} for b in self.bufs],
-        }  # fmt: skip
+        }
 
     def load_state_dict(self, d: dict[str, Any]) -> bool:
         """Restore: reset each world to its episode seed and replay the actions taken so far."""

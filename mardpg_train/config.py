@@ -160,7 +160,9 @@ class TrainConfig:
         "(AR(1), coefficient --noise-corr) with the same per-step spread",
         choices=NOISE_TYPES,
     )
-    noise_corr: float = _f(0.9, "AR(1) coefficient of --noise-type ar1 (time constant ~1/(1-c) steps)")
+    noise_corr: float = _f(
+        0.9, "AR(1) coefficient of --noise-type ar1 (time constant ~1/(1-c) steps)"
+    )
     noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
     noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
     noise_decay_steps: int = _f(500_000, "env steps of linear sigma decay")
@@ -229,7 +231,9 @@ class TrainConfig:
                 f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
             )
         if self.noise_type not in NOISE_TYPES:
-            raise ValueError(f"unknown noise_type {self.noise_type!r}; expected one of {NOISE_TYPES}")
+            raise ValueError(
+                f"unknown noise_type {self.noise_type!r}; expected one of {NOISE_TYPES}"
+            )
         if not 0.0 <= self.noise_corr < 1.0:
             raise ValueError(f"noise_corr must lie in [0, 1), got {self.noise_corr}")
         if not 0.0 < self.curriculum_threshold <= 1.0:
@@ -240,21 +244,44 @@ class TrainConfig:
 
         parse_schedule(self.curriculum, self.uavs, self.density)  # one-line error on a bad spec
         if self.ray and self.n_workers < 1:
-            raise ValueError("--ray runs the collector workers as Ray actors: n_workers must be >= 1")
+            raise ValueError(
+                "--ray runs the collector workers as Ray actors: n_workers must be >= 1"
+            )
         if self.algo == "rdpg" and self.sharing != "full":
             raise ValueError("rdpg (Ind-RDPG) uses one shared policy: sharing must be 'full'")
         positive = (
-            "uavs", "max_steps", "n_envs", "actor_hidden", "critic_hidden", "conv_channels",
-            "enc_dim", "batch_size", "window", "buffer_capacity", "update_every",
-            "updates_per_round", "policy_delay", "n_step", "total_steps", "eval_episodes", "checkpoint_every", "log_every",
+            "uavs",
+            "max_steps",
+            "n_envs",
+            "actor_hidden",
+            "critic_hidden",
+            "conv_channels",
+            "enc_dim",
+            "batch_size",
+            "window",
+            "buffer_capacity",
+            "update_every",
+            "updates_per_round",
+            "policy_delay",
+            "n_step",
+            "total_steps",
+            "eval_episodes",
+            "checkpoint_every",
+            "log_every",
             "torch_threads",
-        )  # fmt: skip
+        )
         for name in positive:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name in ("burn_in", "learning_starts", "noise_decay_steps", "eval_every", "n_workers",
-                     "bc_decay_updates"):  # fmt: skip
+        for name in (
+            "burn_in",
+            "learning_starts",
+            "noise_decay_steps",
+            "eval_every",
+            "n_workers",
+            "bc_decay_updates",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         from mardpg_sim.density import check_density  # pure numpy, no pybullet
@@ -286,7 +313,9 @@ class TrainConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.response not in RESPONSES:
-            raise ValueError(f"unknown response {self.response!r}; expected one of {list(RESPONSES)}")
+            raise ValueError(
+                f"unknown response {self.response!r}; expected one of {list(RESPONSES)}"
+            )
         if self.collision_penalty > 0:
             raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")
         return self

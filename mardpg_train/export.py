@@ -223,9 +223,18 @@ def _training_section(train_config: dict, training: dict | None) -> list[str]:
     return lines + [""]
 
 
-def _model_card(files: Sequence[Path], *, algo: str, sharing: str, spec: Spec, train_config: dict,
-                metrics: dict | None, recurrent: bool, training: dict | None = None,
-                notes: str | None = None) -> str:  # fmt: skip
+def _model_card(
+    files: Sequence[Path],
+    *,
+    algo: str,
+    sharing: str,
+    spec: Spec,
+    train_config: dict,
+    metrics: dict | None,
+    recurrent: bool,
+    training: dict | None = None,
+    notes: str | None = None,
+) -> str:
     lines = [
         f"# Model card: {algo}",
         "",
@@ -299,11 +308,19 @@ def export_actors(
             train_config=train_config,
             metrics=metrics,
             spec=spec,
-        )  # fmt: skip
+        )
         for i, (a, n) in enumerate(zip(actors, names, strict=True))
     ]
-    card = _model_card(paths, algo=algo, sharing=sharing, spec=spec, train_config=train_config,
-                       metrics=metrics, recurrent=bool(getattr(actors[0], "recurrent", False)),
-                       training=training, notes=notes)  # fmt: skip
+    card = _model_card(
+        paths,
+        algo=algo,
+        sharing=sharing,
+        spec=spec,
+        train_config=train_config,
+        metrics=metrics,
+        recurrent=bool(getattr(actors[0], "recurrent", False)),
+        training=training,
+        notes=notes,
+    )
     _atomic_write_bytes(out / "MODEL_CARD.md", card.encode())
     return paths

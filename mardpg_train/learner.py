@@ -132,8 +132,13 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
-        self._actor_stats = {"actor_loss": 0.0, "bc_loss": 0.0, "bc_weight": 0.0,
-                             "pre_tanh_abs": 0.0, "action_saturated": 0.0}  # fmt: skip
+        self._actor_stats = {
+            "actor_loss": 0.0,
+            "bc_loss": 0.0,
+            "bc_weight": 0.0,
+            "pre_tanh_abs": 0.0,
+            "action_saturated": 0.0,
+        }
         self._expert = None
         if cfg.guided:
             from mardpg_sim.baselines.gap import GapPolicy
@@ -169,9 +174,13 @@ class Learner:
             a_next, _ = self.actors_targ(batch.obs, state)  # (B, W+1, n, 2)
             a_next = a_next[:, 1:]
             if cfg.target_noise > 0:  # TD3 target policy smoothing
-                eps = torch.from_numpy(
-                    self.rng.normal(0.0, cfg.target_noise, size=tuple(a_next.shape))
-                ).to(a_next.dtype).to(self.device)
+                eps = (
+                    torch.from_numpy(
+                        self.rng.normal(0.0, cfg.target_noise, size=tuple(a_next.shape))
+                    )
+                    .to(a_next.dtype)
+                    .to(self.device)
+                )
                 clip = cfg.target_noise_clip
                 a_next = (a_next + eps.clamp(-clip, clip)).clamp(-1.0, 1.0)
             # agents flying at t+1, and agents truncated at t (trapped at the time limit: their

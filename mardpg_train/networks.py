@@ -269,7 +269,8 @@ class Critic(nn.Module):
         return x.reshape(b, g, t, -1).permute(0, 2, 1, 3)
 
     def q(self, z: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """z (..., G, H), act (..., n, 2) -> Q (..., n): each agent's Q for the given joint action."""
+        """z (..., G, H), act (..., n, 2) -> Q (..., n): each agent's Q for the given joint
+        action."""
         if self.per_agent:
             a = act[..., self.rel, :].flatten(-2)  # (..., n, n*2), own action first
             return self.head(torch.cat([z, a], dim=-1)).squeeze(-1)

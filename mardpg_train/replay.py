@@ -145,9 +145,17 @@ class EpisodeReplay:
             return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
         return Batch(
-            f(obs), f(act), f(prev), f(rew * valid), f(term), f(valid), f(next_active),
-            f(loss_mask), h0, c0,
-        )  # fmt: skip
+            f(obs),
+            f(act),
+            f(prev),
+            f(rew * valid),
+            f(term),
+            f(valid),
+            f(next_active),
+            f(loss_mask),
+            h0,
+            c0,
+        )
 
     # ------------------------------------------------------------------ persistence
     _ARRAYS = ("obs", "act", "rew", "term", "active", "h", "c", "length")

@@ -39,11 +39,28 @@ from .replay import EpisodeReplay
 
 # fields that may change when a run is resumed (budget and housekeeping, not the algorithm)
 RESUMABLE_OVERRIDES = (
-    "total_steps", "wall_minutes", "eval_every", "eval_episodes", "checkpoint_every",
-    "log_every", "torch_threads", "device", "ray", "ray_address",
-)  # fmt: skip
-EVAL_COLUMNS = ("wall_s", "env_steps", "updates", "episodes", "success_rate", "collision_rate",
-                "trapped_rate", "path_efficiency", "mean_reward")  # fmt: skip
+    "total_steps",
+    "wall_minutes",
+    "eval_every",
+    "eval_episodes",
+    "checkpoint_every",
+    "log_every",
+    "torch_threads",
+    "device",
+    "ray",
+    "ray_address",
+)
+EVAL_COLUMNS = (
+    "wall_s",
+    "env_steps",
+    "updates",
+    "episodes",
+    "success_rate",
+    "collision_rate",
+    "trapped_rate",
+    "path_efficiency",
+    "mean_reward",
+)
 
 
 @contextlib.contextmanager
@@ -100,8 +117,9 @@ class Trainer:
         torch.set_num_threads(cfg.torch_threads)
         self.learner = Learner(cfg, spec)
         hs = cfg.actor_hidden if cfg.recurrent else 0
-        self.replay = EpisodeReplay(cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim,
-                                    spec.act_dim, hs)  # fmt: skip
+        self.replay = EpisodeReplay(
+            cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim, spec.act_dim, hs
+        )
         self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
         self.stage = 0  # curriculum stage (0 = the target when there is no curriculum)
         self.env_steps = 0
@@ -179,10 +197,17 @@ class Trainer:
 
         cfg = self.cfg
         # paper reward for eval so mean_reward compares across runs with different extras
-        sim_cfg = SimConfig(scene=cfg.scene, density=cfg.density, density_scale=cfg.density_scale,
-                            n_uavs=cfg.uavs, noise_sigma=cfg.noise_sigma, max_steps=cfg.max_steps,
-                            spec=self.spec, response=cfg.response,
-                            action_latency_s=cfg.action_latency_s)  # fmt: skip
+        sim_cfg = SimConfig(
+            scene=cfg.scene,
+            density=cfg.density,
+            density_scale=cfg.density_scale,
+            n_uavs=cfg.uavs,
+            noise_sigma=cfg.noise_sigma,
+            max_steps=cfg.max_steps,
+            spec=self.spec,
+            response=cfg.response,
+            action_latency_s=cfg.action_latency_s,
+        )
         st = self.stages[self.stage]
         final = self.stage == len(self.stages) - 1
         if not final:  # a curriculum stage is evaluated on its own (held-out) worlds
@@ -191,8 +216,12 @@ class Trainer:
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():
             m = evaluate_policy(policy, sim_cfg, seeds)
-        row = {"wall_s": round(self.wall_s, 1), "env_steps": self.env_steps,
-               "updates": self.learner.n_updates, "episodes": self.episodes}  # fmt: skip
+        row = {
+            "wall_s": round(self.wall_s, 1),
+            "env_steps": self.env_steps,
+            "updates": self.learner.n_updates,
+            "episodes": self.episodes,
+        }
         row.update({k: m.get(k) for k in EVAL_COLUMNS[4:]})
         self.last_eval = row
         path = self.run_dir / "eval.csv"
@@ -209,23 +238,29 @@ class Trainer:
             self._log("curriculum/stage", self.stage)
         key = (row["success_rate"], row["mean_reward"])
         # best.pt is the best policy on the target; earlier stages' worlds are easier
-        if final and (self.best is None
-                      or key > (self.best["success_rate"], self.best["mean_reward"])):  # fmt: skip
+        if final and (
+            self.best is None or key > (self.best["success_rate"], self.best["mean_reward"])
+        ):
             self.best = row
             self._write_best()
-        nxt = next_stage(self.stage, len(self.stages), row["success_rate"],
-                         cfg.curriculum_threshold)  # fmt: skip
+        nxt = next_stage(
+            self.stage, len(self.stages), row["success_rate"], cfg.curriculum_threshold
+        )
         if nxt != self.stage:
-            print(f"curriculum: stage {self.stage + 1} ({st}) reached "
-                  f"{row['success_rate']:.2f} success at update {self.learner.n_updates}; "
-                  f"now stage {nxt + 1} ({self.stages[nxt]})", flush=True)  # fmt: skip
+            print(
+                f"curriculum: stage {self.stage + 1} ({st}) reached "
+                f"{row['success_rate']:.2f} success at update {self.learner.n_updates}; "
+                f"now stage {nxt + 1} ({self.stages[nxt]})",
+                flush=True,
+            )
             self.stage = nxt
         return row
 
     def _write_best(self) -> None:
         meta = actors_meta(self.cfg, self.spec, self.best, self._counters())
-        atomic_torch_save({"meta": meta, "actors": self.learner.actor_state_cpu()},
-                          self.run_dir / "best.pt")  # fmt: skip
+        atomic_torch_save(
+            {"meta": meta, "actors": self.learner.actor_state_cpu()}, self.run_dir / "best.pt"
+        )
 
     # ------------------------------------------------------------------ logging
     def _log(self, tag: str, value: float) -> None:
@@ -255,8 +290,12 @@ class Trainer:
 
     # ------------------------------------------------------------------ checkpoints
     def _counters(self) -> dict[str, Any]:
-        return {"env_steps": self.env_steps, "updates": self.learner.n_updates,
-                "episodes": self.episodes, "wall_s": self.wall_s}  # fmt: skip
+        return {
+            "env_steps": self.env_steps,
+            "updates": self.learner.n_updates,
+            "episodes": self.episodes,
+            "wall_s": self.wall_s,
+        }
 
     def save_checkpoint(self) -> Path:
         """Replay file first, then the checkpoint naming it (atomic renames), then old replays."""
@@ -301,9 +340,11 @@ class Trainer:
         saved = meta["train_config"]
         # a field the saved run predates had its value of that time
         defaults = {**TrainConfig().to_dict(), **PREDATED}
-        diff = [k for k, v in self.cfg.to_dict().items()
-                if k not in RESUMABLE_OVERRIDES and k != "run_dir"
-                and saved.get(k, defaults[k]) != v]  # fmt: skip
+        diff = [
+            k
+            for k, v in self.cfg.to_dict().items()
+            if k not in RESUMABLE_OVERRIDES and k != "run_dir" and saved.get(k, defaults[k]) != v
+        ]
         if diff:
             raise ValueError(
                 f"--resume: settings differ from the saved run: {', '.join(sorted(diff))}"
@@ -319,13 +360,23 @@ class Trainer:
             p = p / "actors.pt"
         d = _load(resolve(p))
         m, cfg = d["meta"], self.cfg
-        want = {"sharing": cfg.sharing, "n_agents": cfg.uavs, "hidden_size": cfg.actor_hidden,
-                "recurrent": cfg.recurrent, "conv_channels": cfg.conv_channels, "enc_dim": cfg.enc_dim,
-                "actor_base": "none", "spec_hash": self.spec.hash()}  # fmt: skip
+        want = {
+            "sharing": cfg.sharing,
+            "n_agents": cfg.uavs,
+            "hidden_size": cfg.actor_hidden,
+            "recurrent": cfg.recurrent,
+            "conv_channels": cfg.conv_channels,
+            "enc_dim": cfg.enc_dim,
+            "actor_base": "none",
+            "spec_hash": self.spec.hash(),
+        }
         have = dict(m, actor_base=m.get("actor_base") or "none")  # residual actors are retired
         bad = [f"{k} {have.get(k)!r} (run: {v!r})" for k, v in want.items() if have.get(k) != v]
         if bad:
-            raise ValueError(f"--init-actors {path}: the checkpoint's actors do not fit this run: {', '.join(bad)}")
+            raise ValueError(
+                f"--init-actors {path}: the checkpoint's actors do not fit this run: "
+                f"{', '.join(bad)}"
+            )
         self.learner.actors.load_state_dict(d["actors"])
         self.learner.actors_targ.load_state_dict(d["actors"])
 
@@ -357,8 +408,13 @@ class Trainer:
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=cfg.total_steps, initial=self.env_steps, unit="step",
-                       dynamic_ncols=True, smoothing=0.05)  # fmt: skip
+            bar = tqdm(
+                total=cfg.total_steps,
+                initial=self.env_steps,
+                unit="step",
+                dynamic_ncols=True,
+                smoothing=0.05,
+            )
         t_last = time.monotonic()
         u_mark, s_mark, t_mark = self.learner.n_updates, self.env_steps, t_last
         interrupted = False
@@ -372,13 +428,18 @@ class Trainer:
                 u1 = self.learner.n_updates
                 if u1 // cfg.log_every > u0 // cfg.log_every and now > t_mark:
                     dt = now - t_mark
-                    rates = {"updates_per_s": (u1 - u_mark) / dt,
-                             "agent_steps_per_s": (self.env_steps - s_mark) * cfg.uavs / dt}  # fmt: skip
+                    rates = {
+                        "updates_per_s": (u1 - u_mark) / dt,
+                        "agent_steps_per_s": (self.env_steps - s_mark) * cfg.uavs / dt,
+                    }
                     self._flush_logs(rates)
                     u_mark, s_mark, t_mark = u1, self.env_steps, now
                     if bar is not None:
-                        bar.set_postfix(upd_s=f"{rates['updates_per_s']:.2f}",
-                                        eval_succ=self._succ_str(), refresh=False)  # fmt: skip
+                        bar.set_postfix(
+                            upd_s=f"{rates['updates_per_s']:.2f}",
+                            eval_succ=self._succ_str(),
+                            refresh=False,
+                        )
                 if cfg.eval_every and u1 // cfg.eval_every > u0 // cfg.eval_every:
                     self.evaluate()
                     t_last = time.monotonic()
@@ -401,8 +462,13 @@ class Trainer:
         self.save_checkpoint()
         if self.best is None and self.learner.n_updates > 0 and cfg.eval_every:
             self.evaluate()
-        return {"run_dir": str(self.run_dir), "interrupted": interrupted, **self._counters(),
-                "best": self.best, "last_eval": self.last_eval}  # fmt: skip
+        return {
+            "run_dir": str(self.run_dir),
+            "interrupted": interrupted,
+            **self._counters(),
+            "best": self.best,
+            "last_eval": self.last_eval,
+        }
 
     def _succ_str(self) -> str:
         return "-" if self.last_eval is None else f"{self.last_eval['success_rate']:.2f}"

@@ -60,5 +60,13 @@ def export_goal_seeker(
     from mardpg_train.export import export_actor
 
     actor = GoalSeekingActor(spec, recurrent=False, gain=gain)
-    return export_actor(actor, path, algo="goal-seeker", agent_index=0, sharing="all",
-                        train_config={"goal_seeker_gain": gain}, metrics=None, spec=spec)  # fmt: skip
+    return export_actor(
+        actor,
+        path,
+        algo="goal-seeker",
+        agent_index=0,
+        sharing="all",
+        train_config={"goal_seeker_gain": gain},
+        metrics=None,
+        spec=spec,
+    )

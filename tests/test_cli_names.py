@@ -20,7 +20,12 @@ def _parse(configure, argv):
 def test_rangefinder_noise_is_range_sigma_everywhere(old):
     assert _parse(eval_cmd.configure, [old, "0.5"]).noise == 0.5
     assert _parse(hil.configure, ["--model", "m.onnx", old, "0.5"]).noise == 0.5
-    assert _parse(fly.configure, ["--model", "m", "--goal", "1,2,-3", "--range-sigma", "0.5"]).range_sigma == 0.5
+    assert (
+        _parse(
+            fly.configure, ["--model", "m", "--goal", "1,2,-3", "--range-sigma", "0.5"]
+        ).range_sigma
+        == 0.5
+    )
     flag = "--noise-sigma" if old == "--noise" else old
     assert train.given(_parse(train.configure, [flag, "0.5"])) == {"noise_sigma": 0.5}
     for configure in (eval_cmd.configure, hil.configure, train.configure):

@@ -12,7 +12,9 @@ from mardpg_train.curriculum import Stage, next_stage, parse_schedule, stage_slo
 
 def test_schedule_parses_and_ends_at_the_target():
     assert parse_schedule("1:0.0, 3:0.05,5:0.2", 5, 0.2) == [
-        Stage(1, 0.0), Stage(3, 0.05), Stage(5, 0.2)
+        Stage(1, 0.0),
+        Stage(3, 0.05),
+        Stage(5, 0.2),
     ]
     assert parse_schedule("", 5, 0.2) == [Stage(5, 0.2)]
 
@@ -52,10 +54,27 @@ pytest.importorskip("pybullet")
 from mardpg_train.collect import CollectorCore  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
 
-TINY = dict(uavs=3, density=0.0, max_steps=30, n_envs=2, n_workers=0, total_steps=240,
-            learning_starts=60, batch_size=4, window=6, burn_in=2, actor_hidden=8, critic_hidden=8,
-            update_every=20, eval_every=0, checkpoint_every=1000, log_every=2, wall_minutes=0,
-            buffer_capacity=600, curriculum="1:0.0,3:0.0")  # fmt: skip
+TINY = dict(
+    uavs=3,
+    density=0.0,
+    max_steps=30,
+    n_envs=2,
+    n_workers=0,
+    total_steps=240,
+    learning_starts=60,
+    batch_size=4,
+    window=6,
+    burn_in=2,
+    actor_hidden=8,
+    critic_hidden=8,
+    update_every=20,
+    eval_every=0,
+    checkpoint_every=1000,
+    log_every=2,
+    wall_minutes=0,
+    buffer_capacity=600,
+    curriculum="1:0.0,3:0.0",
+)
 
 
 def test_a_small_stage_flies_some_slots_and_leaves_the_others_empty():
@@ -88,8 +107,9 @@ class _StubTrainer(Trainer):
         ok = self.learner.n_updates >= 8
         row = {"success_rate": 1.0 if ok else 0.0, "mean_reward": 0.0}
         self.last_eval = row
-        self.stage = next_stage(self.stage, len(self.stages), row["success_rate"],
-                                self.cfg.curriculum_threshold)  # fmt: skip
+        self.stage = next_stage(
+            self.stage, len(self.stages), row["success_rate"], self.cfg.curriculum_threshold
+        )
         self._stages_seen.append(self.stage)
         return row
 

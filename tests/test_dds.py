@@ -1,4 +1,5 @@
-"""ROS 2 PointCloud2 over DDS (cyclonedds, loopback only): wire format and a publisher in another process."""
+"""ROS 2 PointCloud2 over DDS (cyclonedds, loopback only): wire format and a publisher in another
+process."""
 
 from __future__ import annotations
 
@@ -36,7 +37,12 @@ def test_pointcloud2_is_plain_cdr_as_ros2_sends_it():
         want = _pad(want, 4) + struct.pack("<I", 4 * k) + bytes([7])
         want = _pad(want, 4) + struct.pack("<I", 1)
     want += b"\x00"  # is_bigendian
-    want = _pad(want, 4) + struct.pack("<II", 12, 12) + struct.pack("<I", 12) + struct.pack("<3f", 1, 2, 3)
+    want = (
+        _pad(want, 4)
+        + struct.pack("<II", 12, 12)
+        + struct.pack("<I", 12)
+        + struct.pack("<3f", 1, 2, 3)
+    )
     want += b"\x01"  # is_dense
     assert msg.serialize() == want
     types = dds._types()

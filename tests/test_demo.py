@@ -33,8 +33,23 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
 
     model = export_goal_seeker(tmp_path / "actor.onnx")
     out = tmp_path / "out"
-    rc = main(["demo", "--model", str(model), "--uavs", "2", "--episodes", "1", "--density", "0.0",
-               "--out", str(out), "--base-port", str(_free_port_block(2))])  # fmt: skip
+    rc = main(
+        [
+            "demo",
+            "--model",
+            str(model),
+            "--uavs",
+            "2",
+            "--episodes",
+            "1",
+            "--density",
+            "0.0",
+            "--out",
+            str(out),
+            "--base-port",
+            str(_free_port_block(2)),
+        ]
+    )
     assert rc == 0
     table = capsys.readouterr().out
     assert "| pillars | 0 | 2 |" in table and "hil:" in table
@@ -50,8 +65,24 @@ def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
 
     model = export_goal_seeker(tmp_path / "actor.onnx")
     out = tmp_path / "out"
-    rc = main(["demo", "--model", str(model), "--shield", "--uavs", "2", "--episodes", "1",
-               "--density", "0.0", "--out", str(out), "--base-port", str(_free_port_block(2))])  # fmt: skip
+    rc = main(
+        [
+            "demo",
+            "--model",
+            str(model),
+            "--shield",
+            "--uavs",
+            "2",
+            "--episodes",
+            "1",
+            "--density",
+            "0.0",
+            "--out",
+            str(out),
+            "--base-port",
+            str(_free_port_block(2)),
+        ]
+    )
     assert rc == 0
     report = json.loads((out / "demo.json").read_text())
     assert report["overall"]["policy"] == "hil:actor.onnx+shield"
@@ -64,8 +95,22 @@ def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
 
 def test_demo_without_model_runs_the_baselines(tmp_path, capsys):
     out = tmp_path / "out"
-    rc = main(["demo", "--model", str(tmp_path / "missing"), "--baselines", "--episodes", "1",
-               "--uavs", "2", "--out", str(out), "--workers", "1"])  # fmt: skip
+    rc = main(
+        [
+            "demo",
+            "--model",
+            str(tmp_path / "missing"),
+            "--baselines",
+            "--episodes",
+            "1",
+            "--uavs",
+            "2",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     table = capsys.readouterr().out
     assert "greedy" in table and "orca3d" in table
@@ -85,8 +130,19 @@ def test_demo_default_flies_the_shipped_mardpg(tmp_path, capsys):
 
     assert any(DEFAULT_MODEL.glob("actor*.onnx")), f"no shipped model in {DEFAULT_MODEL}"
     out = tmp_path / "out"
-    rc = main(["demo", "--uavs", "2", "--episodes", "1", "--out", str(out),
-               "--base-port", str(_free_port_block(2))])  # fmt: skip
+    rc = main(
+        [
+            "demo",
+            "--uavs",
+            "2",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+            "--base-port",
+            str(_free_port_block(2)),
+        ]
+    )
     assert rc == 0
     assert "hil:" in capsys.readouterr().out
     report = json.loads((out / "demo.json").read_text())

@@ -52,8 +52,10 @@ OLD_WORLDS = [
 
 
 def _world_hash(w) -> str:
-    blob = json.dumps({"obstacles": w.obstacles, "starts": w.starts.tolist(),
-                       "goals": w.goals.tolist()}, sort_keys=True)  # fmt: skip
+    blob = json.dumps(
+        {"obstacles": w.obstacles, "starts": w.starts.tolist(), "goals": w.goals.tolist()},
+        sort_keys=True,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -126,7 +128,10 @@ def test_bad_density_or_scale_is_one_clear_error(density, scale, needle):
     "argv, needle",
     [
         (["--density", "0.9"], "--density 0.9 is outside the paper density scale's range [0, 0.5]"),
-        (["--density", "0.6", "--density-scale", "volume"], "volume density scale's range [0, 0.5]"),
+        (
+            ["--density", "0.6", "--density-scale", "volume"],
+            "volume density scale's range [0, 0.5]",
+        ),
     ],
 )
 def test_cli_bad_density_is_one_line(argv, needle, capsys):
@@ -138,8 +143,17 @@ def test_cli_bad_density_is_one_line(argv, needle, capsys):
     assert len(err) == 1 and needle in err[0], err
 
 
-@pytest.mark.parametrize("command", [["eval", "--policy", "greedy"], ["demo"], ["hil", "--model", "m"],
-                                     ["train"], ["bench", "sim"], ["bench", "train"]])  # fmt: skip
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["eval", "--policy", "greedy"],
+        ["demo"],
+        ["hil", "--model", "m"],
+        ["train"],
+        ["bench", "sim"],
+        ["bench", "train"],
+    ],
+)
 def test_every_command_takes_the_scale_and_rejects_an_unknown_one(command, capsys):
     from mardpg_nav.cli import build_parser
 
@@ -157,8 +171,26 @@ def test_eval_json_records_the_scale_the_density_and_the_measured_fraction(tmp_p
     from mardpg_nav.cli import main
 
     out = tmp_path / "r.json"
-    rc = main(["eval", "--policy", "greedy", "--density", "0.5", "--uavs", "2", "--episodes", "2",
-               "--max-steps", "5", "--workers", "1", "--json", str(out), "--quiet"])  # fmt: skip
+    rc = main(
+        [
+            "eval",
+            "--policy",
+            "greedy",
+            "--density",
+            "0.5",
+            "--uavs",
+            "2",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "5",
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     rep = json.loads(out.read_text())
     (cond,) = rep["conditions"]
@@ -201,4 +233,8 @@ def test_sweeps_carry_the_scale_and_table1_sits_at_paper_03():
     assert {(c.density, c.density_scale) for c in vol} == {(0.2, "volume")}
     t2 = sweep_conditions("table2", "volume")
     assert [(c.density, c.uavs, c.density_scale) for c in t2] == [
-        (0.1, 5, "volume"), (0.1, 10, "volume"), (0.5, 5, "volume"), (0.5, 10, "volume")]  # fmt: skip
+        (0.1, 5, "volume"),
+        (0.1, 10, "volume"),
+        (0.5, 5, "volume"),
+        (0.5, 10, "volume"),
+    ]

@@ -48,8 +48,15 @@ class _Msg:
 
 def _ds(i, cm=1000, q=None, orientation=100, mn=0, mx=1000, quality=0):
     q = ray_quaternions_frd(DEFAULT_SPEC)[i] if q is None else q
-    return _Msg(id=i, current_distance=cm, min_distance=mn, max_distance=mx, orientation=orientation,
-                quaternion=list(q), signal_quality=quality)  # fmt: skip
+    return _Msg(
+        id=i,
+        current_distance=cm,
+        min_distance=mn,
+        max_distance=mx,
+        orientation=orientation,
+        quaternion=list(q),
+        signal_quality=quality,
+    )
 
 
 def _full(s: SensorState, now: float):
@@ -103,21 +110,80 @@ def test_sensor_layout_checked():
 
 @pytest.mark.integration
 def test_fly_bad_input_is_one_line(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
-                        "--goal", "1,2"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "fly",
+            "--model",
+            str(tmp_path / "none.onnx"),
+            "--goal",
+            "1,2",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--goal must be three finite numbers" in r.stderr
     assert r.stderr.strip().count("\n") == 0
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
-                        "--goal", "1,2,-3"], cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "fly",
+            "--model",
+            str(tmp_path / "none.onnx"),
+            "--goal",
+            "1,2,-3",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "does not exist" in r.stderr and r.stderr.strip().count("\n") == 0
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
-                        "--goal", "1,2,-3", "--shield", "--range-sigma", "-1"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "fly",
+            "--model",
+            str(tmp_path / "none.onnx"),
+            "--goal",
+            "1,2,-3",
+            "--shield",
+            "--range-sigma",
+            "-1",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--range-sigma must be a noise sigma >= 0" in r.stderr
     assert r.stderr.strip().count("\n") == 0
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "fly", "--model", str(tmp_path / "none.onnx"),
-                        "--goal", "1,2,-3", "--range-sigma", "0.5"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "fly",
+            "--model",
+            str(tmp_path / "none.onnx"),
+            "--goal",
+            "1,2,-3",
+            "--range-sigma",
+            "0.5",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "it needs --shield" in r.stderr
 
 

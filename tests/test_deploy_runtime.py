@@ -48,16 +48,36 @@ def wait_until(pred, timeout_s: float, poll_s: float = 0.01):
 class Fly:
     """A ``mardpg fly`` subprocess and its log files."""
 
-    def __init__(self, tmp: Path, port: int, model: Path, goal: str, *extra: str,
-                 connect: str | None = None):  # fmt: skip
+    def __init__(
+        self, tmp: Path, port: int, model: Path, goal: str, *extra: str, connect: str | None = None
+    ):
         self.log_dir = tmp / "flight"
         self.stderr_path = tmp / f"fly_{port}.stderr"
         cmd = [
-            sys.executable, "-m", "mardpg_nav.cli", "fly", "--connect", connect or f"udpin:127.0.0.1:{port}",
-            "--model", str(model), "--goal", goal, "--start-alt", "2", "--climb-speed", "3",
-            "--log-dir", str(self.log_dir), "--log-name", "f", "--duration", "90", "--setup-timeout", "15",
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "fly",
+            "--connect",
+            connect or f"udpin:127.0.0.1:{port}",
+            "--model",
+            str(model),
+            "--goal",
+            goal,
+            "--start-alt",
+            "2",
+            "--climb-speed",
+            "3",
+            "--log-dir",
+            str(self.log_dir),
+            "--log-name",
+            "f",
+            "--duration",
+            "90",
+            "--setup-timeout",
+            "15",
             *extra,
-        ]  # fmt: skip
+        ]
         self._err = open(self.stderr_path, "w")  # noqa: SIM115
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
@@ -164,7 +184,9 @@ def test_asks_a_slow_autopilot_for_its_pose_at_twice_the_decision_rate(models, t
     # it asks for 20 Hz with MAV_CMD_SET_MESSAGE_INTERVAL and flies
     port = free_udp_port()
     goal = np.array([10.0, 3.0, -3.0])
-    with MockThread(f"udpout:127.0.0.1:{port}", ardupilot=True, message_hz={30: 2.0, 32: 1.0}) as mock:
+    with MockThread(
+        f"udpout:127.0.0.1:{port}", ardupilot=True, message_hz={30: 2.0, 32: 1.0}
+    ) as mock:
         fly = Fly(tmp_path, port, models["greedy"], "10,3,-3")
         try:
             veh = mock.vehicle
@@ -226,7 +248,8 @@ def flight(models, tmp_path_factory):
 
 
 def assert_no_hold_since(mock, fly, t0: float, out0: int) -> None:
-    """No hold since ``t0`` except for sensor staleness (a CPU-starved CI box may really delay data)."""
+    """No hold since ``t0`` except for sensor staleness (a CPU-starved CI box may really delay
+    data)."""
     holds = [ln for ln in fly.output[out0:].splitlines() if "-> HOLD" in ln or "-> LINK_LOST" in ln]
     assert all("stale" in ln for ln in holds), holds
     if not holds:
@@ -246,7 +269,9 @@ def _cycle(flight, inject, reason: str, hold_within_s: float, min_hold_s: float 
     during = [sp for sp in mock.setpoints if hold[0] <= sp[0]]
     assert during and all(sp[1] == mio.TYPE_MASK_POS_YAW for sp in during)
     assert all(sp[4] == during[0][4] for sp in during)
-    assert np.linalg.norm(np.array(during[0][4]) - mock.vehicle.pos_ned) < 1.5 * SPEED * PERIOD + 0.5
+    assert (
+        np.linalg.norm(np.array(during[0][4]) - mock.vehicle.pos_ned) < 1.5 * SPEED * PERIOD + 0.5
+    )
     t1 = time.monotonic()
     faults.clear()
     back = wait_until(lambda: first_flying_after(mock, t1), 3.0)
@@ -386,19 +411,24 @@ def test_signing_rejects_unsigned(models, tmp_path):
             gcs_unsigned = mio.connect(
                 f"udpout:127.0.0.1:{mock.local_port}", source_system=1, source_component=191
             )
-            gcs_signed = mio.connect(f"udpout:127.0.0.1:{mock.local_port}", source_system=1, source_component=190,
-                                     signing_key=key)  # fmt: skip
+            gcs_signed = mio.connect(
+                f"udpout:127.0.0.1:{mock.local_port}",
+                source_system=1,
+                source_component=190,
+                signing_key=key,
+            )
             try:
                 n0 = veh.setpoints_received
                 for _ in range(5):
                     gcs_unsigned.mav.set_position_target_local_ned_send(
                         0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 1.234, 0.0, 0, 0, 0, 0.0, 0
                     )
-                    time.sleep(0.02)  # fmt: skip
+                    time.sleep(0.02)
                 time.sleep(0.2)
                 assert all(abs(sp[2][1] - 1.234) > 1e-3 for sp in mock.setpoints)
                 gcs_signed.mav.set_position_target_local_ned_send(
-                    0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 1.234, 0.0, 0, 0, 0, 0.0, 0)  # fmt: skip
+                    0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 1.234, 0.0, 0, 0, 0, 0.0, 0
+                )
                 assert wait_until(
                     lambda: any(abs(sp[2][1] - 1.234) < 1e-3 for sp in mock.setpoints), 2.0
                 )
@@ -419,9 +449,10 @@ def test_signing_rejects_unsigned(models, tmp_path):
             fly.stop()
 
 
-# --------------------------------------------------------------------------- mode changes, lossy links
+# ----------------------------------------------------------------------- mode changes, lossy links
 def test_pilot_mode_change_stands_by(flight):
-    """A mode change while the link is sound is a pilot's: STANDBY, no OFFBOARD request, until handed back."""
+    """A mode change while the link is sound is a pilot's: STANDBY, no OFFBOARD request, until
+    handed back."""
     mock, fly, _, _ = flight
     assert wait_until(lambda: flying(mock), 5.0)
     time.sleep(1.5)  # a HEARTBEAT has confirmed OFFBOARD on a sound link
@@ -439,7 +470,8 @@ def test_pilot_mode_change_stands_by(flight):
 
 
 def test_px4_outage_failsafe_reengages_and_arrives(models, tmp_path):
-    """2 s link outage: PX4 leaves OFFBOARD (setpoint loss); the runtime re-streams, asks again, arrives."""
+    """2 s link outage: PX4 leaves OFFBOARD (setpoint loss); the runtime re-streams, asks again,
+    arrives."""
     port = free_udp_port()
     goal = np.array([20.0, 0.0, -2.0])
     outage = {"on": False}
@@ -475,7 +507,8 @@ def test_px4_outage_failsafe_reengages_and_arrives(models, tmp_path):
 
 
 def test_setup_survives_lost_commands_and_acks(models, tmp_path):
-    """Every first COMMAND_LONG and every first COMMAND_ACK lost: retries (confirmation 1, 2) arm and fly."""
+    """Every first COMMAND_LONG and every first COMMAND_ACK lost: retries (confirmation 1, 2) arm
+    and fly."""
     port = free_udp_port()
     confirmations: list[tuple[int, int]] = []
     acked: set[int] = set()
@@ -533,11 +566,14 @@ def test_dead_rangefinder_hold_then_pilot_is_not_fought(flight):
     assert wait_until(lambda: flying(mock), 5.0), fly.output[-2000:]
 
 
-# --------------------------------------------------------------------------- exits, references, fence
+# ------------------------------------------------------------------------ exits, references, fence
 def _hold_commands(mock, t0: float, px4: bool = True):
     want = (mio.PX4_MAIN_AUTO, mio.PX4_SUB_LOITER) if px4 else (mio.AP_COPTER_BRAKE, 0)
-    return [c for c in mock.commands if c[0] >= t0 and c[1] == mio.MAV_CMD_DO_SET_MODE
-            and (c[2][1], c[2][2]) == want]  # fmt: skip
+    return [
+        c
+        for c in mock.commands
+        if c[0] >= t0 and c[1] == mio.MAV_CMD_DO_SET_MODE and (c[2][1], c[2][2]) == want
+    ]
 
 
 @pytest.mark.parametrize("how", ["sigint", "sigterm", "duration"])
@@ -566,7 +602,10 @@ def test_exit_in_flight_commands_px4_hold_before_closing(models, tmp_path, how):
     assert holds[0][2][0] == mio.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mio.MAV_MODE_FLAG_SAFETY_ARMED
     assert mode == "HOLD" and veh.armed  # PX4 Hold (AUTO.LOITER): holds where it is
     # the position hold streamed while the command went out, not the last velocity
-    assert mock.setpoints[-1][1] == mio.TYPE_MASK_POS_YAW and mock.setpoints[-1][0] >= holds[0][0] - 0.2
+    assert (
+        mock.setpoints[-1][1] == mio.TYPE_MASK_POS_YAW
+        and mock.setpoints[-1][0] >= holds[0][0] - 0.2
+    )
     s = fly.summary()
     assert s["counts"]["exit_hold"] == 1 and s["final_state"] == "POLICY"
     assert [tr["to"] for tr in s["transitions"]][-1] == "EXIT_HOLD"
@@ -602,7 +641,8 @@ def test_no_exit_hold_when_not_flying(models, tmp_path):
 
 
 def test_start_altitude_is_above_home_not_the_ekf_origin(models, tmp_path):
-    """Home 5 m above the EKF origin (LOCAL_POSITION_NED D = -5 on the ground): --start-alt 2 is D -7."""
+    """Home 5 m above the EKF origin (LOCAL_POSITION_NED D = -5 on the ground): --start-alt 2 is D
+    -7."""
     port = free_udp_port()
     with MockThread(f"udpout:127.0.0.1:{port}", start_ned=(0.0, 0.0, -5.0)) as mock:
         veh = mock.vehicle
@@ -614,8 +654,10 @@ def test_start_altitude_is_above_home_not_the_ekf_origin(models, tmp_path):
         finally:
             fly.stop()
     assert abs(d_at_policy + 7.0) < 0.4, d_at_policy
-    assert any(c[1] == mio.MAV_CMD_REQUEST_MESSAGE and c[2][0] == mio.MSG_ID_HOME_POSITION
-               for c in mock.commands)  # fmt: skip
+    assert any(
+        c[1] == mio.MAV_CMD_REQUEST_MESSAGE and c[2][0] == mio.MSG_ID_HOME_POSITION
+        for c in mock.commands
+    )
     assert "at start altitude 2.0 m" in fly.output
 
 

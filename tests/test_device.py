@@ -32,7 +32,9 @@ def test_cpu_and_auto_learners_are_identical_on_a_cpu_machine(monkeypatch):
     a = Learner(TrainConfig(uavs=2, device="cpu"))
     b = Learner(TrainConfig(uavs=2, device="auto"))
     assert a.device == b.device == torch.device("cpu")
-    for (ka, va), (kb, vb) in zip(a.state_dict()["actors"].items(), b.state_dict()["actors"].items()):
+    for (ka, va), (kb, vb) in zip(
+        a.state_dict()["actors"].items(), b.state_dict()["actors"].items()
+    ):
         assert ka == kb and torch.equal(va, vb)
     # on the CPU the evaluation policy is the learner's own actors, not a copy
     assert a.actors_cpu() is a.actors

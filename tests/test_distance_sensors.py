@@ -1,4 +1,5 @@
-"""The mavlink range source: DISTANCE_SENSOR from any component or a second link, mapped by direction."""
+"""The mavlink range source: DISTANCE_SENSOR from any component or a second link, mapped by
+direction."""
 
 from __future__ import annotations
 
@@ -35,10 +36,19 @@ class Producer:
         self.rx = mavlink.MAVLink(None)
         self.rx.robust_parsing = True
 
-    def msg(self, i: int, cm: int, orientation: int, q=(0.0, 0.0, 0.0, 0.0), mn: int = 10,
-            mx: int = 1200, quality: int = 100):  # fmt: skip
-        m = self.tx.distance_sensor_encode(0, mn, mx, cm, 0, i, orientation, 255, 0.0, 0.0,
-                                           [float(x) for x in q], quality)  # fmt: skip
+    def msg(
+        self,
+        i: int,
+        cm: int,
+        orientation: int,
+        q=(0.0, 0.0, 0.0, 0.0),
+        mn: int = 10,
+        mx: int = 1200,
+        quality: int = 100,
+    ):
+        m = self.tx.distance_sensor_encode(
+            0, mn, mx, cm, 0, i, orientation, 255, 0.0, 0.0, [float(x) for x in q], quality
+        )
         out = self.rx.parse_buffer(m.pack(self.tx))
         assert out and len(out) == 1
         return out[0]
@@ -50,7 +60,9 @@ def test_orientation_enum_directions():
     assert np.allclose(orientation_direction_frd(6), [0, -1, 0])  # YAW_270: left
     assert np.allclose(orientation_direction_frd(24), [0, 0, -1])  # PITCH_90: up (FRD z down)
     assert np.allclose(orientation_direction_frd(25), [0, 0, 1])  # PITCH_270: down
-    assert np.allclose(orientation_direction_frd(9), orientation_direction_frd(1))  # roll moves no axis
+    assert np.allclose(
+        orientation_direction_frd(9), orientation_direction_frd(1)
+    )  # roll moves no axis
     assert orientation_direction_frd(100) is None and orientation_direction_frd(77) is None
 
 
@@ -100,7 +112,9 @@ def test_fewer_sensors_than_rays_refused_naming_the_uncovered_rays():
             assert src.setup_error is None and not src.ready  # more sensors may still appear
     err = src.setup_error
     assert err is not None and "\n" not in err
-    assert "leave 20 of its 25 rays uncovered" in err and "0 (-60/-45)" in err and "24 (60/45)" in err
+    assert (
+        "leave 20 of its 25 rays uncovered" in err and "0 (-60/-45)" in err and "24 (60/45)" in err
+    )
     assert "12 (" not in err
     assert src.refusal() == err and src.read(2.5, 0.3).key == "layout"
 
@@ -111,7 +125,8 @@ def test_wide_beams_cover_nearby_sensors_nearest_wins_and_short_sensors_are_refu
     src = MavlinkRangeSource(wide)
     for i, o in enumerate(FAN_ORIENT):
         src.on_distance_sensor(p.msg(i, 800, o), 0.0)
-    # a sensor 10 deg right of ahead (custom quaternion about FRD z): inside the ahead ray's 20 deg cone
+    # a sensor 10 deg right of ahead (custom quaternion about FRD z): inside the ahead ray's 20 deg
+    # cone
     a = math.radians(10.0)
     src.on_distance_sensor(p.msg(7, 240, 100, (math.cos(a / 2), 0.0, 0.0, math.sin(a / 2))), 0.0)
     f = src.read(0.0, 0.3)
@@ -155,4 +170,8 @@ def test_unready_until_every_ray_is_read(orientation, missing):
     src = MavlinkRangeSource(FAN)
     src.on_distance_sensor(Producer().msg(0, 100, orientation), 0.0)
     f = src.read(0.0, 0.3)
-    assert not f.valid and f.key == "not_ready" and f.reason == f"no DISTANCE_SENSOR for rays {missing}"
+    assert (
+        not f.valid
+        and f.key == "not_ready"
+        and f.reason == f"no DISTANCE_SENSOR for rays {missing}"
+    )

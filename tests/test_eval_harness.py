@@ -22,7 +22,9 @@ from mardpg_sim.evaluation import (  # noqa: E402
 )
 from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
 
-CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise", "density_scale"] + list(METRIC_KEYS)
+CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise", "density_scale"] + list(
+    METRIC_KEYS
+)
 
 
 def _check_metrics(m: dict) -> None:
@@ -42,8 +44,12 @@ def test_greedy_succeeds_in_an_empty_world():
 
 
 def test_greedy_collides_in_a_wall_world():
-    wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [0.5, 40.0, 30.0]}  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [40.0, 40.0, 30.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [0.5, 40.0, 30.0],
+    }
     starts = tuple((20.0, 20.0 + 10 * i, 30.0) for i in range(3))
     goals = tuple((60.0, 20.0 + 10 * i, 30.0) for i in range(3))
     cfg = SimConfig(scene="custom", n_uavs=3, obstacles=(wall,), starts=starts, goals=goals)
@@ -71,7 +77,11 @@ def test_same_seed_same_metrics_however_the_work_is_split():
     b = run_sweep(pols, conds, seeds, workers=2, chunk_episodes=1)
     assert without_timing(a) == without_timing(b)
     assert [(r["policy"], r["scene"]) for r in a["conditions"]] == [
-        ("greedy", "pillars"), ("orca3d", "pillars"), ("greedy", "rings"), ("orca3d", "rings")]  # fmt: skip
+        ("greedy", "pillars"),
+        ("orca3d", "pillars"),
+        ("greedy", "rings"),
+        ("orca3d", "rings"),
+    ]
     assert set(a["overall"]) == {"greedy", "orca3d"}
     for r in a["conditions"]:
         assert list(r)[: len(CONDITION_KEYS)] == CONDITION_KEYS
@@ -81,13 +91,16 @@ def test_same_seed_same_metrics_however_the_work_is_split():
         if r["policy"] == "greedy":
             assert "vs" not in r
             continue
-        ref = next(g for g in a["conditions"] if g["policy"] == "greedy" and g["scene"] == r["scene"])
+        ref = next(
+            g for g in a["conditions"] if g["policy"] == "greedy" and g["scene"] == r["scene"]
+        )
         assert r["vs"]["policy"] == "greedy"
         assert r["vs"]["success_diff"] == pytest.approx(r["success_rate"] - ref["success_rate"])
         assert r["vs"]["success_diff_ci95"] is None  # 3 worlds: too few for an interval
     o = a["overall"]
     assert o["orca3d"]["vs"]["success_diff"] == pytest.approx(
-        o["orca3d"]["success_rate"] - o["greedy"]["success_rate"])  # fmt: skip
+        o["orca3d"]["success_rate"] - o["greedy"]["success_rate"]
+    )
     assert "vs" not in o["greedy"]
 
 
@@ -104,8 +117,28 @@ def test_local_and_ray_sweeps_agree():
 
 def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
     out = tmp_path / "r.json"
-    rc = main(["eval", "--policy", "greedy", "--scene", "pillars", "--density", "0.1", "--uavs", "2",
-               "--episodes", "2", "--max-steps", "50", "--workers", "1", "--json", str(out), "--quiet"])  # fmt: skip
+    rc = main(
+        [
+            "eval",
+            "--policy",
+            "greedy",
+            "--scene",
+            "pillars",
+            "--density",
+            "0.1",
+            "--uavs",
+            "2",
+            "--episodes",
+            "2",
+            "--max-steps",
+            "50",
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     rep = json.loads(out.read_text())
     assert set(rep) >= {"conditions", "overall", "meta"}
@@ -120,9 +153,32 @@ def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
 
 def test_plus_shield_flies_one_policy_shielded_beside_itself(tmp_path):
     out = tmp_path / "s.json"
-    rc = main(["eval", "--policy", "greedy", "--policy", "greedy+shield", "--scene", "pillars",
-               "--density", "0.2", "--density-scale", "volume", "--uavs", "2", "--episodes", "3", "--max-steps", "120", "--workers", "1",
-               "--json", str(out), "--quiet"])  # fmt: skip
+    rc = main(
+        [
+            "eval",
+            "--policy",
+            "greedy",
+            "--policy",
+            "greedy+shield",
+            "--scene",
+            "pillars",
+            "--density",
+            "0.2",
+            "--density-scale",
+            "volume",
+            "--uavs",
+            "2",
+            "--episodes",
+            "3",
+            "--max-steps",
+            "120",
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     rep = json.loads(out.read_text())
     plain, shielded = rep["conditions"]
@@ -181,8 +237,10 @@ def test_folder_and_file_descriptions(tmp_path):
 
 def test_two_policies_over_team_sizes_of_one_density_pool_without_clashing():
     # Table II's shape: the same density with 5 and 10 UAVs, so a world seed repeats
-    pols = {"greedy": functools.partial(make_policy, "greedy"),
-            "gap": functools.partial(make_policy, "gap")}  # fmt: skip
+    pols = {
+        "greedy": functools.partial(make_policy, "greedy"),
+        "gap": functools.partial(make_policy, "gap"),
+    }
     conds = [Condition("pillars", 0.0, 1, 0.0, 5), Condition("pillars", 0.0, 2, 0.0, 5)]
     rep = run_sweep(pols, conds, eval_seeds(0, 2), workers=1)
     assert rep["overall"]["gap"]["episodes"] == 4

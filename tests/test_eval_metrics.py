@@ -22,11 +22,17 @@ from mardpg_sim.metrics import (
 
 def _episode(outcome, start, goal, path, steps, ret, calc=(1.0, 2.0, 3.0)):
     return EpisodeRecord(
-        seed=0, scene="custom", outcome=np.array(outcome, dtype=np.int8),
-        start_m=np.array(start, dtype=float), goal_m=np.array(goal, dtype=float),
-        path_length_m=np.array(path, dtype=float), steps=np.array(steps), episode_return=np.array(ret, dtype=float),
-        calc_ms=np.array(calc, dtype=float), step_dt_s=0.1,
-    )  # fmt: skip
+        seed=0,
+        scene="custom",
+        outcome=np.array(outcome, dtype=np.int8),
+        start_m=np.array(start, dtype=float),
+        goal_m=np.array(goal, dtype=float),
+        path_length_m=np.array(path, dtype=float),
+        steps=np.array(steps),
+        episode_return=np.array(ret, dtype=float),
+        calc_ms=np.array(calc, dtype=float),
+        step_dt_s=0.1,
+    )
 
 
 def test_one_arrives_one_collides_one_trapped():
@@ -54,7 +60,8 @@ def test_one_arrives_one_collides_one_trapped():
 
 
 def test_known_detour_path_efficiency():
-    # straight 10 m, flown around a square obstacle: 5 + 5·√2 + ... = two legs of a right isosceles triangle
+    # straight 10 m, flown around a square obstacle: 5 + 5·√2 + ... = two legs of a right isosceles
+    # triangle
     leg = 5 * math.sqrt(2)
     rec = _episode([ARRIVED], [[0, 0, 0]], [[10, 0, 0]], [2 * leg], [29], [1.0])
     assert compute_metrics([rec])["path_efficiency"] == pytest.approx(10 / (2 * leg))
@@ -137,7 +144,10 @@ def test_confidence_interval_is_degenerate_for_identical_episodes_and_none_for_f
     assert compute_metrics(same)["success_ci95"] == pytest.approx([0.8, 0.8])
     assert compute_metrics([_outcomes(4)])["success_ci95"] is None
     assert compute_metrics([_outcomes(4), _outcomes(2)] * 2)["success_ci95"] is None  # 4 worlds
-    assert compute_metrics([_outcomes(4), _outcomes(2)] * 2 + [_outcomes(3)])["success_ci95"] is not None
+    assert (
+        compute_metrics([_outcomes(4), _outcomes(2)] * 2 + [_outcomes(3)])["success_ci95"]
+        is not None
+    )
 
 
 def _seeded(rec, seed):
@@ -164,7 +174,14 @@ def test_paired_difference_needs_the_same_worlds():
     b = [_seeded(_outcomes(4), k + 1) for k in range(3)]
     with pytest.raises(ValueError, match="same seeds"):
         paired_difference(a, b)
-    c = [_seeded(_episode([ARRIVED] * 3, np.zeros((3, 3)), np.ones((3, 3)), [1.0] * 3, [5] * 3, [0.0] * 3), k)
-         for k in range(3)]  # fmt: skip
+    c = [
+        _seeded(
+            _episode(
+                [ARRIVED] * 3, np.zeros((3, 3)), np.ones((3, 3)), [1.0] * 3, [5] * 3, [0.0] * 3
+            ),
+            k,
+        )
+        for k in range(3)
+    ]
     with pytest.raises(ValueError, match="same team size"):
         paired_difference(a, c)

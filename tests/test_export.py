@@ -1,4 +1,5 @@
-"""ONNX export: parity with torch over whole episodes, metadata, checker, dynamic batch, spec checks."""
+"""ONNX export: parity with torch over whole episodes, metadata, checker, dynamic batch, spec
+checks."""
 
 from __future__ import annotations
 
@@ -103,8 +104,15 @@ def test_metadata_checker_and_dynamic_batch(tmp_path):
 
 def test_folder_export_per_agent_files(tmp_path):
     actors = [_actor(s) for s in (10, 11, 12)]
-    paths = export_actors(actors, tmp_path / "team", algo="mardpg", sharing="encoder",
-                          train_config={}, metrics=None, spec=DEFAULT_SPEC)  # fmt: skip
+    paths = export_actors(
+        actors,
+        tmp_path / "team",
+        algo="mardpg",
+        sharing="encoder",
+        train_config={},
+        metrics=None,
+        spec=DEFAULT_SPEC,
+    )
     assert [p.name for p in paths] == ["actor_0.onnx", "actor_1.onnx", "actor_2.onnx"]
     assert (tmp_path / "team" / "MODEL_CARD.md").read_text().startswith("# Model card")
     n = 5  # UAV i uses file i % 3, agents sharing a file are batched
@@ -130,8 +138,16 @@ def test_spec_mismatch_refused(tmp_path):
     with pytest.raises(ValueError, match="was exported for spec"):
         pol.reset(type("Sim", (), {"n_uavs": 2, "spec": other})())
     with pytest.raises(ValueError, match="spec hash"):
-        export_actor(_actor(3), tmp_path / "b.onnx", agent_index=0, metrics=None,
-                     algo="x", sharing="none", train_config={}, spec=other)  # fmt: skip
+        export_actor(
+            _actor(3),
+            tmp_path / "b.onnx",
+            agent_index=0,
+            metrics=None,
+            algo="x",
+            sharing="none",
+            train_config={},
+            spec=other,
+        )
     # a tampered hash is caught too
     m = onnx.load(str(path))
     for p in m.metadata_props:
@@ -145,9 +161,25 @@ def test_spec_mismatch_refused(tmp_path):
 @pytest.mark.integration
 def test_cli_export_untrained(tmp_path):
     out = tmp_path / "m"
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "export", "--untrained", "--algo", "mardpg",
-                        "--n-actors", "2", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "export",
+            "--untrained",
+            "--algo",
+            "mardpg",
+            "--n-actors",
+            "2",
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in out.iterdir()) == [
         "MODEL_CARD.md",
@@ -156,6 +188,20 @@ def test_cli_export_untrained(tmp_path):
     ]
     pol = OnnxPolicy(out)
     assert pol.metadata["train_config"]["untrained"] is True
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "export", "--checkpoint", str(tmp_path / "nope.pt"),
-                        "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "export",
+            "--checkpoint",
+            str(tmp_path / "nope.pt"),
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "error:" in r.stderr

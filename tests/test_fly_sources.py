@@ -33,32 +33,59 @@ def test_rangefinder_array_on_a_second_link(models, tmp_path):
     def to_board(msg):
         if msg.get_type() != "DISTANCE_SENSOR":
             return msg
-        board.mav.distance_sensor_send(msg.time_boot_ms, msg.min_distance, msg.max_distance,
-                                       msg.current_distance, 0, int(ids[msg.id]), msg.orientation,
-                                       255, 0.0, 0.0, msg.quaternion, msg.signal_quality)  # fmt: skip
+        board.mav.distance_sensor_send(
+            msg.time_boot_ms,
+            msg.min_distance,
+            msg.max_distance,
+            msg.current_distance,
+            0,
+            int(ids[msg.id]),
+            msg.orientation,
+            255,
+            0.0,
+            0.0,
+            msg.quaternion,
+            msg.signal_quality,
+        )
         sent[0] += 1
         return None
 
     goal = np.array([12.0, 4.0, -3.0])
     with MockThread(f"udpout:127.0.0.1:{port}") as mock:
         mock.vehicle.outgoing_hook = to_board
-        fly = Fly(tmp_path, port, models["greedy"], "12,4,-3", "--sensor-connect",
-                  f"udpin:127.0.0.1:{board_port}")  # fmt: skip
+        fly = Fly(
+            tmp_path,
+            port,
+            models["greedy"],
+            "12,4,-3",
+            "--sensor-connect",
+            f"udpin:127.0.0.1:{board_port}",
+        )
         try:
-            assert wait_until(lambda: np.linalg.norm(mock.vehicle.pos_ned - goal) < 2.3, 30.0), fly.output
+            assert wait_until(lambda: np.linalg.norm(mock.vehicle.pos_ned - goal) < 2.3, 30.0), (
+                fly.output
+            )
         finally:
             fly.stop()
             board.close()
     s = fly.summary()
     assert sent[0] > 25 * 20
-    assert [t["to"] for t in s["transitions"]][:5] == ["PREFLIGHT", "SET_MODE", "ARMING", "CLIMB", "POLICY"]
+    assert [t["to"] for t in s["transitions"]][:5] == [
+        "PREFLIGHT",
+        "SET_MODE",
+        "ARMING",
+        "CLIMB",
+        "POLICY",
+    ]
 
 
 def test_too_few_sensors_refused_before_take_off(models, tmp_path):
     port = free_udp_port()
     with MockThread(f"udpout:127.0.0.1:{port}") as mock:
         # only the horizontal row (rays 10..14) reaches the runtime
-        mock.vehicle.outgoing_hook = lambda m: m if m.get_type() != "DISTANCE_SENSOR" or 10 <= m.id < 15 else None
+        mock.vehicle.outgoing_hook = lambda m: (
+            m if m.get_type() != "DISTANCE_SENSOR" or 10 <= m.id < 15 else None
+        )
         fly = Fly(tmp_path, port, models["greedy"], "10,0,-2")
         try:
             code = fly.proc.wait(timeout=25)
@@ -79,8 +106,12 @@ def test_flies_from_a_ros2_point_cloud(models, tmp_path):
     pub = PointCloud2Publisher(topic)
     stop = threading.Event()
     # a dense cloud of open space (every beam at the maximum range) and one return 2 m behind
-    yaw, pitch = np.meshgrid(np.radians(np.arange(-64, 65, 2.0)), np.radians(np.arange(-48, 49, 2.0)))
-    beams = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], -1).reshape(-1, 3)
+    yaw, pitch = np.meshgrid(
+        np.radians(np.arange(-64, 65, 2.0)), np.radians(np.arange(-48, 49, 2.0))
+    )
+    beams = np.stack(
+        [np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], -1
+    ).reshape(-1, 3)
     cloud = np.vstack([beams * DEFAULT_SPEC.range_max_m, [[-2.0, 0.0, 0.0]]])
 
     paused = threading.Event()
@@ -95,8 +126,18 @@ def test_flies_from_a_ros2_point_cloud(models, tmp_path):
     th.start()
     with MockThread(f"udpout:127.0.0.1:{port}") as mock:
         mock.vehicle.outgoing_hook = lambda m: None if m.get_type() == "DISTANCE_SENSOR" else m
-        fly = Fly(tmp_path, port, models["greedy"], "300,-40,-3", "--sensors", "pointcloud",
-                  "--cloud-topic", topic, "--cloud-min-points", str(len(cloud)))  # fmt: skip
+        fly = Fly(
+            tmp_path,
+            port,
+            models["greedy"],
+            "300,-40,-3",
+            "--sensors",
+            "pointcloud",
+            "--cloud-topic",
+            topic,
+            "--cloud-min-points",
+            str(len(cloud)),
+        )
         try:
             assert wait_until(lambda: flying(mock), 30.0), fly.output
             t0 = time.monotonic()
@@ -115,13 +156,18 @@ def test_flies_from_a_ros2_point_cloud(models, tmp_path):
     s = fly.summary()
     assert "pointcloud ranges fill the 25 rays" in s["transitions"][0]["reason"]
     assert s["counts"]["hold_reasons"]["stale"] >= 1
-    assert s["counts"]["no_return_readings"] >= 25 * 10  # open space: every ray at the maximum range
+    assert (
+        s["counts"]["no_return_readings"] >= 25 * 10
+    )  # open space: every ray at the maximum range
 
 
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--sensors", "pointcloud", "--sensor-connect", "udpin:0.0.0.0:14660"], "--sensor-connect is a second"),
+        (
+            ["--sensors", "pointcloud", "--sensor-connect", "udpin:0.0.0.0:14660"],
+            "--sensor-connect is a second",
+        ),
         (["--cloud-min-points", "0"], "--cloud-min-points must be >= 1"),
         (["--sensors", "pointcloud", "--cloud-topic", "/"], "ROS 2 topic name must be non-empty"),
     ],
@@ -133,7 +179,8 @@ def test_bad_source_arguments_one_line(tmp_path, extra, message):
 
     p = argparse.ArgumentParser()
     fly.configure(p)
-    args = p.parse_args(["--model", "memplan", "--goal", "1,2,-3", "--geofence=-50,-50,-30,50,50,0",
-                         *extra])  # fmt: skip
+    args = p.parse_args(
+        ["--model", "memplan", "--goal", "1,2,-3", "--geofence=-50,-50,-30,50,50,0", *extra]
+    )
     with pytest.raises(ValueError, match=message):
         fly.setup_from_args(args)

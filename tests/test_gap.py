@@ -21,8 +21,14 @@ def _wall_config():
         "orientation": [0, 0, 0, 1],
         "half_extents": [1.0, 6.0, 30.0],
     }
-    return SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((20.0, 40.0, 30.0),),
-                     goals=((60.0, 40.0, 30.0),), max_steps=300)  # fmt: skip
+    return SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(wall,),
+        starts=((20.0, 40.0, 30.0),),
+        goals=((60.0, 40.0, 30.0),),
+        max_steps=300,
+    )
 
 
 def test_gap_goes_round_a_wall_that_greedy_hits():

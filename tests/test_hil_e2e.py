@@ -45,8 +45,15 @@ def lstm_actor(tmp_path_factory) -> str:
 
     torch.manual_seed(3)
     out = tmp_path_factory.mktemp("lstm")
-    export_actors([Actor(DEFAULT_SPEC, hidden_size=32)], out, algo="mardpg", sharing="all",
-                  train_config={"untrained": True}, metrics=None, spec=DEFAULT_SPEC)  # fmt: skip
+    export_actors(
+        [Actor(DEFAULT_SPEC, hidden_size=32)],
+        out,
+        algo="mardpg",
+        sharing="all",
+        train_config={"untrained": True},
+        metrics=None,
+        spec=DEFAULT_SPEC,
+    )
     return str(out)
 
 
@@ -67,12 +74,21 @@ def _procs_on_port(port: int) -> list[int]:
 
 def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
     n, port = 3, _port(0)
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=n, density=0.0, episodes=1, base_port=port,
-                            log_dir=str(tmp_path)))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=n,
+            density=0.0,
+            episodes=1,
+            base_port=port,
+            log_dir=str(tmp_path),
+        )
+    )
     assert rep["overall"]["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     for i, (link, rt) in enumerate(zip(ep["links"], ep["runtimes"], strict=True)):
-        # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR + beacon
+        # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR +
+        # beacon
         assert link["packets_sent"] > 28 * 100 and link["bytes_received"] > 0
         assert link["setpoints_received"] > 100, f"UAV {i} sent too few setpoints"
         assert rt["final_state"] == "ARRIVED"
@@ -90,7 +106,8 @@ def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
 
 @pytest.mark.parametrize("model", ["goal_seeker", "lstm_actor"])
 def test_lockstep_parity_with_eval(model, request, tmp_path):
-    """Same policy, same worlds: HIL over MAVLink gives the same per-agent outcomes as MultiUAVSim."""
+    """Same policy, same worlds: HIL over MAVLink gives the same per-agent outcomes as
+    MultiUAVSim."""
     from deploy.policy import OnnxPolicy
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import eval_seeds, evaluate_records
@@ -101,9 +118,22 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
         (3 if model == "goal_seeker" else 2),
         (0.05 if model == "goal_seeker" else 0.2),
     )
-    rep = run_hil(HilConfig(model=path, uavs=n, density=dens, density_scale="volume", episodes=eps,
-                            base_port=_port(10 if model == "goal_seeker" else 20), log_dir=str(tmp_path)))  # fmt: skip
-    ref = evaluate_records(OnnxPolicy(path), SimConfig(n_uavs=n, density=dens, density_scale="volume"), eval_seeds(0, eps))
+    rep = run_hil(
+        HilConfig(
+            model=path,
+            uavs=n,
+            density=dens,
+            density_scale="volume",
+            episodes=eps,
+            base_port=_port(10 if model == "goal_seeker" else 20),
+            log_dir=str(tmp_path),
+        )
+    )
+    ref = evaluate_records(
+        OnnxPolicy(path),
+        SimConfig(n_uavs=n, density=dens, density_scale="volume"),
+        eval_seeds(0, eps),
+    )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
     ref_out = np.concatenate([r.outcome for r in ref])
     assert abs(np.mean(hil_out == 1) - np.mean(ref_out == 1)) <= 0.03
@@ -118,12 +148,21 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
         (FaultConfig(drop=0.3), 30),
         (FaultConfig(delay_ms=100, jitter_ms=20), 40),
         (FaultConfig(sensor_dropout=0.05), 50),
-    ],  # fmt: skip
+    ],
     ids=["drop30", "delay100", "sensor_dropout5"],
 )
 def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(offset),
-                            faults=faults, log_dir=str(tmp_path)))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=2,
+            density=0.0,
+            episodes=1,
+            base_port=_port(offset),
+            faults=faults,
+            log_dir=str(tmp_path),
+        )
+    )
     ep = rep["hil"]["episodes"][0]
     fc = [link["faults"] for link in ep["links"]]
     if faults.drop:
@@ -144,9 +183,20 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
     which saw the link fail, re-streams setpoints and asks for OFFBOARD again (REENGAGE) instead
     of standing by."""
     timeout_s = 0.5
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(offset),
-                            autopilot=autopilot, offboard_timeout_s=timeout_s, reengage=True,
-                            faults=FaultConfig(outage_s=2.0, outage_at_s=3.0), log_dir=str(tmp_path)))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=2,
+            density=0.0,
+            episodes=1,
+            base_port=_port(offset),
+            autopilot=autopilot,
+            offboard_timeout_s=timeout_s,
+            reengage=True,
+            faults=FaultConfig(outage_s=2.0, outage_at_s=3.0),
+            log_dir=str(tmp_path),
+        )
+    )
     rec = rep["_records"][0]
     t = rec.extra["vehicle_t_s"] - rec.extra["episode_t0_s"]
     p = rec.extra["vehicle_ned_m"]
@@ -160,8 +210,9 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
     ep = rep["hil"]["episodes"][0]
     assert all("HOLD" in rt["states"] for rt in ep["runtimes"])
     if autopilot == "px4":
-        assert all("REENGAGE" in rt["states"] and "STANDBY" not in rt["states"]
-                   for rt in ep["runtimes"])  # fmt: skip
+        assert all(
+            "REENGAGE" in rt["states"] and "STANDBY" not in rt["states"] for rt in ep["runtimes"]
+        )
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
     assert rep["overall"]["success_rate"] == 1.0
@@ -169,8 +220,17 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
 
 def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
     """Real rates, unmodified `mardpg fly` runtimes: the team arrives and no period is missed."""
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, episodes=1, base_port=_port(70),
-                            realtime=True, log_dir=str(tmp_path)))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=2,
+            density=0.0,
+            episodes=1,
+            base_port=_port(70),
+            realtime=True,
+            log_dir=str(tmp_path),
+        )
+    )
     assert rep["overall"]["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
@@ -185,9 +245,25 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
     port = _port(80 if sig == signal.SIGINT else 90)
     # two episodes: on a loaded machine the first may be over before the signal goes out, and
     # the launcher must still be flying when it does
-    cmd = [sys.executable, "-m", "mardpg_nav.cli", "hil", "--model", goal_seeker, "--uavs", "2",
-           "--density", "0", "--realtime", "--episodes", "2", "--base-port", str(port),
-           "--log-dir", str(tmp_path)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "mardpg_nav.cli",
+        "hil",
+        "--model",
+        goal_seeker,
+        "--uavs",
+        "2",
+        "--density",
+        "0",
+        "--realtime",
+        "--episodes",
+        "2",
+        "--base-port",
+        str(port),
+        "--log-dir",
+        str(tmp_path),
+    ]
     p = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         t_end = time.monotonic() + 60
@@ -207,7 +283,9 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
     assert p.returncode == code, out.decode(errors="replace")[-2000:]
     assert not _procs_on_port(port) and not _procs_on_port(port + 1)
     logs = sorted((tmp_path / "flight_logs").glob("*.json"))
-    assert len(logs) in (2, 4) and all(json.loads(f.read_text())["counts"]["ticks"] > 0 for f in logs)
+    assert len(logs) in (2, 4) and all(
+        json.loads(f.read_text())["counts"]["ticks"] > 0 for f in logs
+    )
 
 
 def test_cli_bad_input_one_line(goal_seeker, tmp_path):
@@ -220,7 +298,8 @@ def test_cli_bad_input_one_line(goal_seeker, tmp_path):
 
 
 def test_busy_port_refused(goal_seeker, tmp_path):
-    """A second HIL (or SITL) on our ports would silently share them (SO_REUSEADDR): refuse instead."""
+    """A second HIL (or SITL) on our ports would silently share them (SO_REUSEADDR): refuse
+    instead."""
     import socket
 
     port = _port(110)
@@ -228,8 +307,11 @@ def test_busy_port_refused(goal_seeker, tmp_path):
         other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         other.bind(("0.0.0.0", port + 1))
         with pytest.raises(ValueError, match=f"UDP port {port + 1} \\(UAV 1\\) is in use"):
-            run_hil(HilConfig(model=goal_seeker, uavs=2, density=0.0, base_port=port,
-                              log_dir=str(tmp_path)))  # fmt: skip
+            run_hil(
+                HilConfig(
+                    model=goal_seeker, uavs=2, density=0.0, base_port=port, log_dir=str(tmp_path)
+                )
+            )
     assert all(not _procs_on_port(port + i) for i in range(2))
 
 
@@ -239,7 +321,15 @@ def test_relative_model_and_log_paths_from_another_folder(goal_seeker, tmp_path,
 
     shutil.copy(goal_seeker, tmp_path / "actor.onnx")
     monkeypatch.chdir(tmp_path)
-    rep = run_hil(HilConfig(model="actor.onnx", uavs=1, density=0.0, episodes=1,
-                            base_port=_port(200), log_dir="logs"))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model="actor.onnx",
+            uavs=1,
+            density=0.0,
+            episodes=1,
+            base_port=_port(200),
+            log_dir="logs",
+        )
+    )
     assert rep["overall"]["success_rate"] == 1.0
     assert list((tmp_path / "logs" / "flight_logs").glob("*.json"))

@@ -1,4 +1,5 @@
-"""HIL with the point-cloud source: PyBullet ray grid -> PointCloud2 over DDS -> runtimes -> same outcomes as eval."""
+"""HIL with the point-cloud source: PyBullet ray grid -> PointCloud2 over DDS -> runtimes -> same
+outcomes as eval."""
 
 from __future__ import annotations
 
@@ -37,9 +38,12 @@ def test_cloud_grid_spans_the_fan_and_its_cone():
     # 2.5 deg (the default) puts a grid point on every ray of the default spec
     cos = ray_directions_body(DEFAULT_SPEC) @ g.T
     assert np.allclose(cos.max(axis=1), 1.0) and len(g) == 51 * 39
-    # 2 deg: the +-22.5 and +-45 deg rows lie 0.5 and 1 deg from the nearest grid points (tolerance 1.5)
+    # 2 deg: the +-22.5 and +-45 deg rows lie 0.5 and 1 deg from the nearest grid points (tolerance
+    # 1.5)
     cos2 = ray_directions_body(DEFAULT_SPEC) @ cloud_grid(DEFAULT_SPEC, 2.0).T
-    assert np.degrees(np.arccos(np.clip(cos2.max(axis=1), -1, 1))).max() == pytest.approx(1.0, abs=1e-6)
+    assert np.degrees(np.arccos(np.clip(cos2.max(axis=1), -1, 1))).max() == pytest.approx(
+        1.0, abs=1e-6
+    )
     wide = cloud_grid(Spec(ray_cone_half_angle_deg=10.0), 2.5)
     assert len(wide) > len(g)
     with pytest.raises(ValueError, match="cloud grid spacing"):
@@ -47,15 +51,27 @@ def test_cloud_grid_spans_the_fan_and_its_cone():
 
 
 def test_lockstep_pointcloud_parity_with_eval(goal_seeker, tmp_path):
-    """Same policy, same worlds: runtimes reading PointCloud2 over DDS give eval's per-agent outcomes."""
+    """Same policy, same worlds: runtimes reading PointCloud2 over DDS give eval's per-agent
+    outcomes."""
     from deploy.policy import OnnxPolicy
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import eval_seeds, evaluate_records
 
     n, eps, dens = 3, 2, 0.05
-    rep = run_hil(HilConfig(model=goal_seeker, uavs=n, density=dens, episodes=eps, base_port=_port(0),
-                            sensors="pointcloud", log_dir=str(tmp_path)))  # fmt: skip
-    ref = evaluate_records(OnnxPolicy(goal_seeker), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps))
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=n,
+            density=dens,
+            episodes=eps,
+            base_port=_port(0),
+            sensors="pointcloud",
+            log_dir=str(tmp_path),
+        )
+    )
+    ref = evaluate_records(
+        OnnxPolicy(goal_seeker), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps)
+    )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
     ref_out = np.concatenate([r.outcome for r in ref])
     assert abs(np.mean(hil_out == 1) - np.mean(ref_out == 1)) <= 0.03

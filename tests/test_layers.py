@@ -38,7 +38,9 @@ THIRD_PARTY_TOP_LEVEL: dict[str, set[str]] = {
 # Modules that are an optional extra themselves: imported only lazily (inside a function) by the
 # rest of their layer, so their own module-level imports of the extra are allowed.
 EXTRA_MODULES: dict[str, set[str]] = {
-    "deploy.ros2_msgs": {"cyclonedds"},  # the ROS 2 message types; deploy.dds imports it on first use
+    "deploy.ros2_msgs": {
+        "cyclonedds"
+    },  # the ROS 2 message types; deploy.dds imports it on first use
 }
 ALIASES = {f"mardpg_sim.{m}": f"mardpg_core.{m}" for m in ("spec", "frames", "primitives")}
 # The hil -> CLI cycle: the lock-step runtime reuses `mardpg fly`'s argument parser. It goes
@@ -121,8 +123,9 @@ def test_the_contract_check_fails_on_a_planted_upward_import(tmp_path):
         (tmp_path / pkg / "__init__.py").write_text("")
     (tmp_path / "deploy" / "bad.py").write_text("import numpy\nfrom mardpg_sim.core import X\n")
     (tmp_path / "mardpg_core" / "bad.py").write_text("def f():\n    from ..deploy import y\n")
-    (tmp_path / "mardpg_sim" / "bad.py").write_text("from mardpg_sim.spec import Spec\n"
-                                                    "import mardpg_train.learner\n")  # fmt: skip
+    (tmp_path / "mardpg_sim" / "bad.py").write_text(
+        "from mardpg_sim.spec import Spec\nimport mardpg_train.learner\n"
+    )
     (tmp_path / "hil" / "bad.py").write_text("import torch\nfrom mardpg_nav.cli import main\n")
     (tmp_path / "deploy" / "extra.py").write_text("import torch\ndef f():\n    import cyclonedds\n")
     bad, upward = violations(tmp_path)
@@ -141,9 +144,12 @@ def test_the_onboard_layers_import_without_torch_or_pybullet():
     """What the aircraft installs (mardpg_core, deploy) runs without the training stack."""
     import subprocess
 
-    code = ("import sys, mardpg_core.planner, mardpg_core.frames, deploy.planner, deploy.policy;"
-            "print(sorted(m for m in ('torch', 'pybullet', 'mardpg_sim', 'mardpg_train') "
-            "if m in sys.modules))")  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=ROOT)  # fmt: skip
+    code = (
+        "import sys, mardpg_core.planner, mardpg_core.frames, deploy.planner, deploy.policy;"
+        "print(sorted(m for m in ('torch', 'pybullet', 'mardpg_sim', 'mardpg_train') "
+        "if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
     assert out.stdout.strip() == "[]"

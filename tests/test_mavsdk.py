@@ -28,9 +28,21 @@ def _free_port() -> int:
 
 def test_mavsdk_arm_offboard_velocity_and_stop():
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "mardpg_nav.cli", "mock-autopilot", "--link",
-                             f"udpout:127.0.0.1:{port}", "--duration", "60"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "mock-autopilot",
+            "--link",
+            f"udpout:127.0.0.1:{port}",
+            "--duration",
+            "60",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         m.add_any_connection(f"udpin://0.0.0.0:{port}")
@@ -49,8 +61,11 @@ def test_mavsdk_arm_offboard_velocity_and_stop():
         pv = telem.position_velocity_ned()
         assert telem.armed()
         assert telem.flight_mode().name == "OFFBOARD"
-        dn, de, dd = (pv.position.north_m - p0.north_m, pv.position.east_m - p0.east_m,
-                      pv.position.down_m - p0.down_m)  # fmt: skip
+        dn, de, dd = (
+            pv.position.north_m - p0.north_m,
+            pv.position.east_m - p0.east_m,
+            pv.position.down_m - p0.down_m,
+        )
         assert (
             3.0 < dn < 5.0 and -2.5 < de < -1.5 and -2.5 < dd < -1.5
         )  # north, west, up: as commanded

@@ -197,7 +197,9 @@ def test_ardupilot_personality():
 def test_pose_messages_at_their_own_rates_and_set_message_interval():
     wire, clock = Wire(), Clock()
     mav = mavlink.MAVLink(wire, srcSystem=1, srcComponent=1)
-    veh = MockVehicle(mav, sysid=1, personality="ardupilot", clock=clock, message_hz={30: 2.0, 32: 1.0})
+    veh = MockVehicle(
+        mav, sysid=1, personality="ardupilot", clock=clock, message_hz={30: 2.0, 32: 1.0}
+    )
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     run_for(veh, clock, 2.0)
     n_ds = len(wire.of("DISTANCE_SENSOR")) / DEFAULT_SPEC.n_rays
@@ -233,9 +235,23 @@ def _free_port() -> int:
 def test_cli_process_over_udp():
     port = _free_port()
     gcs = mio.connect(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
-    proc = subprocess.Popen([sys.executable, "-m", "mardpg_nav.cli", "mock-autopilot", "--link",
-                             f"udpout:127.0.0.1:{port}", "--sysid", "3", "--duration", "30"], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "mock-autopilot",
+            "--link",
+            f"udpout:127.0.0.1:{port}",
+            "--sysid",
+            "3",
+            "--duration",
+            "30",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
 
         def recv(t: str, timeout: float = 5.0, cond=lambda m: True):
@@ -257,8 +273,9 @@ def test_cli_process_over_udp():
         def stream(n: int, ve: float, vd: float) -> None:
             # keep draining: the mock's telemetry would otherwise overflow the socket buffer
             for _ in range(n):
-                gcs.mav.set_position_target_local_ned_send(0, 3, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0,
-                                                            0, ve, vd, 0, 0, 0, 0, 0)  # fmt: skip
+                gcs.mav.set_position_target_local_ned_send(
+                    0, 3, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0, ve, vd, 0, 0, 0, 0, 0
+                )
                 t_next = time.monotonic() + 0.05
                 while time.monotonic() < t_next:
                     for _m in mio.drain(gcs):
@@ -313,7 +330,9 @@ def test_setpoint_timeouts_are_the_autopilots_defaults():
     from hil.mock_autopilot import OFFBOARD_TIMEOUT_S
 
     assert OFFBOARD_TIMEOUT_S == {"px4": 1.0, "ardupilot": 3.0}
-    assert make("px4")[0].offboard_timeout_s == 1.0 and make("ardupilot")[0].offboard_timeout_s == 3.0
+    assert (
+        make("px4")[0].offboard_timeout_s == 1.0 and make("ardupilot")[0].offboard_timeout_s == 3.0
+    )
     assert HilConfig(model="memplan").offboard_timeout_s is None
     assert BridgeConfig.__dataclass_fields__["offboard_timeout_s"].default is None
 

@@ -51,10 +51,20 @@ def test_cost_to_go_is_the_shortest_grid_path():
 
 
 def test_oracle_goes_round_a_wall_that_greedy_hits():
-    wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [1.0, 12.0, 30.0]}  # fmt: skip
-    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((30.0, 40.0, 30.0),),
-                    goals=((50.0, 40.0, 30.0),), max_steps=300)  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [40.0, 40.0, 30.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [1.0, 12.0, 30.0],
+    }
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(wall,),
+        starts=((30.0, 40.0, 30.0),),
+        goals=((50.0, 40.0, 30.0),),
+        max_steps=300,
+    )
     rec = evaluate_records(OraclePolicy(), cfg, [1], keep_trajectories=True)[0]
     assert rec.outcome[0] == ARRIVED
     assert np.abs(rec.trajectory_m[:, 0, 1] - 40.0).max() > 12.0  # round the wall's end
@@ -78,10 +88,19 @@ def test_oracle_avoids_a_corner_outside_the_field_of_view_that_gap_turns_into():
     from mardpg_sim.baselines.gap import GapPolicy
 
     # a wall 1 m to the left ending at x = 20.4, outside the +-60 degree field of view
-    wall = {"shape": "box", "position": [18.2, 23.3, 30.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [2.2, 0.3, 30.0]}  # fmt: skip
-    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((20.0, 22.0, 30.0),),
-                    goals=((20.0, 60.0, 30.0),))  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [18.2, 23.3, 30.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [2.2, 0.3, 30.0],
+    }
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(wall,),
+        starts=((20.0, 22.0, 30.0),),
+        goals=((20.0, 60.0, 30.0),),
+    )
 
     def start(sim):
         sim.reset(0)
@@ -124,10 +143,19 @@ def test_passability_sees_a_closed_wall_and_an_open_one():
     assert connected(free, (0, 0, 0), (5, 3, 2))
 
     def world(half_z):
-        wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
-                "half_extents": [1.0, 40.0, half_z]}  # fmt: skip
-        return SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((20.0, 40.0, 30.0),),
-                         goals=((60.0, 40.0, 30.0),))  # fmt: skip
+        wall = {
+            "shape": "box",
+            "position": [40.0, 40.0, 30.0],
+            "orientation": [0, 0, 0, 1],
+            "half_extents": [1.0, 40.0, half_z],
+        }
+        return SimConfig(
+            scene="custom",
+            n_uavs=1,
+            obstacles=(wall,),
+            starts=((20.0, 40.0, 30.0),),
+            goals=((60.0, 40.0, 30.0),),
+        )
 
     assert passable_pairs(world(30.0), [0], cell_m=2.0) == (0, 1)  # wall to wall, floor to ceiling
     assert passable_pairs(world(25.0), [0], cell_m=2.0) == (1, 1)  # 5 m over and under it

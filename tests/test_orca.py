@@ -104,8 +104,14 @@ def test_orca_avoids_a_wall_that_greedy_hits():
         "orientation": [0, 0, 0, 1],
         "half_extents": [1.0, 6.0, 30.0],
     }
-    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((20.0, 40.0, 30.0),),
-                    goals=((60.0, 40.0, 30.0),), max_steps=300)  # fmt: skip
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(wall,),
+        starts=((20.0, 40.0, 30.0),),
+        goals=((60.0, 40.0, 30.0),),
+        max_steps=300,
+    )
     assert evaluate_records(Orca3DPolicy(), cfg, [1])[0].outcome[0] == ARRIVED
     assert evaluate_records(GreedyPolicy(), cfg, [1])[0].outcome[0] == COLLIDED
 

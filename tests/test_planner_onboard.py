@@ -31,19 +31,30 @@ SHIPPED = REPO / "onnx_models" / "mardpg"
 
 def _wall_world(n=1):
     """A wall across the straight line from start to goal (5 m thick, 16 m wide and tall)."""
-    wall = {"shape": "box", "position": [40.0, 40.0 + 3.0 * (n - 1), 30.0],
-            "orientation": [0, 0, 0, 1], "half_extents": [2.5, 8.0 + 3.0 * n, 8.0]}  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [40.0, 40.0 + 3.0 * (n - 1), 30.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [2.5, 8.0 + 3.0 * n, 8.0],
+    }
     starts = tuple((20.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
     goals = tuple((62.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
-    return SimConfig(scene="custom", n_uavs=n, obstacles=(wall,), starts=starts, goals=goals,
-                     max_steps=300)  # fmt: skip
+    return SimConfig(
+        scene="custom", n_uavs=n, obstacles=(wall,), starts=starts, goals=goals, max_steps=300
+    )
 
 
 @pytest.mark.integration
 def test_deploy_planner_imports_without_pybullet():
     code = "import sys, deploy.planner, deploy.runtime; print('pybullet' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO,
-                         env={**os.environ, "PYTHONPATH": str(REPO)}, check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        check=True,
+    )
     assert out.stdout.strip() == "False"
 
 
@@ -62,8 +73,12 @@ def test_onboard_planner_flies_as_the_simulators_memplan():
         for _ in range(60):
             a = ref.act(obs, sim)
             for i in np.flatnonzero(sim.active):
-                b = onboard[i].step(obs[i : i + 1], np.array([0]), pos_m=sim.pos[i : i + 1],
-                                    goal_m=sim.goal[i : i + 1])  # fmt: skip
+                b = onboard[i].step(
+                    obs[i : i + 1],
+                    np.array([0]),
+                    pos_m=sim.pos[i : i + 1],
+                    goal_m=sim.goal[i : i + 1],
+                )
                 np.testing.assert_allclose(b[0], a[i], atol=1e-6)
             obs, *_ = sim.step(np.where(sim.active[:, None], a, 0.0))
             if sim.all_done:
@@ -110,10 +125,20 @@ def test_shielded_goal_seeker_gets_round_the_wall():
 def test_shield_passes_a_proposal_that_arrives_before_the_wall():
     """A goal 2 m before a wall: flying straight at it arrives first, so it passes the check
     given the goal, and fails it without (the held path runs on into the wall)."""
-    wall = {"shape": "box", "position": [40.0, 40.0, 30.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [2.5, 11.0, 8.0]}  # fmt: skip
-    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(wall,), starts=((24.0, 40.0, 30.0),),
-                    goals=((35.5, 40.0, 30.0),), max_steps=100)  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [40.0, 40.0, 30.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [2.5, 11.0, 8.0],
+    }
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(wall,),
+        starts=((24.0, 40.0, 30.0),),
+        goals=((35.5, 40.0, 30.0),),
+        max_steps=100,
+    )
     sim, planner = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
     try:
         obs = sim.reset(0)
@@ -143,11 +168,17 @@ def test_seen_free_space_is_what_the_rays_swept():
     obs[0, 2 : 2 + s.n_rays] = ranges / s.range_max_m
     mp.observe(obs, np.zeros((1, 3)), np.array([True]))
     c30, s30 = np.cos(np.pi / 6), np.sin(np.pi / 6)
-    pts = np.array([[[2.0, 0.2, 0.2],  # ahead, short of the hit
-                     [6.0 * c30, 6.0 * s30, 0.2],  # along the free 30° ray
-                     [0.1, 0.1, 0.1],  # where the UAV is
-                     [7.0, 0.2, 0.2],  # past the hit, between the rays
-                     [-5.0, 0.2, 0.2]]])  # behind the fan  # fmt: skip
+    pts = np.array(
+        [
+            [
+                [2.0, 0.2, 0.2],  # ahead, short of the hit
+                [6.0 * c30, 6.0 * s30, 0.2],  # along the free 30° ray
+                [0.1, 0.1, 0.1],  # where the UAV is
+                [7.0, 0.2, 0.2],  # past the hit, between the rays
+                [-5.0, 0.2, 0.2],
+            ]
+        ]
+    )  # behind the fan
     assert mp._seen(np.array([0]), pts)[0].tolist() == [True, True, True, False, False]
     # forgotten with the hits: memory_steps later, flying elsewhere, none of it is seen any more
     for t in range(1, 400):
@@ -179,7 +210,9 @@ def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
     plain.observe(obs, np.zeros((1, 3)), np.array([True]))
     assert np.flatnonzero(plain._valid[0, 0]).tolist() == [0, 1, 2]
     # the simulator's noise reaches the shield at reset; the onboard one takes --range-sigma
-    sim = MultiUAVSim(SimConfig(scene="pillars", n_uavs=1, density=0.1, density_scale="volume", noise_sigma=0.3))
+    sim = MultiUAVSim(
+        SimConfig(scene="pillars", n_uavs=1, density=0.1, density_scale="volume", noise_sigma=0.3)
+    )
     try:
         sim.reset(3)
         sh = ShieldedPolicy(GreedyPolicy())
@@ -219,8 +252,12 @@ def test_onboard_shield_matches_the_simulator_shield():
         for _ in range(80):
             a = ref.act(obs, sim)
             for i in np.flatnonzero(sim.active):
-                b = onboard[i].step(obs[i : i + 1], np.array([i]), pos_m=sim.pos[i : i + 1],
-                                    goal_m=sim.goal[i : i + 1])  # fmt: skip
+                b = onboard[i].step(
+                    obs[i : i + 1],
+                    np.array([i]),
+                    pos_m=sim.pos[i : i + 1],
+                    goal_m=sim.goal[i : i + 1],
+                )
                 np.testing.assert_allclose(b[0], a[i], atol=1e-5)
             obs, *_ = sim.step(np.where(sim.active[:, None], a, 0.0))
             if sim.all_done:
@@ -234,8 +271,9 @@ def test_geofence_and_model_arguments_are_checked():
     lo, hi = parse_geofence("10,0,-2,0,20,-50")
     np.testing.assert_allclose(lo, [0.0, 0.0, 2.0])
     np.testing.assert_allclose(hi, [20.0, 10.0, 50.0])
-    np.testing.assert_allclose(np.sort(sim_to_ned(np.stack([lo, hi])), axis=0),
-                               [[0.0, 0.0, -50.0], [10.0, 20.0, -2.0]])  # fmt: skip
+    np.testing.assert_allclose(
+        np.sort(sim_to_ned(np.stack([lo, hi])), axis=0), [[0.0, 0.0, -50.0], [10.0, 20.0, -2.0]]
+    )
     assert parse_geofence(None) is None
     for bad in ("1,2,3", "0,0,0,1,1,nan", "0,0,0,0,5,5", "a,b,c,d,e,f"):
         with pytest.raises(ValueError, match="--geofence"):
@@ -263,9 +301,19 @@ def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, 
     wi = int(w[2:]) if w.startswith("gw") and w[2:].isdigit() else 0
     cfg = _wall_world(n=2)
     path = "memplan" if model == "memplan" else str(export_goal_seeker(tmp_path / "gs.onnx"))
-    rep = run_hil(HilConfig(model=path, uavs=2, episodes=1, base_port=21000 + 1000 * wi + offset,
-                            obstacles=cfg.obstacles, starts=cfg.starts, goals=cfg.goals,
-                            shield=shield, log_dir=str(tmp_path)))  # fmt: skip
+    rep = run_hil(
+        HilConfig(
+            model=path,
+            uavs=2,
+            episodes=1,
+            base_port=21000 + 1000 * wi + offset,
+            obstacles=cfg.obstacles,
+            starts=cfg.starts,
+            goals=cfg.goals,
+            shield=shield,
+            log_dir=str(tmp_path),
+        )
+    )
     ep = rep["hil"]["episodes"][0]
     assert rep["overall"]["success_rate"] == 1.0, ep
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
@@ -280,8 +328,27 @@ def test_eval_cli_shields_the_learned_policies_only(tmp_path):
     from mardpg_nav.cli import main
 
     out = tmp_path / "r.json"
-    rc = main(["eval", "--policy", str(SHIPPED), "--policy", "greedy", "--shield", "--uavs", "2",
-               "--episodes", "1", "--max-steps", "60", "--workers", "1", "--json", str(out), "--quiet"])  # fmt: skip
+    rc = main(
+        [
+            "eval",
+            "--policy",
+            str(SHIPPED),
+            "--policy",
+            "greedy",
+            "--shield",
+            "--uavs",
+            "2",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "60",
+            "--workers",
+            "1",
+            "--json",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     names = {c["policy"] for c in json.loads(out.read_text())["conditions"]}
     assert names == {"mardpg+shield", "greedy"}

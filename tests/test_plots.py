@@ -45,10 +45,20 @@ def test_metrics_vs_density_plot(tmp_path):
     rows = []
     for pol in ("greedy", "orca3d"):
         for d in (0.1, 0.3, 0.5):
-            rows.append({"policy": pol, "scene": "pillars", "density": d, "success_rate": 1 - d,
-                         "trapped_rate": d / 2, "collision_rate": d / 2, "path_efficiency": None if d == 0.5 else 0.8})  # fmt: skip
-    img = read_png(plots.plot_metrics_vs_density({"conditions": rows}, tmp_path / "fig9.png"),
-                   (10, 7.5))  # fmt: skip
+            rows.append(
+                {
+                    "policy": pol,
+                    "scene": "pillars",
+                    "density": d,
+                    "success_rate": 1 - d,
+                    "trapped_rate": d / 2,
+                    "collision_rate": d / 2,
+                    "path_efficiency": None if d == 0.5 else 0.8,
+                }
+            )
+    img = read_png(
+        plots.plot_metrics_vs_density({"conditions": rows}, tmp_path / "fig9.png"), (10, 7.5)
+    )
     assert_colours(img, ["C0"], min_pixels=500)  # one scene: every line in its colour
 
 
@@ -87,8 +97,10 @@ def test_training_curves_from_csv_and_tensorboard(tmp_path):
 def test_eval_curves_from_eval_csv(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
-    rows = ["wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
-            "path_efficiency,mean_reward"]  # fmt: skip
+    rows = [
+        "wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+        "path_efficiency,mean_reward"
+    ]
     rows += [f"{60 * i},{i},{i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)]
     (run / "eval.csv").write_text("\n".join(rows) + "\n")
     img = read_png(plots.plot_eval_curves([run], tmp_path / "eval.png"), (8, 4.5))
@@ -103,11 +115,17 @@ def _fake_run(root, name, algo, uavs, succ, rewards):
     run = root / name
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"algo": algo, "uavs": uavs}))
-    rows = ["wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
-            "path_efficiency,mean_reward"]  # fmt: skip
-    rows += [f"{60 * (i + 1)},0,{100 * (i + 1)},{10 * (i + 1)},{s},0,0,1,0" for i, s in enumerate(succ)]
+    rows = [
+        "wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+        "path_efficiency,mean_reward"
+    ]
+    rows += [
+        f"{60 * (i + 1)},0,{100 * (i + 1)},{10 * (i + 1)},{s},0,0,1,0" for i, s in enumerate(succ)
+    ]
     (run / "eval.csv").write_text("\n".join(rows) + "\n")
-    m = ["wall_s,env_steps,updates,tag,value"] + [f"{i},0,{i},episode/reward,{r}" for i, r in enumerate(rewards)]
+    m = ["wall_s,env_steps,updates,tag,value"] + [
+        f"{i},0,{i},episode/reward,{r}" for i, r in enumerate(rewards)
+    ]
     (run / "metrics.csv").write_text("\n".join(m) + "\n")
     return run
 
@@ -119,7 +137,12 @@ def test_convergence_summary_and_fig10(tmp_path, capsys):
     b = _fake_run(tmp_path, "b", "mardpg", 5, [0.2, 0.4, 0.8], [1.0, 2.0, 3.0])
     s = plots.convergence_summary(a)
     # best 1.0: the first eval >= 0.9 is the third (3 min, 30 episodes, 300 updates)
-    assert (s["uavs"], s["converged_min"], s["converged_episodes"], s["converged_updates"]) == (2, 3.0, 30, 300)
+    assert (s["uavs"], s["converged_min"], s["converged_episodes"], s["converged_updates"]) == (
+        2,
+        3.0,
+        30,
+        300,
+    )
     assert s["final_return"] == pytest.approx(10.0) and s["best_success"] == 1.0
     assert plots.convergence_summary(b)["converged_episodes"] == 30  # 0.8 >= 0.9 * 0.8
     assert cli_main(["eval", "--convergence", str(a), str(b), "--plot", str(tmp_path / "p")]) == 0

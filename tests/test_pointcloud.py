@@ -1,4 +1,5 @@
-"""The point-cloud range source: cone reduction on hand-built clouds, PointCloud2 decoding, holds."""
+"""The point-cloud range source: cone reduction on hand-built clouds, PointCloud2 decoding,
+holds."""
 
 from __future__ import annotations
 
@@ -23,7 +24,9 @@ SPEC = DEFAULT_SPEC
 DIRS = ray_directions_body(SPEC)
 
 
-def _cloud(points: np.ndarray, stamp_s: float = 0.0, dtype=np.float32, pad: int = 4, field_type=None):
+def _cloud(
+    points: np.ndarray, stamp_s: float = 0.0, dtype=np.float32, pad: int = 4, field_type=None
+):
     """A sensor_msgs/PointCloud2 built by hand: x, y, z + a padding float (like 'intensity')."""
     pts = np.asarray(points, dtype=dtype).reshape(-1, 3)
     size = np.dtype(dtype).itemsize
@@ -34,9 +37,19 @@ def _cloud(points: np.ndarray, stamp_s: float = 0.0, dtype=np.float32, pad: int 
     fields = [NS(name=n, offset=k * size, datatype=ft, count=1) for k, n in enumerate("xyz")]
     fields.append(NS(name="intensity", offset=3 * size, datatype=UINT8, count=1))
     sec = math.floor(stamp_s)
-    return NS(header=NS(stamp=NS(sec=sec, nanosec=int(round((stamp_s - sec) * 1e9))), frame_id="base_link"),
-              height=1, width=len(pts), fields=fields, is_bigendian=False, point_step=step,
-              row_step=step * len(pts), data=raw.tobytes(), is_dense=True)  # fmt: skip
+    return NS(
+        header=NS(
+            stamp=NS(sec=sec, nanosec=int(round((stamp_s - sec) * 1e9))), frame_id="base_link"
+        ),
+        height=1,
+        width=len(pts),
+        fields=fields,
+        is_bigendian=False,
+        point_step=step,
+        row_step=step * len(pts),
+        data=raw.tobytes(),
+        is_dense=True,
+    )
 
 
 def _source(**kw) -> tuple[PointCloudSource, list]:
@@ -56,7 +69,9 @@ def test_empty_cloud_holds_with_a_counted_reason():
 def test_no_return_reads_max_range():
     # points only behind the vehicle and beyond range: every reading is the maximum range
     src, _ = _source()
-    f = src.push_points(np.array([[-3.0, 0.0, 0.0], [0.0, 0.0, -2.0 * SPEC.range_max_m], [15.0, 0, 0]]), 0.0)
+    f = src.push_points(
+        np.array([[-3.0, 0.0, 0.0], [0.0, 0.0, -2.0 * SPEC.range_max_m], [15.0, 0, 0]]), 0.0
+    )
     assert f.valid and np.array_equal(f.range_m, np.full(SPEC.n_rays, SPEC.range_max_m))
     assert src.no_returns == SPEC.n_rays
 
@@ -74,8 +89,11 @@ def test_one_point_per_ray_reads_its_distance():
 
 
 def test_wall_reads_the_nearest_return_in_each_cone():
-    # a dense wall x = 4 m in front; each thin ray (cone 1.5 deg) reads ~ 4 / cos(angle to the normal)
-    yz = np.stack(np.meshgrid(np.linspace(-12, 12, 481), np.linspace(-6, 6, 241)), -1).reshape(-1, 2)
+    # a dense wall x = 4 m in front; each thin ray (cone 1.5 deg) reads ~ 4 / cos(angle to the
+    # normal)
+    yz = np.stack(np.meshgrid(np.linspace(-12, 12, 481), np.linspace(-6, 6, 241)), -1).reshape(
+        -1, 2
+    )
     wall = np.column_stack([np.full(len(yz), 4.0), yz])
     src, _ = _source()
     f = src.push_points(wall, 0.0)

@@ -14,10 +14,26 @@ from mardpg_train.config import TrainConfig  # noqa: E402
 from mardpg_train.ray_collect import check_address  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
 
-TINY = dict(uavs=2, density=0.0, max_steps=30, n_envs=2, n_workers=1, total_steps=240,
-            learning_starts=60, batch_size=4, window=6, burn_in=2, actor_hidden=8, critic_hidden=8,
-            update_every=20, eval_every=0, checkpoint_every=1000, log_every=2, wall_minutes=0,
-            buffer_capacity=600)  # fmt: skip
+TINY = dict(
+    uavs=2,
+    density=0.0,
+    max_steps=30,
+    n_envs=2,
+    n_workers=1,
+    total_steps=240,
+    learning_starts=60,
+    batch_size=4,
+    window=6,
+    burn_in=2,
+    actor_hidden=8,
+    critic_hidden=8,
+    update_every=20,
+    eval_every=0,
+    checkpoint_every=1000,
+    log_every=2,
+    wall_minutes=0,
+    buffer_capacity=600,
+)
 
 
 def _train(cfg, run_dir):
@@ -45,7 +61,9 @@ def test_unreachable_ray_address_is_a_one_line_error():
     with socket.socket() as s:  # a loopback port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    with pytest.raises(ValueError, match=rf"^--ray-address 127.0.0.1:{port}: no Ray head node") as e:
+    with pytest.raises(
+        ValueError, match=rf"^--ray-address 127.0.0.1:{port}: no Ray head node"
+    ) as e:
         check_address(f"127.0.0.1:{port}")
     assert "\n" not in str(e.value)
     with pytest.raises(ValueError, match="expected HOST:PORT"):

@@ -16,7 +16,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from deploy import mavlink_io as mio  # noqa: E402
 from deploy.commands import RETRY_S, TRIES, CommandSender  # noqa: E402
 from deploy.ranges import HOLD_KEYS, DistanceSensorSource, RangeSource  # noqa: E402
-from deploy.states import TERMINAL, TRANSITIONS, IllegalTransition, State, StateMachine  # noqa: E402
+from deploy.states import (  # noqa: E402
+    TERMINAL,
+    TRANSITIONS,
+    IllegalTransition,
+    State,
+    StateMachine,
+)
 from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
 from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
 
@@ -41,9 +47,16 @@ def test_every_state_is_reachable_and_only_table_transitions_happen(caplog):
         sm.to(State.SET_MODE, "again", 11.2)  # a new reason is logged
         with pytest.raises(IllegalTransition, match="SET_MODE -> POLICY"):
             sm.to(State.POLICY, "skip arming", 12.0)
-    assert log == [(0.5, "WAIT_LINK", "PREFLIGHT", "ready"), (1.0, "PREFLIGHT", "SET_MODE", "OFFBOARD"),
-                   (1.2, "SET_MODE", "SET_MODE", "again")]  # fmt: skip
-    assert sm.state is State.SET_MODE and sm.since == 11.2 and "state PREFLIGHT -> SET_MODE" in caplog.text
+    assert log == [
+        (0.5, "WAIT_LINK", "PREFLIGHT", "ready"),
+        (1.0, "PREFLIGHT", "SET_MODE", "OFFBOARD"),
+        (1.2, "SET_MODE", "SET_MODE", "again"),
+    ]
+    assert (
+        sm.state is State.SET_MODE
+        and sm.since == 11.2
+        and "state PREFLIGHT -> SET_MODE" in caplog.text
+    )
 
 
 class FakeMav:
@@ -129,29 +142,46 @@ def test_one_range_seam_every_source_and_the_default():
 
     src = make_range_source(NS(sensors="mavlink"), DEFAULT_SPEC)  # FlyConfig's default
     assert type(src) is MavlinkRangeSource and isinstance(src, RangeSource)
-    assert set(src.handlers()) == {"DISTANCE_SENSOR"} and src.missing().startswith("DISTANCE_SENSOR for rays")
+    assert set(src.handlers()) == {"DISTANCE_SENSOR"} and src.missing().startswith(
+        "DISTANCE_SENSOR for rays"
+    )
     t = [0.0]
     cloud = PointCloudSource(DEFAULT_SPEC, clock=lambda: t[0])
     assert isinstance(cloud, RangeSource) and cloud.handlers() == {} and cloud.refusal() is None
-    for f in (src.read(0.0, 0.3), cloud.read(0.0, 0.3), cloud.push_points(np.full((1, 3), np.nan), 0.0)):
+    for f in (
+        src.read(0.0, 0.3),
+        cloud.read(0.0, 0.3),
+        cloud.push_points(np.full((1, 3), np.nan), 0.0),
+    ):
         assert not f.valid and f.key in HOLD_KEYS and np.isnan(f.range_m).all()
     assert cloud.push_points(np.array([[4.0, 0.0, 0.0]]), 0.0).valid and cloud.missing() is None
     t[0] = 0.5
     assert cloud.read(0.5, 0.3).key == "stale"
-    with pytest.raises(ValueError, match="--sensors must be one of mavlink, pointcloud, got 'lidar'"):
+    with pytest.raises(
+        ValueError, match="--sensors must be one of mavlink, pointcloud, got 'lidar'"
+    ):
         make_range_source(NS(sensors="lidar"), DEFAULT_SPEC)
 
 
 def test_hil_imports_neither_the_cli_nor_torch():
-    code = ("import sys, hil.lockstep_runtime, hil.launcher, hil.bridge, hil.mock_autopilot; "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'mardpg_nav', 'torch', 'mardpg_train'}))")  # fmt: skip
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "PYTHONPATH": str(ROOT)})  # fmt: skip
+    code = (
+        "import sys, hil.lockstep_runtime, hil.launcher, hil.bridge, hil.mock_autopilot; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'mardpg_nav', 'torch', "
+        "'mardpg_train'}))"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
 
 
-# --------------------------------------------------------------------------- the runtime on a stepped clock
+# ------------------------------------------------------------------ the runtime on a stepped clock
 class Vehicle:
     """MAVLink messages from a PX4-like autopilot (sysid 1, component 1), packed as on the wire."""
 
@@ -167,13 +197,20 @@ class Vehicle:
 
     def frame(self, yaw=0.0, pitch=0.0, pos=(0.0, 0.0, -2.0), cm=1000):
         m = self.mav
-        out = [self._p(m.heartbeat_encode(2, 12, 129, mio.PX4_OFFBOARD, 4, 3)),
-               self._p(m.attitude_encode(0, 0.0, pitch, yaw, 0.0, 0.0, 0.0)),
-               self._p(m.local_position_ned_encode(0, *pos, 0.0, 0.0, 0.0)),
-               self._p(m.home_position_encode(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0, 0, 0], 0, 0, 0, 0))]  # fmt: skip
+        out = [
+            self._p(m.heartbeat_encode(2, 12, 129, mio.PX4_OFFBOARD, 4, 3)),
+            self._p(m.attitude_encode(0, 0.0, pitch, yaw, 0.0, 0.0, 0.0)),
+            self._p(m.local_position_ned_encode(0, *pos, 0.0, 0.0, 0.0)),
+            self._p(m.home_position_encode(0, 0, 0, 0.0, 0.0, 0.0, [1.0, 0, 0, 0], 0, 0, 0, 0)),
+        ]
         for i in range(DEFAULT_SPEC.n_rays):
-            out.append(self._p(m.distance_sensor_encode(0, 20, 1000, cm, 0, i, 100, 255, 0.0, 0.0,
-                                                        list(self.quats[i]), 100)))  # fmt: skip
+            out.append(
+                self._p(
+                    m.distance_sensor_encode(
+                        0, 20, 1000, cm, 0, i, 100, 255, 0.0, 0.0, list(self.quats[i]), 100
+                    )
+                )
+            )
         return out
 
 
@@ -194,8 +231,14 @@ def test_runtime_observes_the_measured_attitude_and_holds_on_a_large_yaw_error(m
         port = s.getsockname()[1]
     clock = SteppedClock(0.0)
     # goal due east, vehicle facing north: the goal seeker steers right at full rate
-    cfg = FlyConfig(connect=f"udpout:127.0.0.1:{port}", model=str(models["greedy"]),
-                    goal_ned_m=(0.0, 500.0, -2.0), start_alt_m=2.0, log_dir=str(tmp_path), log_stem="u")  # fmt: skip
+    cfg = FlyConfig(
+        connect=f"udpout:127.0.0.1:{port}",
+        model=str(models["greedy"]),
+        goal_ned_m=(0.0, 500.0, -2.0),
+        start_alt_m=2.0,
+        log_dir=str(tmp_path),
+        log_stem="u",
+    )
     rt = Runtime(cfg, clock=clock)
     veh = Vehicle()
     step = DEFAULT_SPEC.max_steer_rad
@@ -220,13 +263,19 @@ def test_runtime_observes_the_measured_attitude_and_holds_on_a_large_yaw_error(m
             a0, a1 = rt._last_action
             assert rt.state is State.POLICY and abs(a0) > 0.5
             assert math.isclose(rt.heading, float(wrap_angle(yaw_ned_to_heading(yaw0) + a0 * step)))
-            assert math.isclose(rt.climb, float(np.clip(pitch + a1 * step, -math.pi / 4, math.pi / 4)))
+            assert math.isclose(
+                rt.climb, float(np.clip(pitch + a1 * step, -math.pi / 4, math.pi / 4))
+            )
         # a gust turns it 15 deg the wrong way: 45 deg behind its command -> hold, counted
         t = round(t + 0.1, 6)
         for m in veh.frame(yaw=math.radians(15.0) * np.sign(rt._last_action[0])):  # NED yaw: CW
             rt.handle(m, t)
         rt.tick(t)
-        assert rt.state is State.HOLD and rt.reason.startswith("yaw error") and "exceeds 30 deg" in rt.reason
+        assert (
+            rt.state is State.HOLD
+            and rt.reason.startswith("yaw error")
+            and "exceeds 30 deg" in rt.reason
+        )
         assert rt.hold_reasons == {"yaw_error": 1}
         t = round(t + 0.1, 6)
         for m in veh.frame(yaw=0.0):

@@ -26,7 +26,8 @@ pytest.importorskip("serial")
 
 
 class NullModem:
-    """Two ptys whose master ends a thread joins: bytes written to one slave come out of the other."""
+    """Two ptys whose master ends a thread joins: bytes written to one slave come out of the
+    other."""
 
     def __init__(self) -> None:
         self.ma, self.sa = pty.openpty()
@@ -88,12 +89,19 @@ def test_runtime_warns_of_a_slow_serial_link(models, caplog):
 
     modem = NullModem()
     try:
-        cfg = FlyConfig(connect=f"{modem.path_b},57600", model=str(models["greedy"]),
-                        goal_ned_m=(10.0, 0.0, -2.0), log_dir=None)  # fmt: skip
+        cfg = FlyConfig(
+            connect=f"{modem.path_b},57600",
+            model=str(models["greedy"]),
+            goal_ned_m=(10.0, 0.0, -2.0),
+            log_dir=None,
+        )
         with caplog.at_level(logging.WARNING):
             rt = Runtime(cfg)
         rt.conn.close()
-        assert "serial link at 57600 baud carries 5760 B/s; 25 rays at 10 Hz need 14371 B/s" in caplog.text
+        assert (
+            "serial link at 57600 baud carries 5760 B/s; 25 rays at 10 Hz need 14371 B/s"
+            in caplog.text
+        )
         caplog.clear()
         cfg.connect = modem.path_b  # default 921600: enough
         with caplog.at_level(logging.WARNING):
@@ -112,7 +120,9 @@ def test_flies_to_goal_over_a_serial_port(models, tmp_path):
             fly = Fly(tmp_path, 0, models["greedy"], "12,-4,-3", connect=f"{modem.path_b},921600")
             try:
                 veh = mock.vehicle
-                assert wait_until(lambda: np.linalg.norm(veh.pos_ned - goal) < 2.3, 30.0), fly.output
+                assert wait_until(lambda: np.linalg.norm(veh.pos_ned - goal) < 2.3, 30.0), (
+                    fly.output
+                )
                 time.sleep(0.5)
                 assert fly.proc.poll() is None, fly.output
                 assert veh.armed and veh.mode_name == "OFFBOARD"

@@ -71,13 +71,19 @@ def test_pinned_figures_on_a_fixed_evaluation(name):
     from mardpg_sim.evaluation import eval_seeds, evaluate
 
     pin = PINNED[name]
-    cfg = SimConfig(scene=pin["scene"], density=pin["density"],
-                    density_scale=pin["density_scale"], n_uavs=pin["uavs"])  # fmt: skip
+    cfg = SimConfig(
+        scene=pin["scene"],
+        density=pin["density"],
+        density_scale=pin["density_scale"],
+        n_uavs=pin["uavs"],
+    )
     res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(pin["seed"], pin["episodes"]))
     flights = pin["episodes"] * pin["uavs"]
     want = pin["expected"]
-    got = {k: round(res[f"{r}_rate"] * flights) for k, r in
-           (("arrived", "success"), ("collided", "collision"), ("trapped", "trapped"))}  # fmt: skip
+    got = {
+        k: round(res[f"{r}_rate"] * flights)
+        for k, r in (("arrived", "success"), ("collided", "collision"), ("trapped", "trapped"))
+    }
     assert got == {k: want[k] for k in got}, f"{name} on {pin}"
     assert res["path_efficiency"] == pytest.approx(want["path_efficiency"], rel=1e-9, abs=0)
     assert res["mean_reward"] == pytest.approx(want["mean_reward"], rel=1e-9, abs=0)

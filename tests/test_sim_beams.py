@@ -13,13 +13,23 @@ from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
 from mardpg_sim.spec import DEFAULT_SPEC, Spec, beam_directions, ray_directions_world  # noqa: E402
 
 # a thin pole 4 m ahead of the UAV (heading +x), between the forward ray and its neighbours
-POLE = {"shape": "box", "position": [24.0, 21.0, 30.0], "orientation": [0, 0, 0, 1],
-        "half_extents": [0.2, 0.2, 30.0]}  # fmt: skip
+POLE = {
+    "shape": "box",
+    "position": [24.0, 21.0, 30.0],
+    "orientation": [0, 0, 0, 1],
+    "half_extents": [0.2, 0.2, 30.0],
+}
 
 
 def _sim(spec: Spec) -> MultiUAVSim:
-    cfg = SimConfig(scene="custom", n_uavs=1, obstacles=(POLE,), starts=((20.0, 20.0, 30.0),),
-                    goals=((60.0, 20.0, 30.0),), spec=spec)  # fmt: skip
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=1,
+        obstacles=(POLE,),
+        starts=((20.0, 20.0, 30.0),),
+        goals=((60.0, 20.0, 30.0),),
+        spec=spec,
+    )
     sim = MultiUAVSim(cfg)
     sim.reset(0)
     return sim

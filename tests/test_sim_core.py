@@ -57,8 +57,14 @@ def test_climb_clipped_and_actions_validated():
 
 def _custom(obstacles, starts, goals, **kw):
     n = len(starts)
-    cfg = SimConfig(scene="custom", n_uavs=n, obstacles=tuple(obstacles),
-                    starts=tuple(map(tuple, starts)), goals=tuple(map(tuple, goals)), **kw)  # fmt: skip
+    cfg = SimConfig(
+        scene="custom",
+        n_uavs=n,
+        obstacles=tuple(obstacles),
+        starts=tuple(map(tuple, starts)),
+        goals=tuple(map(tuple, goals)),
+        **kw,
+    )
     sim = MultiUAVSim(cfg)
     sim.reset(0)
     return sim
@@ -66,8 +72,12 @@ def _custom(obstacles, starts, goals, **kw):
 
 def test_reward_terms_hand_computed():
     # one UAV heading +x, a wall 3.0 m ahead of the centre after the step
-    wall = {"shape": "box", "position": [23.0 + 0.5, 20.0, 20.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [0.5, 5.0, 5.0]}  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [23.0 + 0.5, 20.0, 20.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [0.5, 5.0, 5.0],
+    }
     sim = _custom([wall], [[19.5, 20.0, 20.0]], [[19.5, 60.0, 20.0]])
     sim.heading[:] = 0.0
     d0 = np.linalg.norm(sim.goal - sim.pos, axis=1)[0]
@@ -78,8 +88,12 @@ def test_reward_terms_hand_computed():
     dmin = 3.0 - SPEC.uav_radius_m
     rc = RewardConfig()
     free = 0.0  # the forward ray hits the wall (3 m < 10 m)
-    expected = (0.45 * rc.alpha * (d0 - d1) + 0.3 * (-rc.lam * math.exp(-rc.sigma * dmin))
-                + 0.15 * rc.r_free * free + 0.1 * rc.r_step)  # fmt: skip
+    expected = (
+        0.45 * rc.alpha * (d0 - d1)
+        + 0.3 * (-rc.lam * math.exp(-rc.sigma * dmin))
+        + 0.15 * rc.r_free * free
+        + 0.1 * rc.r_step
+    )
     assert r[0] == pytest.approx(expected, abs=1e-9)
     assert ev[0] == 0
     assert sim.ranges_m[0, 12] == pytest.approx(3.0, abs=0.01)
@@ -90,18 +104,31 @@ def test_reward_free_space_and_transfer():
     _, r, _, _ = sim.step(np.zeros((1, 2)))  # flying straight at the goal, 0.5 m closer
     rc = RewardConfig()
     dmin = 30.0 - 0.5  # floor/ceiling at 30 m
-    expected = (0.45 * rc.alpha * 0.5 + 0.3 * (-rc.lam * math.exp(-rc.sigma * dmin))
-                + 0.15 * rc.r_free + 0.1 * rc.r_step)  # fmt: skip
+    expected = (
+        0.45 * rc.alpha * 0.5
+        + 0.3 * (-rc.lam * math.exp(-rc.sigma * dmin))
+        + 0.15 * rc.r_free
+        + 0.1 * rc.r_step
+    )
     assert r[0] == pytest.approx(expected, abs=1e-9)
 
 
 def test_events_arrive_collide_trap():
-    wall = {"shape": "box", "position": [30.0, 40.0, 20.0], "orientation": [0, 0, 0, 1],
-            "half_extents": [0.5, 5.0, 5.0]}  # fmt: skip
+    wall = {
+        "shape": "box",
+        "position": [30.0, 40.0, 20.0],
+        "orientation": [0, 0, 0, 1],
+        "half_extents": [0.5, 5.0, 5.0],
+    }
     starts = [[20.0, 20.0, 20.0], [27.0, 40.0, 20.0], [10.0, 70.0, 20.0]]
     goals = [[23.0, 20.0, 20.0], [45.0, 40.0, 20.0], [10.0, 10.0, 20.0]]
-    sim = _custom([wall], starts, goals, max_steps=12,
-                  reward=RewardConfig(arrival_bonus=10.0, collision_penalty=-7.0))  # fmt: skip
+    sim = _custom(
+        [wall],
+        starts,
+        goals,
+        max_steps=12,
+        reward=RewardConfig(arrival_bonus=10.0, collision_penalty=-7.0),
+    )
     events = {}
     total = np.zeros(3)
     while not sim.all_done:
@@ -147,8 +174,13 @@ def test_noise_symmetric_and_clipped():
 
 
 def test_observation_builder_rejects_bad_input():
-    ok = dict(heading_rad=np.zeros(1), climb_rad=np.zeros(1), ranges_m=np.full((1, 25), 10.0),
-              pos_m=np.zeros((1, 3)), goal_m=np.ones((1, 3)))  # fmt: skip
+    ok = dict(
+        heading_rad=np.zeros(1),
+        climb_rad=np.zeros(1),
+        ranges_m=np.full((1, 25), 10.0),
+        pos_m=np.zeros((1, 3)),
+        goal_m=np.ones((1, 3)),
+    )
     o = build_observation(**ok)
     assert o.shape == (1, 30) and o.dtype == np.float32
     with pytest.raises(ValueError, match="ranges_m"):
@@ -159,8 +191,10 @@ def test_observation_builder_rejects_bad_input():
 
 @pytest.mark.integration
 def test_observation_builder_imports_without_pybullet():
-    code = ("import sys, mardpg_sim, mardpg_core.spec, mardpg_core.frames;"
-            "print('pybullet' in sys.modules, 'torch' in sys.modules)")  # fmt: skip
+    code = (
+        "import sys, mardpg_sim, mardpg_core.spec, mardpg_core.frames;"
+        "print('pybullet' in sys.modules, 'torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
 
@@ -196,8 +230,16 @@ def test_pettingzoo_parallel_api(scene):
     parallel_api_test(env, num_cycles=50)
     obs, infos = env.reset(seed=3)
     info = infos["uav_0"]
-    assert set(info) >= {"position", "heading", "climb", "goal", "ranges_m", "ray_dirs", "event",
-                         "path_length_m"}  # fmt: skip
+    assert set(info) >= {
+        "position",
+        "heading",
+        "climb",
+        "goal",
+        "ranges_m",
+        "ray_dirs",
+        "event",
+        "path_length_m",
+    }
     assert info["ray_dirs"].shape == (25, 3)
     np.testing.assert_allclose(np.linalg.norm(info["ray_dirs"], axis=1), 1.0)
     np.testing.assert_allclose(obs["uav_0"][2:27], info["ranges_m"] / 10.0, atol=1e-6)

@@ -22,11 +22,18 @@ WORLDS = json.loads((Path(__file__).parent / "data" / "pinned_worlds.json").read
 
 
 def rollout_digest(name: str, seed: int, noise: float = 0.0) -> str:
-    """sha256 over a 200-step goal-seeking rollout with jittered actions (reset when all are done)."""
+    """sha256 over a 200-step goal-seeking rollout with jittered actions (reset when all are
+    done)."""
     w = WORLDS[name]
     n = len(w["starts"])
-    cfg = SimConfig(n_uavs=n, noise_sigma=noise, max_steps=130, obstacles=tuple(w["obstacles"]),
-                    starts=tuple(map(tuple, w["starts"])), goals=tuple(map(tuple, w["goals"])))  # fmt: skip
+    cfg = SimConfig(
+        n_uavs=n,
+        noise_sigma=noise,
+        max_steps=130,
+        obstacles=tuple(w["obstacles"]),
+        starts=tuple(map(tuple, w["starts"])),
+        goals=tuple(map(tuple, w["goals"])),
+    )
     sim = MultiUAVSim(cfg)
     rng = np.random.default_rng(seed)
     h = hashlib.sha256()
@@ -45,10 +52,26 @@ def rollout_digest(name: str, seed: int, noise: float = 0.0) -> str:
 
 
 PINNED = {
-    ("pillars-5-1-0.05", 1, 0.0): "a3ef269cb89371fa1126139478b316f6f033c74bf4dbfc97c76e86b1d39319c7",
-    ("pillars-10-2-0.1", 2, 0.0): "c82dbe5bbe720090062b163fe3a4e1b7830712cf92069da4748c7accf734ec42",
-    ("pillars-10-6-0.3", 6, 0.0): "8ff397d2b467abe5e1cc9af5b0d913e34fc65cb6243141764d06d96603dd9a5c",
-    ("cylinders-5-3-0.05", 3, 0.0): "9a2bc95fd92107ce5563855906745981726f5fe3203ec9cd89d6ae7a41bba71f",
+    (
+        "pillars-5-1-0.05",
+        1,
+        0.0,
+    ): "a3ef269cb89371fa1126139478b316f6f033c74bf4dbfc97c76e86b1d39319c7",
+    (
+        "pillars-10-2-0.1",
+        2,
+        0.0,
+    ): "c82dbe5bbe720090062b163fe3a4e1b7830712cf92069da4748c7accf734ec42",
+    (
+        "pillars-10-6-0.3",
+        6,
+        0.0,
+    ): "8ff397d2b467abe5e1cc9af5b0d913e34fc65cb6243141764d06d96603dd9a5c",
+    (
+        "cylinders-5-3-0.05",
+        3,
+        0.0,
+    ): "9a2bc95fd92107ce5563855906745981726f5fe3203ec9cd89d6ae7a41bba71f",
     ("forest-10-4-0.1", 4, 0.1): "ec92a257a3ff46876eb05e64fb70530d47ea80521f2179942416f3d12d59580b",
     # rings: pinned once ring rays were analytic (the mesh gave other readings)
     ("rings-5-5-0.1", 5, 0.0): "b5607788c0436f73edc78accf8216c76b09686dfdeac53ff48c722f5538ce846",

@@ -12,11 +12,13 @@ from mardpg_sim.world import SCENES, World
 
 def _quat_matrix(q):
     x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _ray_hit(o, d, ob):
@@ -85,14 +87,33 @@ def test_rays_match_analytic_primitives_within_1cm():
         q = rng.normal(size=4)
         q = (q / np.linalg.norm(q)).tolist()
         if kind == "box":
-            obstacles.append({"shape": "box", "position": [x, y, z], "orientation": q,
-                              "half_extents": rng.uniform(0.5, 3, 3).tolist()})  # fmt: skip
+            obstacles.append(
+                {
+                    "shape": "box",
+                    "position": [x, y, z],
+                    "orientation": q,
+                    "half_extents": rng.uniform(0.5, 3, 3).tolist(),
+                }
+            )
         elif kind == "cylinder":
-            obstacles.append({"shape": "cylinder", "position": [x, y, z], "orientation": q,
-                              "radius": float(rng.uniform(0.5, 4)), "height": float(rng.uniform(2, 20))})  # fmt: skip
+            obstacles.append(
+                {
+                    "shape": "cylinder",
+                    "position": [x, y, z],
+                    "orientation": q,
+                    "radius": float(rng.uniform(0.5, 4)),
+                    "height": float(rng.uniform(2, 20)),
+                }
+            )
         else:
-            obstacles.append({"shape": "sphere", "position": [x, y, z], "orientation": [0, 0, 0, 1],
-                              "radius": float(rng.uniform(0.5, 4))})  # fmt: skip
+            obstacles.append(
+                {
+                    "shape": "sphere",
+                    "position": [x, y, z],
+                    "orientation": [0, 0, 0, 1],
+                    "radius": float(rng.uniform(0.5, 4)),
+                }
+            )
     w = World(obstacles, np.zeros((1, 3)), np.ones((1, 3)))
     # origins in free space (>= 1 m from everything) so the hit is never inside the start offset
     pts = rng.uniform([0, 0, 1], [40, 40, 30], (4000, 3))

@@ -16,10 +16,15 @@ def _random_tori(rng, n):
     tori = []
     for _ in range(n):
         q = rng.normal(size=4)
-        tori.append({"shape": "torus", "position": rng.uniform(-6, 6, 3).tolist(),
-                     "orientation": (q / np.linalg.norm(q)).tolist(),
-                     "major_radius": float(rng.uniform(2.0, 7.5)),
-                     "minor_radius": float(rng.uniform(0.3, 1.75))})  # fmt: skip
+        tori.append(
+            {
+                "shape": "torus",
+                "position": rng.uniform(-6, 6, 3).tolist(),
+                "orientation": (q / np.linalg.norm(q)).tolist(),
+                "major_radius": float(rng.uniform(2.0, 7.5)),
+                "minor_radius": float(rng.uniform(0.3, 1.75)),
+            }
+        )
     return tori
 
 
@@ -97,7 +102,11 @@ def _rays(rng, tori, n_each):
         dirs.append(rng.normal(size=(n_each, 3)))
         kinds.append(np.full(n_each, 2))
     d = np.concatenate(dirs)
-    return np.concatenate(starts), d / np.linalg.norm(d, axis=1, keepdims=True), np.concatenate(kinds)
+    return (
+        np.concatenate(starts),
+        d / np.linalg.norm(d, axis=1, keepdims=True),
+        np.concatenate(kinds),
+    )
 
 
 def test_torus_rays_match_sdf_reference_within_1cm():
@@ -144,11 +153,24 @@ def test_torus_groups_give_the_same_ranges_as_single_rays():
 
 
 def test_ray_on_torus_axis_and_through_the_hole():
-    torus = {"shape": "torus", "position": [0.0, 0.0, 0.0], "orientation": [0, 0, 0, 1],
-             "major_radius": 4.0, "minor_radius": 1.0}  # fmt: skip
+    torus = {
+        "shape": "torus",
+        "position": [0.0, 0.0, 0.0],
+        "orientation": [0, 0, 0, 1],
+        "major_radius": 4.0,
+        "minor_radius": 1.0,
+    }
     ts = TorusSet([torus])
-    start = np.array([[0.0, 0.0, -5.0], [-9.0, 0.0, 0.0], [-9.0, 0.0, 1.0], [-9.0, 0.0, 1.0 + 1e-6],
-                      [4.0, 0.0, 0.5], [-9.0, 0.0, 0.0]])  # fmt: skip
+    start = np.array(
+        [
+            [0.0, 0.0, -5.0],
+            [-9.0, 0.0, 0.0],
+            [-9.0, 0.0, 1.0],
+            [-9.0, 0.0, 1.0 + 1e-6],
+            [4.0, 0.0, 0.5],
+            [-9.0, 0.0, 0.0],
+        ]
+    )
     dirs = np.array([[0, 0, 1.0], [1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0]])
     got = ts.first_hit_rays(start, dirs, 20.0)
     assert got[0] == np.inf  # up the axis, through the hole
@@ -161,8 +183,16 @@ def test_ray_on_torus_axis_and_through_the_hole():
 
 def test_bad_torus_named():
     with pytest.raises(ValueError, match="major_radius > minor_radius"):
-        TorusSet([{"position": [0, 0, 0], "orientation": [0, 0, 0, 1],
-                   "major_radius": 1.0, "minor_radius": 1.0}])  # fmt: skip
+        TorusSet(
+            [
+                {
+                    "position": [0, 0, 0],
+                    "orientation": [0, 0, 0, 1],
+                    "major_radius": 1.0,
+                    "minor_radius": 1.0,
+                }
+            ]
+        )
 
 
 def test_ring_world_rays_agree_with_collision_sdf():
@@ -172,8 +202,10 @@ def test_ring_world_rays_agree_with_collision_sdf():
     rmax, r0 = DEFAULT_SPEC.range_max_m, DEFAULT_SPEC.uav_radius_m * 1.02
     pts = rng.uniform([5, 5, 2], [75, 75, 58], (6000, 3))
     # near the tori: the rays this test is about
-    pts = pts[(w.clearance_m(pts) > 0.6) & (w.tori.first_hit_rays(pts, np.tile([1.0, 0, 0], (6000, 1)),
-                                                                   30.0) < np.inf)][:500]  # fmt: skip
+    pts = pts[
+        (w.clearance_m(pts) > 0.6)
+        & (w.tori.first_hit_rays(pts, np.tile([1.0, 0, 0], (6000, 1)), 30.0) < np.inf)
+    ][:500]
     dirs = rng.normal(size=pts.shape)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     got = w.cast_rays(pts, dirs, np.zeros(len(pts), dtype=int))

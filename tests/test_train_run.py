@@ -1,4 +1,5 @@
-"""Trainer integration: determinism, exact resume, checkpoints/loaders, CLI errors, learning threshold."""
+"""Trainer integration: determinism, exact resume, checkpoints/loaders, CLI errors, learning
+threshold."""
 
 from __future__ import annotations
 
@@ -20,10 +21,26 @@ from mardpg_train.checkpoint import load_actors, load_policy  # noqa: E402
 from mardpg_train.config import TrainConfig  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
 
-TINY = dict(uavs=2, density=0.0, max_steps=30, n_envs=2, n_workers=0, total_steps=240,
-            learning_starts=60, batch_size=4, window=6, burn_in=2, actor_hidden=8, critic_hidden=8,
-            update_every=20, eval_every=0, checkpoint_every=1000, log_every=2, wall_minutes=0,
-            buffer_capacity=600)  # fmt: skip
+TINY = dict(
+    uavs=2,
+    density=0.0,
+    max_steps=30,
+    n_envs=2,
+    n_workers=0,
+    total_steps=240,
+    learning_starts=60,
+    batch_size=4,
+    window=6,
+    burn_in=2,
+    actor_hidden=8,
+    critic_hidden=8,
+    update_every=20,
+    eval_every=0,
+    checkpoint_every=1000,
+    log_every=2,
+    wall_minutes=0,
+    buffer_capacity=600,
+)
 
 
 def _tiny(algo="mardpg", **kw):
@@ -125,11 +142,47 @@ def test_cli_bad_input_is_one_line(capsys, tmp_path):
 
 def test_cli_train_tiny_run_and_sigint_checkpoint(tmp_path):
     run = tmp_path / "cli"
-    args = [sys.executable, "-m", "mardpg_nav.cli", "train", "--run-dir", str(run), "--no-progress",
-            "--uavs", "1", "--density", "0", "--max-steps", "30", "--n-envs", "2", "--n-workers", "1",
-            "--total-steps", "100000000", "--learning-starts", "60", "--batch-size", "4", "--window", "6",
-            "--burn-in", "2", "--actor-hidden", "8", "--critic-hidden", "8", "--update-every", "20",
-            "--eval-every", "0", "--buffer-capacity", "600", "--wall-minutes", "0"]  # fmt: skip
+    args = [
+        sys.executable,
+        "-m",
+        "mardpg_nav.cli",
+        "train",
+        "--run-dir",
+        str(run),
+        "--no-progress",
+        "--uavs",
+        "1",
+        "--density",
+        "0",
+        "--max-steps",
+        "30",
+        "--n-envs",
+        "2",
+        "--n-workers",
+        "1",
+        "--total-steps",
+        "100000000",
+        "--learning-starts",
+        "60",
+        "--batch-size",
+        "4",
+        "--window",
+        "6",
+        "--burn-in",
+        "2",
+        "--actor-hidden",
+        "8",
+        "--critic-hidden",
+        "8",
+        "--update-every",
+        "20",
+        "--eval-every",
+        "0",
+        "--buffer-capacity",
+        "600",
+        "--wall-minutes",
+        "0",
+    ]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True)
     deadline = time.monotonic() + 60
@@ -148,11 +201,29 @@ def test_cli_train_tiny_run_and_sigint_checkpoint(tmp_path):
 def _fast_learning_cfg(algo, **kw):
     # the 1-UAV configuration measured in docs/TRAINING.md (MARDPG: eval success 0.5 at 1 500
     # updates / 85 s, 1.0 at 3 000 updates / 170 s, eval every 500 updates on 8 worlds)
-    d = dict(algo=algo, sharing="full" if algo == "rdpg" else "lower", uavs=1, density=0.0,
-             max_steps=200, n_envs=4, n_workers=1, total_steps=2_000_000, learning_starts=1000,
-             eval_every=500, eval_episodes=8, checkpoint_every=10**6, log_every=50,
-             wall_minutes=3, gamma=0.9, n_step=3, action_reg=0.01, noise_start=0.3,
-             noise_end=0.1, noise_decay_steps=60000, updates_per_round=3)  # fmt: skip
+    d = dict(
+        algo=algo,
+        sharing="full" if algo == "rdpg" else "lower",
+        uavs=1,
+        density=0.0,
+        max_steps=200,
+        n_envs=4,
+        n_workers=1,
+        total_steps=2_000_000,
+        learning_starts=1000,
+        eval_every=500,
+        eval_episodes=8,
+        checkpoint_every=10**6,
+        log_every=50,
+        wall_minutes=3,
+        gamma=0.9,
+        n_step=3,
+        action_reg=0.01,
+        noise_start=0.3,
+        noise_end=0.1,
+        noise_decay_steps=60000,
+        updates_per_round=3,
+    )
     d.update(kw)
     return TrainConfig(**d)
 
@@ -170,10 +241,27 @@ def test_real_sim_actor_does_not_saturate(tmp_path):
     """Regression guard for the collapse of the first runs (every action at +-1, identical eval
     paths): on the real simulator the default pre-tanh penalty keeps the actor in tanh's linear
     range, while without it the same short run saturates."""
-    kw = dict(uavs=1, density=0.0, max_steps=100, n_envs=2, n_workers=0, total_steps=6000,
-              learning_starts=400, batch_size=16, window=10, burn_in=2, actor_hidden=16,
-              critic_hidden=16, update_every=20, eval_every=0, checkpoint_every=10**6,
-              log_every=50, wall_minutes=0, buffer_capacity=6000, updates_per_round=4)  # fmt: skip
+    kw = dict(
+        uavs=1,
+        density=0.0,
+        max_steps=100,
+        n_envs=2,
+        n_workers=0,
+        total_steps=6000,
+        learning_starts=400,
+        batch_size=16,
+        window=10,
+        burn_in=2,
+        actor_hidden=16,
+        critic_hidden=16,
+        update_every=20,
+        eval_every=0,
+        checkpoint_every=10**6,
+        log_every=50,
+        wall_minutes=0,
+        buffer_capacity=6000,
+        updates_per_round=4,
+    )
     torch.set_num_threads(1)
     _, hist, _ = _train(TrainConfig(**kw), tmp_path / "reg")
     _, hist0, _ = _train(TrainConfig(**kw, action_reg=0.0), tmp_path / "noreg")
@@ -192,14 +280,35 @@ def test_guided_learning_threshold_real_sim(tmp_path, algo):
     ray-gap expert's labels, ``bc_weight``) each algorithm's actor must reach >= 50 % eval
     success on 6 held-out worlds within 300 updates. Measured at 300 updates: mardpg 0.92,
     rdpg 0.92; the same run without guidance (bc_weight 0): 0.0."""
-    cfg = TrainConfig(algo=algo, sharing="full" if algo == "rdpg" else "lower", scene="pillars",
-                      uavs=2, density=0.1, density_scale="volume", max_steps=200, n_envs=4, n_workers=0,
-                      total_steps=10**6, learning_starts=800, batch_size=16, window=20,
-                      burn_in=5, actor_hidden=32, critic_hidden=32, update_every=100,
-                      updates_per_round=10, eval_every=150, eval_episodes=6,
-                      checkpoint_every=10**6, log_every=50, wall_minutes=0,
-                      buffer_capacity=20_000, bc_weight=10.0, bc_weight_end=10.0,
-                      lr_actor=3e-3)  # fmt: skip
+    cfg = TrainConfig(
+        algo=algo,
+        sharing="full" if algo == "rdpg" else "lower",
+        scene="pillars",
+        uavs=2,
+        density=0.1,
+        density_scale="volume",
+        max_steps=200,
+        n_envs=4,
+        n_workers=0,
+        total_steps=10**6,
+        learning_starts=800,
+        batch_size=16,
+        window=20,
+        burn_in=5,
+        actor_hidden=32,
+        critic_hidden=32,
+        update_every=100,
+        updates_per_round=10,
+        eval_every=150,
+        eval_episodes=6,
+        checkpoint_every=10**6,
+        log_every=50,
+        wall_minutes=0,
+        buffer_capacity=20_000,
+        bc_weight=10.0,
+        bc_weight_end=10.0,
+        lr_actor=3e-3,
+    )
     cfg.total_steps = cfg.learning_starts + 30 * cfg.update_every  # 300 updates
     torch.set_num_threads(1)
     res, _, _ = _train(cfg, tmp_path / algo)

@@ -1,4 +1,5 @@
-"""Unit tests of mardpg_train on synthetic data: replay shapes/masks, hidden state, critics, determinism."""
+"""Unit tests of mardpg_train on synthetic data: replay shapes/masks, hidden state, critics,
+determinism."""
 
 from __future__ import annotations
 
@@ -25,13 +26,31 @@ def _episode(rng, length, n, hs, active_until=None):
     h = rng.normal(size=(length, n, hs)).astype(np.float32) if hs else None
     c = rng.normal(size=(length, n, hs)).astype(np.float32) if hs else None
     act = rng.uniform(-1, 1, (length, n, 2)).astype(np.float32) * active[..., None]
-    return Episode(rng.random((length + 1, n, OBS), dtype=np.float32), act,
-                   rng.normal(size=(length, n)).astype(np.float32) * active, term, active, h, c)  # fmt: skip
+    return Episode(
+        rng.random((length + 1, n, OBS), dtype=np.float32),
+        act,
+        rng.normal(size=(length, n)).astype(np.float32) * active,
+        term,
+        active,
+        h,
+        c,
+    )
 
 
 def _cfg(algo="mardpg", **kw):
-    base = dict(algo=algo, uavs=3, density_scale="volume", sharing="full" if algo == "rdpg" else "lower", actor_hidden=16,
-                critic_hidden=16, batch_size=8, window=6, burn_in=3, max_steps=30, buffer_capacity=300)  # fmt: skip
+    base = dict(
+        algo=algo,
+        uavs=3,
+        density_scale="volume",
+        sharing="full" if algo == "rdpg" else "lower",
+        actor_hidden=16,
+        critic_hidden=16,
+        batch_size=8,
+        window=6,
+        burn_in=3,
+        max_steps=30,
+        buffer_capacity=300,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -220,8 +239,20 @@ def test_bad_configs():
 def test_learning_threshold_bandit(algo):
     """Fast learning test: on a contextual bandit (reward -(a - f(obs))^2, terminal every step)
     the actor must get within half the error of the zero policy on a small update budget."""
-    cfg = _cfg(algo, uavs=2, actor_hidden=16, critic_hidden=32, batch_size=16, window=4, burn_in=1,
-               max_steps=20, buffer_capacity=4000, tau=0.05, lr_actor=3e-3, lr_critic=3e-3)  # fmt: skip
+    cfg = _cfg(
+        algo,
+        uavs=2,
+        actor_hidden=16,
+        critic_hidden=32,
+        batch_size=16,
+        window=4,
+        burn_in=1,
+        max_steps=20,
+        buffer_capacity=4000,
+        tau=0.05,
+        lr_actor=3e-3,
+        lr_critic=3e-3,
+    )
     torch.set_num_threads(1)
     learner = Learner(cfg)
     rng = np.random.default_rng(0)
@@ -236,8 +267,17 @@ def test_learning_threshold_bandit(algo):
         act = rng.uniform(-1, 1, (20, 2, 2)).astype(np.float32)
         rew = -((act - target(obs[:20])) ** 2).sum(-1)
         h = np.zeros((20, 2, hs), np.float32) if hs else None
-        rp.add(Episode(obs, act, rew.astype(np.float32), np.ones((20, 2), bool),
-                       np.ones((20, 2), bool), h, h))  # fmt: skip
+        rp.add(
+            Episode(
+                obs,
+                act,
+                rew.astype(np.float32),
+                np.ones((20, 2), bool),
+                np.ones((20, 2), bool),
+                h,
+                h,
+            )
+        )
     for _ in range(1000):
         learner.update(rp.sample(16, 4, 1, learner.rng))
     obs = rng.uniform(-1, 1, (64, 1, 2, OBS)).astype(np.float32)
@@ -340,8 +380,15 @@ def test_retired_options_load_at_their_old_default_and_are_refused_otherwise():
     for name, value in (("expert", "oracle"), ("actor_base", "gap"), ("bc_q_filter", True)):
         with pytest.raises(ValueError, match=f"sets {name}=.*retired"):
             TrainConfig.from_dict(dict(old, **{name: value}))
-    meta = {"spec_json": DEFAULT_SPEC.to_json(), "n_agents": 2, "sharing": "lower",
-            "hidden_size": 8, "recurrent": True, "conv_channels": 2, "enc_dim": 2}  # fmt: skip
+    meta = {
+        "spec_json": DEFAULT_SPEC.to_json(),
+        "n_agents": 2,
+        "sharing": "lower",
+        "hidden_size": 8,
+        "recurrent": True,
+        "conv_channels": 2,
+        "enc_dim": 2,
+    }
     assert build_group(dict(meta, actor_base="none")).k == 2
     with pytest.raises(ValueError, match="checkpoint sets actor_base='gap'"):
         build_group(dict(meta, actor_base="gap"))

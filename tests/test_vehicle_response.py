@@ -1,4 +1,5 @@
-"""The vehicle response model: step responses against its parameters, presets, the mock's use of it."""
+"""The vehicle response model: step responses against its parameters, presets, the mock's use of
+it."""
 
 from __future__ import annotations
 
@@ -36,7 +37,9 @@ def fly(resp, vel_sp, seconds, dt=0.01, vel0=(0.0, 0.0, 0.0), yaw0=0.0, yaw_sp=m
     yaw, rate = np.array([yaw0]), np.zeros(1)
     out = []
     for k in range(int(round(seconds / dt))):
-        vel, yaw, rate, acc = response_step(p, vel, yaw, rate, np.array([vel_sp], float), np.array([yaw_sp]), dt)
+        vel, yaw, rate, acc = response_step(
+            p, vel, yaw, rate, np.array([vel_sp], float), np.array([yaw_sp]), dt
+        )
         out.append(((k + 1) * dt, vel[0].copy(), float(yaw[0]), float(rate[0]), acc[0].copy()))
     return out
 
@@ -103,7 +106,9 @@ def test_yaw_rate_is_capped_and_yaw_lags():
     assert np.diff(np.concatenate([[0.0], r_])).max() <= ac.yaw_acc_max_rad_s2 * 0.01 + 1e-9
     assert np.abs(r_).max() <= ac.yaw_rate_max_rad_s + 1e-9
     # the short way round: +170° -> -170° turns 20°, not 340°
-    tr = fly(first_order(0.0), (0, 0, 0), 0.01, yaw0=math.radians(170.0), yaw_sp=math.radians(-170.0))
+    tr = fly(
+        first_order(0.0), (0, 0, 0), 0.01, yaw0=math.radians(170.0), yaw_sp=math.radians(-170.0)
+    )
     assert tr[-1][2] == pytest.approx(math.radians(-170.0))
 
 
@@ -118,8 +123,9 @@ def test_ideal_is_the_original_first_order_motion_bit_for_bit():
             a = 1.0 - math.exp(-dt / tau) if tau > 0 else 1.0
             old_vel = vel + a * (v_t - vel)
             old_yaw = float(wrap_angle(yaw + a * float(wrap_angle(yaw_t - yaw))))
-            nv, ny, _, _ = response_step(p, vel[None], np.array([yaw]), np.zeros(1), v_t[None],
-                                         np.array([yaw_t]), dt)  # fmt: skip
+            nv, ny, _, _ = response_step(
+                p, vel[None], np.array([yaw]), np.zeros(1), v_t[None], np.array([yaw_t]), dt
+            )
             assert np.array_equal(nv[0], old_vel) and float(ny[0]) == old_yaw
             vel, yaw = nv[0], float(ny[0])
     assert PRESETS["ideal"].is_ideal and not PRESETS["px4"].is_ideal
@@ -133,8 +139,15 @@ def test_vectorised_over_vehicles_equals_one_by_one():
     rate = rng.normal(size=4)
     allv = response_step(ResponseParams(rs), vel, yaw, rate, sp, ysp, 0.02)
     for i, r in enumerate(rs):
-        one = response_step(ResponseParams(r), vel[i : i + 1], yaw[i : i + 1], rate[i : i + 1],
-                            sp[i : i + 1], ysp[i : i + 1], 0.02)  # fmt: skip
+        one = response_step(
+            ResponseParams(r),
+            vel[i : i + 1],
+            yaw[i : i + 1],
+            rate[i : i + 1],
+            sp[i : i + 1],
+            ysp[i : i + 1],
+            0.02,
+        )
         for a, b in zip(allv, one, strict=True):
             np.testing.assert_allclose(a[i], b[0], rtol=0, atol=1e-15)
 
@@ -143,9 +156,15 @@ def test_tilt_follows_acceleration_and_climb_follows_velocity():
     p = ResponseParams(PRESETS["px4"])
     a30 = G_M_S2 * math.tan(math.radians(30.0))
     roll, pitch = tilt_rad(np.array([[a30, 0.0, 0.0]]), np.array([0.0]), p)  # forward, facing north
-    assert pitch[0] == pytest.approx(-math.radians(30.0)) and roll[0] == pytest.approx(0.0, abs=1e-12)
-    roll, pitch = tilt_rad(np.array([[a30, 0.0, 0.0]]), np.array([-math.pi / 2]), p)  # facing west: north is right
-    assert roll[0] == pytest.approx(math.radians(30.0)) and pitch[0] == pytest.approx(0.0, abs=1e-12)
+    assert pitch[0] == pytest.approx(-math.radians(30.0)) and roll[0] == pytest.approx(
+        0.0, abs=1e-12
+    )
+    roll, pitch = tilt_rad(
+        np.array([[a30, 0.0, 0.0]]), np.array([-math.pi / 2]), p
+    )  # facing west: north is right
+    assert roll[0] == pytest.approx(math.radians(30.0)) and pitch[0] == pytest.approx(
+        0.0, abs=1e-12
+    )
     roll, pitch = tilt_rad(np.array([[100.0, 0.0, 0.0]]), np.array([0.0]), p)
     assert pitch[0] == pytest.approx(-math.radians(45.0))  # MPC_TILTMAX_AIR
     c = climb_rad(np.array([[3.0, 0.0, -3.0], [0.0, 0.0, 0.0]]))
@@ -157,7 +176,9 @@ def test_presets_come_from_named_parameter_defaults():
     assert px4.vel_tau_s == pytest.approx(1 / PX4_PARAMS["MPC_XY_VEL_P_ACC"][0])
     assert px4.yaw_rate_max_rad_s == pytest.approx(math.radians(PX4_PARAMS["MC_YAWRATE_MAX"][0]))
     assert px4.yaw_tau_s == pytest.approx(1 / PX4_PARAMS["MC_YAW_P"][0])
-    assert ac.yaw_rate_max_rad_s == pytest.approx(math.radians(ARDUCOPTER_PARAMS["ATC_SLEW_YAW"][0] / 100))
+    assert ac.yaw_rate_max_rad_s == pytest.approx(
+        math.radians(ARDUCOPTER_PARAMS["ATC_SLEW_YAW"][0] / 100)
+    )
     assert ac.vel_down_max_m_s == pytest.approx(ARDUCOPTER_PARAMS["WPNAV_SPEED_DN"][0] / 100)
 
 
@@ -194,14 +215,19 @@ def test_mock_reports_the_vehicles_yaw_and_tilt_not_the_command():
 
     t = [0.0]
     wire = Wire()
-    veh = MockVehicle(mavlink.MAVLink(wire, srcSystem=1, srcComponent=1), clock=lambda: t[0],
-                      response="lag03", start_ned=(0.0, 0.0, -5.0))  # fmt: skip
+    veh = MockVehicle(
+        mavlink.MAVLink(wire, srcSystem=1, srcComponent=1),
+        clock=lambda: t[0],
+        response="lag03",
+        start_ned=(0.0, 0.0, -5.0),
+    )
     veh.home_ned = np.zeros(3)
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 
     def sp(yaw):
-        m = gcs.set_position_target_local_ned_encode(0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0,
-                                                     0.0, 5.0, 0.0, 0, 0, 0, yaw, 0)  # fmt: skip
+        m = gcs.set_position_target_local_ned_encode(
+            0, 1, 1, 1, mio.TYPE_MASK_VEL_YAW, 0, 0, 0, 0.0, 5.0, 0.0, 0, 0, 0, yaw, 0
+        )
         m.pack(gcs)
         return m
 
@@ -215,7 +241,9 @@ def test_mock_reports_the_vehicles_yaw_and_tilt_not_the_command():
     assert att.yaw == pytest.approx(veh.yaw_rad, abs=1e-6)
     assert 0.0 < att.yaw <= math.radians(20.0) + 1e-6  # 200 °/s × 0.1 s, far from the 90° commanded
     assert att.yawspeed == pytest.approx(math.radians(200.0), rel=1e-3)
-    assert abs(att.roll) > math.radians(5.0) or abs(att.pitch) > math.radians(5.0)  # tilting to accelerate
+    assert abs(att.roll) > math.radians(5.0) or abs(att.pitch) > math.radians(
+        5.0
+    )  # tilting to accelerate
     assert 0.5 < veh.vel_ned[1] < 2.0  # 0.3 s lag: about 28 % of 5 m/s after 0.1 s
     ideal = MockVehicle(mavlink.MAVLink(Wire(), srcSystem=1, srcComponent=1), clock=lambda: 0.0)
     assert ideal.response.is_ideal and ideal.response.vel_tau_s == 0.05
@@ -331,14 +359,28 @@ def test_hil_lockstep_with_a_slow_vehicle_flies_its_response(tmp_path):
     from hil.launcher import HilConfig, run_hil
 
     model = str(export_goal_seeker(tmp_path / "gs.onnx"))
-    w = dict(obstacles=(), starts=((20.0, 20.0, 30.0),), goals=((20.0, 45.0, 30.0),), scene="custom")
+    w = dict(
+        obstacles=(), starts=((20.0, 20.0, 30.0),), goals=((20.0, 45.0, 30.0),), scene="custom"
+    )
     steps = {}
     for k, resp in enumerate(("ideal", "px4")):
-        rep = run_hil(HilConfig(model=model, uavs=1, density=0.0, base_port=_hil_port(k), response=resp,
-                                log_dir=str(tmp_path / resp), max_steps=200, **w))  # fmt: skip
+        rep = run_hil(
+            HilConfig(
+                model=model,
+                uavs=1,
+                density=0.0,
+                base_port=_hil_port(k),
+                response=resp,
+                log_dir=str(tmp_path / resp),
+                max_steps=200,
+                **w,
+            )
+        )
         assert rep["overall"]["success_rate"] == 1.0 and rep["meta"]["response"] == resp
         steps[resp] = int(rep["_records"][0].steps[0])
-    assert steps["ideal"] == math.ceil((25.0 - 2.0) / 0.5)  # v·dt = 0.5 m per step to the 2 m radius
+    assert steps["ideal"] == math.ceil(
+        (25.0 - 2.0) / 0.5
+    )  # v·dt = 0.5 m per step to the 2 m radius
     assert steps["px4"] > steps["ideal"]
 
 
@@ -351,14 +393,36 @@ def test_bench_wall_counts_touches_from_the_flights(tmp_path):
 
     root = Path(__file__).resolve().parent.parent
     out = tmp_path / "wall.json"
-    r = subprocess.run([sys.executable, "-m", "mardpg_nav.cli", "bench", "wall", "--flights", "2",
-                        "--base-port", str(_hil_port(10)), "--log-dir", str(tmp_path / "logs"),
-                        "--json", str(out)], cwd=root, capture_output=True, text=True, timeout=600)  # fmt: skip
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mardpg_nav.cli",
+            "bench",
+            "wall",
+            "--flights",
+            "2",
+            "--base-port",
+            str(_hil_port(10)),
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--json",
+            str(out),
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     rep = json.loads(out.read_text())
-    assert len(rep["flights"]) == 2 and rep["touched"] == sum(f["touched_wall"] for f in rep["flights"])
+    assert len(rep["flights"]) == 2 and rep["touched"] == sum(
+        f["touched_wall"] for f in rep["flights"]
+    )
     for f in rep["flights"]:
-        assert f["touched_wall"] == (f["outcome"] == "collided" and f["min_wall_clearance_m"] < 0.05)
+        assert f["touched_wall"] == (
+            f["outcome"] == "collided" and f["min_wall_clearance_m"] < 0.05
+        )
         assert f["max_heading_minus_yaw_deg"] is not None
     assert f"wall touched in {rep['touched']}/2 flights" in r.stdout
 
@@ -396,10 +460,26 @@ def test_trainer_fine_tunes_from_the_shipped_actors(tmp_path):
     from mardpg_train.trainer import Trainer
 
     shipped = Path(__file__).resolve().parent.parent / "onnx_models" / "mardpg"
-    kw = dict(uavs=5, density=0.0, max_steps=30, n_envs=1, n_workers=0, total_steps=60, learning_starts=60,
-              batch_size=4, window=6, burn_in=2, eval_every=0, wall_minutes=0, buffer_capacity=600,
-              response="random", init_actors=str(shipped))  # fmt: skip
-    with Trainer(TrainConfig(**kw).validate(), str(tmp_path / "run"), progress=False, tensorboard=False) as tr:
+    kw = dict(
+        uavs=5,
+        density=0.0,
+        max_steps=30,
+        n_envs=1,
+        n_workers=0,
+        total_steps=60,
+        learning_starts=60,
+        batch_size=4,
+        window=6,
+        burn_in=2,
+        eval_every=0,
+        wall_minutes=0,
+        buffer_capacity=600,
+        response="random",
+        init_actors=str(shipped),
+    )
+    with Trainer(
+        TrainConfig(**kw).validate(), str(tmp_path / "run"), progress=False, tensorboard=False
+    ) as tr:
         want = torch.load(shipped / "actors.pt", map_location="cpu", weights_only=False)["actors"]
         for k, v in tr.learner.actors.state_dict().items():
             assert torch.equal(v, want[k]), k
@@ -408,5 +488,9 @@ def test_trainer_fine_tunes_from_the_shipped_actors(tmp_path):
         tr.train()  # collects with the randomised vehicle
         assert tr.env_steps >= 60
     with pytest.raises(ValueError, match="do not fit this run: hidden_size 64"):
-        Trainer(TrainConfig(**dict(kw, actor_hidden=32)).validate(), str(tmp_path / "run2"),
-                progress=False, tensorboard=False)  # fmt: skip
+        Trainer(
+            TrainConfig(**dict(kw, actor_hidden=32)).validate(),
+            str(tmp_path / "run2"),
+            progress=False,
+            tensorboard=False,
+        )

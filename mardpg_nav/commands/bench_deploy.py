@@ -1,4 +1,5 @@
-"""``mardpg bench deploy``: sensor frame in -> setpoint out with N runtimes and N mock autopilots on loopback.
+"""``mardpg bench deploy``: sensor frame in -> setpoint out with N runtimes and N mock autopilots on
+loopback.
 
 Each runtime (a ``mardpg fly`` process) times, every control period, from its
 deadline wake-up through draining the link (the latest sensor frame in), the
@@ -18,8 +19,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         "--rate", type=float, default=20.0, help="control rate and sensor stream rate, Hz"
     )
     p.add_argument("--seconds", type=float, default=10.0, help="measured flight time in POLICY, s")
-    p.add_argument("--model", default=None,
-                   help="ONNX actor; default: export an untrained MARDPG actor (needs torch)")  # fmt: skip
+    p.add_argument(
+        "--model",
+        default=None,
+        help="ONNX actor; default: export an untrained MARDPG actor (needs torch)",
+    )
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
 
 
@@ -48,8 +52,16 @@ def run(args: argparse.Namespace) -> int:
         from mardpg_train.networks import Actor
 
         a = Actor()
-        model = export_actor(a, tmp / "actor.onnx", algo="mardpg", agent_index=0, sharing="all",
-                             train_config={"untrained": True}, metrics=None, spec=a.spec)  # fmt: skip
+        model = export_actor(
+            a,
+            tmp / "actor.onnx",
+            algo="mardpg",
+            agent_index=0,
+            sharing="all",
+            train_config={"untrained": True},
+            metrics=None,
+            spec=a.spec,
+        )
     else:
         model = Path(args.model)
 
@@ -66,12 +78,39 @@ def run(args: argparse.Namespace) -> int:
             m = MockThread(f"udpout:127.0.0.1:{port}", sysid=1, stream_hz=args.rate).start()
             mocks.append(m)
             # an untrained policy may fly anywhere; the mock's free space keeps it valid
-            procs.append(subprocess.Popen(
-                [sys.executable, "-m", "mardpg_nav.cli", "fly", "--connect", f"udpin:127.0.0.1:{port}",
-                 "--model", str(model), "--goal", "5000,0,-3", "--start-alt", "3", "--climb-speed", "3",
-                 "--rate", str(args.rate), "--log-dir", str(tmp), "--log-name", f"uav_{i}",
-                 "--duration", str(args.seconds + 25), "--log-level", "WARNING"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "mardpg_nav.cli",
+                        "fly",
+                        "--connect",
+                        f"udpin:127.0.0.1:{port}",
+                        "--model",
+                        str(model),
+                        "--goal",
+                        "5000,0,-3",
+                        "--start-alt",
+                        "3",
+                        "--climb-speed",
+                        "3",
+                        "--rate",
+                        str(args.rate),
+                        "--log-dir",
+                        str(tmp),
+                        "--log-name",
+                        f"uav_{i}",
+                        "--duration",
+                        str(args.seconds + 25),
+                        "--log-level",
+                        "WARNING",
+                    ],
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                    env=env,
+                )
+            )
         t_end = time.monotonic() + 30
         while time.monotonic() < t_end and not all(
             len(m.setpoints) > 3 and np.linalg.norm(m.setpoints[-1][2]) > 4.9 for m in mocks
@@ -108,25 +147,46 @@ def run(args: argparse.Namespace) -> int:
     a = np.asarray(lat)
     period_ms = 1000.0 / args.rate
     res = {
-        "n_pairs": args.n, "rate_hz": args.rate, "seconds": args.seconds, "flying": flying,
+        "n_pairs": args.n,
+        "rate_hz": args.rate,
+        "seconds": args.seconds,
+        "flying": flying,
         "decisions": int(a.size),
-        "latency_us": {"p50": round(float(np.percentile(a, 50)), 1), "p99": round(float(np.percentile(a, 99)), 1),
-                       "max": round(float(a.max()), 1)},
+        "latency_us": {
+            "p50": round(float(np.percentile(a, 50)), 1),
+            "p99": round(float(np.percentile(a, 99)), 1),
+            "max": round(float(a.max()), 1),
+        },
         "missed_control_periods": int(missed),
         "max_setpoint_gap_ms": round(max(gaps) * 1000, 1) if gaps else None,
-        "period_ms": period_ms, "cpu_count": os.cpu_count(), "logs": str(tmp),
+        "period_ms": period_ms,
+        "cpu_count": os.cpu_count(),
+        "logs": str(tmp),
         # what one runtime needs from its autopilot on a serial link (8N1: baud / 10 bytes/s)
         "serial_need_B_s": round(mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate)),
-        "serial_need_signed_B_s": round(mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate, signed=True)),
-    }  # fmt: skip
-    print(f"{args.n} runtimes + {args.n} mock autopilots at {args.rate:.0f} Hz on loopback, "
-          f"{flying} flying, {a.size} decisions")  # fmt: skip
-    print(f"  sensor frame in -> setpoint out: p50 {res['latency_us']['p50'] / 1000:.3f} ms, "
-          f"p99 {res['latency_us']['p99'] / 1000:.3f} ms, max {res['latency_us']['max'] / 1000:.3f} ms")  # fmt: skip
-    print(f"  missed control periods: {missed}; largest setpoint gap at a mock: {res['max_setpoint_gap_ms']} ms "
-          f"(period {period_ms:.0f} ms)")  # fmt: skip
-    print(f"  serial link per UAV: {res['serial_need_B_s']} B/s from the autopilot "
-          f"({res['serial_need_signed_B_s']} signed), i.e. at least {10 * res['serial_need_B_s']} baud")  # fmt: skip
+        "serial_need_signed_B_s": round(
+            mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate, signed=True)
+        ),
+    }
+    print(
+        f"{args.n} runtimes + {args.n} mock autopilots at {args.rate:.0f} Hz on loopback, "
+        f"{flying} flying, {a.size} decisions"
+    )
+    print(
+        f"  sensor frame in -> setpoint out: p50 {res['latency_us']['p50'] / 1000:.3f} ms, "
+        f"p99 {res['latency_us']['p99'] / 1000:.3f} ms, max "
+        f"{res['latency_us']['max'] / 1000:.3f} ms"
+    )
+    print(
+        f"  missed control periods: {missed}; largest setpoint gap at a mock: "
+        f"{res['max_setpoint_gap_ms']} ms "
+        f"(period {period_ms:.0f} ms)"
+    )
+    print(
+        f"  serial link per UAV: {res['serial_need_B_s']} B/s from the autopilot "
+        f"({res['serial_need_signed_B_s']} signed), i.e. at least "
+        f"{10 * res['serial_need_B_s']} baud"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
         print(f"wrote {args.json}")

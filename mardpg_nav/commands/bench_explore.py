@@ -14,7 +14,9 @@ import sys
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default="", help="actors of this run / .pt (default: the initial actor)")
+    parser.add_argument(
+        "--checkpoint", default="", help="actors of this run / .pt (default: the initial actor)"
+    )
     parser.add_argument("--sigmas", default="0,0.1,0.2,0.3", help="comma-separated noise scales")
     parser.add_argument("--types", default="gaussian,ar1", help="comma-separated noise types")
     parser.add_argument("--uavs", type=int, default=5, help="UAVs per world")
@@ -43,15 +45,24 @@ def run(args: argparse.Namespace) -> int:
 
         actors, meta = load_actors(args.checkpoint)
         tc = meta.get("train_config", {})
-        base = TrainConfig(uavs=args.uavs, scene=args.scene, density=args.density,
-                           sharing=tc.get("sharing", "lower"), algo=tc.get("algo", "mardpg"),
-                           actor_hidden=tc.get("actor_hidden", 64))  # fmt: skip
-        state = {f"actors.{j}.{k}": v for j, a in enumerate(actors) for k, v in a.state_dict().items()}
+        base = TrainConfig(
+            uavs=args.uavs,
+            scene=args.scene,
+            density=args.density,
+            sharing=tc.get("sharing", "lower"),
+            algo=tc.get("algo", "mardpg"),
+            actor_hidden=tc.get("actor_hidden", 64),
+        )
+        state = {
+            f"actors.{j}.{k}": v for j, a in enumerate(actors) for k, v in a.state_dict().items()
+        }
     out = []
     for t in types:
         for s in sigmas:
             cfg = TrainConfig(**{**base.to_dict(), "noise_type": t}).validate()
-            core = CollectorCore(cfg.to_dict(), cfg.sim_config(), list(range(cfg.n_envs)), cfg.n_envs, 0)
+            core = CollectorCore(
+                cfg.to_dict(), cfg.sim_config(), list(range(cfg.n_envs)), cfg.n_envs, 0
+            )
             outcomes, lengths = [], []
             try:
                 first = True
@@ -64,16 +75,35 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 core.close()
             o = np.concatenate(outcomes)
-            row = {"noise_type": t, "sigma": s, "episodes": len(lengths), "uav_flights": int(o.size),
-                   "collided": round(float(np.mean(o == 2)), 3), "arrived": round(float(np.mean(o == 1)), 3),
-                   "trapped": round(float(np.mean(o == 3)), 3), "mean_length": round(float(np.mean(lengths)), 1)}  # fmt: skip
+            row = {
+                "noise_type": t,
+                "sigma": s,
+                "episodes": len(lengths),
+                "uav_flights": int(o.size),
+                "collided": round(float(np.mean(o == 2)), 3),
+                "arrived": round(float(np.mean(o == 1)), 3),
+                "trapped": round(float(np.mean(o == 3)), 3),
+                "mean_length": round(float(np.mean(lengths)), 1),
+            }
             out.append(row)
-            print(f"{t:8s} sigma {s:4.2f}: {row['episodes']} episodes, {row['uav_flights']} flights: "
-                  f"collided {row['collided']:.1%}, arrived {row['arrived']:.1%}, "
-                  f"trapped {row['trapped']:.1%}, mean length {row['mean_length']}", flush=True)  # fmt: skip
+            print(
+                f"{t:8s} sigma {s:4.2f}: {row['episodes']} episodes, {row['uav_flights']} flights: "
+                f"collided {row['collided']:.1%}, arrived {row['arrived']:.1%}, "
+                f"trapped {row['trapped']:.1%}, mean length {row['mean_length']}",
+                flush=True,
+            )
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"checkpoint": args.checkpoint or None, "scene": args.scene,
-                       "density": args.density, "uavs": args.uavs, "rows": out}, fh, indent=2)  # fmt: skip
+            json.dump(
+                {
+                    "checkpoint": args.checkpoint or None,
+                    "scene": args.scene,
+                    "density": args.density,
+                    "uavs": args.uavs,
+                    "rows": out,
+                },
+                fh,
+                indent=2,
+            )
         print(f"wrote {args.json}", file=sys.stderr)
     return 0

@@ -6,8 +6,11 @@ import argparse
 
 
 def configure(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default=None,
-                   help="exported actor (.onnx); default: export a freshly initialised MARDPG actor")  # fmt: skip
+    p.add_argument(
+        "--model",
+        default=None,
+        help="exported actor (.onnx); default: export a freshly initialised MARDPG actor",
+    )
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.add_argument("--n", type=int, default=5000, help="timed decisions per backend")
     p.add_argument("--warmup", type=int, default=200, help="untimed decisions first")
@@ -40,9 +43,16 @@ def run(args: argparse.Namespace) -> int:
     if args.model is None:
         tmp = tempfile.TemporaryDirectory()
         actor = Actor()
-        model = export_actor(actor, Path(tmp.name) / "actor.onnx", algo="mardpg", agent_index=0,
-                             sharing="all", train_config={"untrained": True}, metrics=None,
-                             spec=actor.spec)  # fmt: skip
+        model = export_actor(
+            actor,
+            Path(tmp.name) / "actor.onnx",
+            algo="mardpg",
+            agent_index=0,
+            sharing="all",
+            train_config={"untrained": True},
+            metrics=None,
+            spec=actor.spec,
+        )
     else:
         model = Path(args.model)
     pol = OnnxPolicy(model)
@@ -87,10 +97,15 @@ def run(args: argparse.Namespace) -> int:
         "torch_us": _stats(torch_t[w:]),
         "threads": 1,
     }
-    print(f"one UAV decision, {args.n} runs, 1 thread ({'LSTM' if pol.recurrent else 'MLP'} "
-          f"hidden {pol.hidden_size})")  # fmt: skip
-    for k, lab in (("onnxruntime_us", "onnxruntime session.run"), ("onnx_policy_step_us", "OnnxPolicy.step"),
-                   ("torch_us", "torch eager")):  # fmt: skip
+    print(
+        f"one UAV decision, {args.n} runs, 1 thread ({'LSTM' if pol.recurrent else 'MLP'} "
+        f"hidden {pol.hidden_size})"
+    )
+    for k, lab in (
+        ("onnxruntime_us", "onnxruntime session.run"),
+        ("onnx_policy_step_us", "OnnxPolicy.step"),
+        ("torch_us", "torch eager"),
+    ):
         print(f"  {lab:<24} median {res[k]['median']:8.1f} us   p99 {res[k]['p99']:8.1f} us")
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))

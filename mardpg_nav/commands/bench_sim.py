@@ -17,8 +17,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--uavs", default="1,5,10,20,50", help="comma-separated UAV counts")
     p.add_argument("--densities", default="0.1,0.3,0.5", help="comma-separated obstacle densities")
-    p.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                   help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
+    p.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
+        "volume fraction",
+    )
     p.add_argument("--steps", type=int, default=300, help="timed steps per condition")
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.add_argument("--json", default=None, help="write the results JSON here")
@@ -31,7 +36,12 @@ def configure(p: argparse.ArgumentParser) -> None:
 
 
 def _bench_one(
-    scene: str, n: int, density: float, steps: int, seed: int, clock=time.perf_counter,
+    scene: str,
+    n: int,
+    density: float,
+    steps: int,
+    seed: int,
+    clock=time.perf_counter,
     scale: str = "paper",
 ) -> dict:
     import numpy as np
@@ -111,22 +121,34 @@ def run(args: argparse.Namespace) -> int:
     for d in dens:
         check_density(d, args.density_scale, "--densities")
     results = []
-    print(f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
-          f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s}")  # fmt: skip
+    print(
+        f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
+        f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s}"
+    )
     for sc in scenes:
         for d in dens:
             for n in uavs:
                 r = _bench_one(sc, n, d, args.steps, args.seed, clock, args.density_scale)
                 results.append(r)
-                print(f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
-                      f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "
-                      f"{r['env_over_bare_ray_ratio']:8.2f} {r['cast_rays_us']:8.0f} "
-                      f"{r['rays_per_s']:9.0f}", flush=True)  # fmt: skip
+                print(
+                    f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
+                    f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "
+                    f"{r['env_over_bare_ray_ratio']:8.2f} {r['cast_rays_us']:8.0f} "
+                    f"{r['rays_per_s']:9.0f}",
+                    flush=True,
+                )
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(
-                {"results": results, "threads": 1, "clock": args.clock, "note": "one core, numThreads=1"}, f, indent=2
+                {
+                    "results": results,
+                    "threads": 1,
+                    "clock": args.clock,
+                    "note": "one core, numThreads=1",
+                },
+                f,
+                indent=2,
             )
         print(f"wrote {args.json}")
     return 0

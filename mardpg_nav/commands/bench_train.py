@@ -1,4 +1,5 @@
-"""``mardpg bench train``: learner updates/s per algorithm and collector agent-steps/s while learning.
+"""``mardpg bench train``: learner updates/s per algorithm and collector agent-steps/s while
+learning.
 
 Learner figures use synthetic episodes (the update cost does not depend on the data) at
 two sizes: the paper's (batch 128 x 80 steps + 20 burn-in) and this build's defaults.
@@ -23,8 +24,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--density", type=float, default=0.2, help="obstacle density of the collection figure"
     )
-    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
+    parser.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
+        "volume fraction",
+    )
     parser.add_argument("--skip-paper-size", action="store_true", help="only the default sizes")
 
 
@@ -34,16 +40,29 @@ def _synthetic_replay(cfg, spec, rng):
     from mardpg_train.replay import Episode, EpisodeReplay
 
     hs = cfg.actor_hidden if cfg.recurrent else 0
-    rp = EpisodeReplay(min(cfg.buffer_capacity, 40 * cfg.max_steps), cfg.max_steps, cfg.uavs,
-                       spec.obs_dim, spec.act_dim, hs)  # fmt: skip
+    rp = EpisodeReplay(
+        min(cfg.buffer_capacity, 40 * cfg.max_steps),
+        cfg.max_steps,
+        cfg.uavs,
+        spec.obs_dim,
+        spec.act_dim,
+        hs,
+    )
     n = cfg.uavs
     for _ in range(rp.n_slots):
         ln = int(rng.integers(cfg.max_steps // 4, cfg.max_steps + 1))
         hh = np.zeros((ln, n, hs), np.float32) if hs else None
-        rp.add(Episode(rng.random((ln + 1, n, spec.obs_dim), dtype=np.float32),
-                       rng.uniform(-1, 1, (ln, n, 2)).astype(np.float32),
-                       rng.normal(size=(ln, n)).astype(np.float32), np.zeros((ln, n), bool),
-                       np.ones((ln, n), bool), hh, hh))  # fmt: skip
+        rp.add(
+            Episode(
+                rng.random((ln + 1, n, spec.obs_dim), dtype=np.float32),
+                rng.uniform(-1, 1, (ln, n, 2)).astype(np.float32),
+                rng.normal(size=(ln, n)).astype(np.float32),
+                np.zeros((ln, n), bool),
+                np.ones((ln, n), bool),
+                hh,
+                hh,
+            )
+        )
     return rp
 
 
@@ -95,16 +114,29 @@ def run(args: argparse.Namespace) -> int:
             rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
             ups = _updates_per_s(learner, rp, cfg, args.seconds)
             key = f"{algo}/{size}"
-            out["learner"][key] = {"updates_per_s": round(ups, 3), "batch": cfg.batch_size,
-                                   "window": cfg.window, "burn_in": cfg.burn_in,
-                                   "agent_steps_per_update": cfg.batch_size * (cfg.window + cfg.burn_in) * args.uavs}  # fmt: skip
-            print(f"learner {key:16s} batch {cfg.batch_size:3d} x {cfg.window}+{cfg.burn_in} steps, "
-                  f"{args.uavs} UAVs: {ups:7.2f} updates/s", flush=True)  # fmt: skip
+            out["learner"][key] = {
+                "updates_per_s": round(ups, 3),
+                "batch": cfg.batch_size,
+                "window": cfg.window,
+                "burn_in": cfg.burn_in,
+                "agent_steps_per_update": cfg.batch_size * (cfg.window + cfg.burn_in) * args.uavs,
+            }
+            print(
+                f"learner {key:16s} batch {cfg.batch_size:3d} x {cfg.window}+{cfg.burn_in} steps, "
+                f"{args.uavs} UAVs: {ups:7.2f} updates/s",
+                flush=True,
+            )
 
     # collection concurrent with learning, as in training (default sizes, first algo)
     algo = algos[0]
-    cfg = TrainConfig(algo=algo, uavs=args.uavs, scene=args.scene, density=args.density,
-                      density_scale=args.density_scale, sharing="full" if algo == "rdpg" else "lower").validate()  # fmt: skip
+    cfg = TrainConfig(
+        algo=algo,
+        uavs=args.uavs,
+        scene=args.scene,
+        density=args.density,
+        density_scale=args.density_scale,
+        sharing="full" if algo == "rdpg" else "lower",
+    ).validate()
     learner = Learner(cfg, DEFAULT_SPEC)
     rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
     col = Collector(cfg, cfg.sim_config())
@@ -126,14 +158,22 @@ def run(args: argparse.Namespace) -> int:
             out["collector"][key] = {
                 "agent_steps_per_s": round((col.env_steps - steps0) * args.uavs / dt, 1),
                 "env_steps_per_s": round((col.env_steps - steps0) / dt, 1),
-                "updates_per_s": round(upd / dt, 3), "n_envs": cfg.n_envs, "n_workers": cfg.n_workers,
-                "algo": algo, "scene": args.scene, "density": args.density,
+                "updates_per_s": round(upd / dt, 3),
+                "n_envs": cfg.n_envs,
+                "n_workers": cfg.n_workers,
+                "algo": algo,
+                "scene": args.scene,
+                "density": args.density,
                 "density_scale": args.density_scale,
-            }  # fmt: skip
+            }
             c = out["collector"][key]
-            print(f"collector {key:15s} {cfg.n_envs} worlds / {cfg.n_workers} worker(s), {args.scene} "
-                  f"{args.density}: {c['agent_steps_per_s']:8.1f} agent-steps/s, "
-                  f"learner {c['updates_per_s']:.2f} updates/s", flush=True)  # fmt: skip
+            print(
+                f"collector {key:15s} {cfg.n_envs} worlds / {cfg.n_workers} worker(s), "
+                f"{args.scene} "
+                f"{args.density}: {c['agent_steps_per_s']:8.1f} agent-steps/s, "
+                f"learner {c['updates_per_s']:.2f} updates/s",
+                flush=True,
+            )
     finally:
         col.close()
     if args.json:

@@ -28,10 +28,17 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--baselines", action="store_true", help="evaluate greedy and ORCA-3D instead of a model"
     )
-    parser.add_argument("--shield", action="store_true",
-                        help="fly the model under memplan's safety shield in every runtime (DEPLOY.md)")  # fmt: skip
-    parser.add_argument("--episodes", type=int, default=None,
-                        help="episodes (default: 2 through HIL, 10 per baseline)")  # fmt: skip
+    parser.add_argument(
+        "--shield",
+        action="store_true",
+        help="fly the model under memplan's safety shield in every runtime (DEPLOY.md)",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes (default: 2 through HIL, 10 per baseline)",
+    )
     parser.add_argument("--uavs", type=int, default=5, help="number of UAVs")
     parser.add_argument(
         "--density",
@@ -39,8 +46,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=0.2,
         help="obstacle density in [0, 0.5] on --density-scale (0.2: the training density)",
     )
-    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
+    parser.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
+        "volume fraction",
+    )
     parser.add_argument(
         "--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings")
     )
@@ -86,14 +98,25 @@ def _fly_model(args, model: Path, out: Path) -> int:
 
     episodes = args.episodes or 2
     shield = bool(getattr(args, "shield", False))
-    print(f"mardpg demo: flying {model}{' under memplan shield' if shield else ''} through HIL "
-          f"(mock autopilots + {args.uavs} `mardpg fly` "
-          f"runtimes over UDP MAVLink), {args.scene}, density {args.density:g}, "
-          f"{episodes} episodes", file=sys.stderr)  # fmt: skip
-    cfg = HilConfig(model=str(model), uavs=args.uavs, scene=args.scene, density=args.density,
-                    density_scale=args.density_scale,
-                    episodes=episodes, seed=args.seed, base_port=args.base_port,
-                    log_dir=str(out / "flight_logs"), shield=shield)  # fmt: skip
+    print(
+        f"mardpg demo: flying {model}{' under memplan shield' if shield else ''} through HIL "
+        f"(mock autopilots + {args.uavs} `mardpg fly` "
+        f"runtimes over UDP MAVLink), {args.scene}, density {args.density:g}, "
+        f"{episodes} episodes",
+        file=sys.stderr,
+    )
+    cfg = HilConfig(
+        model=str(model),
+        uavs=args.uavs,
+        scene=args.scene,
+        density=args.density,
+        density_scale=args.density_scale,
+        episodes=episodes,
+        seed=args.seed,
+        base_port=args.base_port,
+        log_dir=str(out / "flight_logs"),
+        shield=shield,
+    )
     report = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     print(markdown_table(report))
     write_report(report, out / "demo.json")
@@ -113,21 +136,29 @@ def _baselines(args, out: Path) -> int:
     from mardpg_sim.sweeps import markdown_table
 
     episodes = args.episodes or 10
-    cond = Condition(scene=args.scene, density=args.density, uavs=args.uavs,
-                     density_scale=args.density_scale)
+    cond = Condition(
+        scene=args.scene, density=args.density, uavs=args.uavs, density_scale=args.density_scale
+    )
     seeds = eval_seeds(args.seed, episodes)
     policies = {name: functools.partial(make_policy, name) for name in ("greedy", "orca3d")}
-    print(f"mardpg demo: no model at {args.model}; greedy vs ORCA-3D, {args.scene}, density "
-          f"{args.density:g}, {args.uavs} UAVs, {episodes} episodes", file=sys.stderr)  # fmt: skip
+    print(
+        f"mardpg demo: no model at {args.model}; greedy vs ORCA-3D, {args.scene}, density "
+        f"{args.density:g}, {args.uavs} UAVs, {episodes} episodes",
+        file=sys.stderr,
+    )
     report = run_sweep(policies, [cond], seeds, workers=args.workers)
-    report["meta"] = sweep_meta(command="mardpg demo", episodes=episodes, seed=args.seed,
-                                density_scale=args.density_scale)
+    report["meta"] = sweep_meta(
+        command="mardpg demo", episodes=episodes, seed=args.seed, density_scale=args.density_scale
+    )
     print(markdown_table(report))
     (out / "demo.json").write_text(json.dumps(report, indent=2) + "\n")
     rec = evaluate_records(
         policies["orca3d"](), cond.sim_config(), seeds[:1], keep_trajectories=True
     )[0]
-    png = plots.plot_trajectories(rec, out / "demo_trajectories.png",
-                                  f"ORCA-3D: {args.scene}, density {args.density:g}, {args.uavs} UAVs, seed {rec.seed}")  # fmt: skip
+    png = plots.plot_trajectories(
+        rec,
+        out / "demo_trajectories.png",
+        f"ORCA-3D: {args.scene}, density {args.density:g}, {args.uavs} UAVs, seed {rec.seed}",
+    )
     print(f"wrote {png} and {out / 'demo.json'}", file=sys.stderr)
     return 0

@@ -2,7 +2,8 @@
 
 Examples::
 
-    mardpg eval --policy orca3d --scene pillars --density 0.1 --uavs 5 --episodes 250 --json out/orca.json
+    mardpg eval --policy orca3d --scene pillars --density 0.1 --uavs 5 --episodes 250 \\
+        --json out/orca.json
     mardpg eval --policy orca3d --policy greedy --sweep table2 --episodes 50 --json out/table2.json
     mardpg eval --policy onnx_models/mardpg --sweep fig9 --plot out/fig9 --ray local
     mardpg eval --training-curves runs/mardpg-1 --plot out/fig8
@@ -21,41 +22,82 @@ CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
 def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("what to evaluate")
-    g.add_argument("--policy", action="append", metavar="POLICY",
-                   help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d | greedy | gap | memplan "
-                        "(planner on its own remembered ray hits) | oracle (privileged planner on the true map, a reference); "
-                        "repeat (or comma-separate) to compare policies side by side; append +shield to fly "
-                        "one policy under memplan's safety shield (e.g. onnx_models/mardpg+shield, greedy+shield)")  # fmt: skip
-    g.add_argument("--shield", action="store_true",
-                   help="fly the learned policies (models, checkpoints) under memplan's safety shield: "
-                        "a proposal that its remembered hits rate unsafe is replaced by memplan's choice "
-                        "(the simulator twin of `mardpg fly --shield`)")  # fmt: skip
-    g.add_argument("--sweep", choices=("table1", "table2", "table4", "table5", "fig9"),
-                   help="run one of the paper's table shapes instead of a single condition")  # fmt: skip
+    g.add_argument(
+        "--policy",
+        action="append",
+        metavar="POLICY",
+        help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d "
+        "| greedy | gap | memplan "
+        "(planner on its own remembered ray hits) | oracle (privileged planner on the "
+        "true map, a reference); "
+        "repeat (or comma-separate) to compare policies side by side; append +shield to fly "
+        "one policy under memplan's safety shield (e.g. onnx_models/mardpg+shield, greedy+shield)",
+    )
+    g.add_argument(
+        "--shield",
+        action="store_true",
+        help="fly the learned policies (models, checkpoints) under memplan's safety shield: "
+        "a proposal that its remembered hits rate unsafe is replaced by memplan's choice "
+        "(the simulator twin of `mardpg fly --shield`)",
+    )
+    g.add_argument(
+        "--sweep",
+        choices=("table1", "table2", "table4", "table5", "fig9"),
+        help="run one of the paper's table shapes instead of a single condition",
+    )
     c = parser.add_argument_group("single condition (defaults: pillars, 0.2, 5 UAVs, σ 0)")
-    c.add_argument("--scene", choices=("pillars", "cylinders", "forest", "rings", "all"), default=None,
-                   help="world family; 'all' draws a family per episode")  # fmt: skip
-    c.add_argument("--density", type=float, default=None,
-                   help="obstacle density in [0, 0.5] on --density-scale")  # fmt: skip
+    c.add_argument(
+        "--scene",
+        choices=("pillars", "cylinders", "forest", "rings", "all"),
+        default=None,
+        help="world family; 'all' draws a family per episode",
+    )
+    c.add_argument(
+        "--density",
+        type=float,
+        default=None,
+        help="obstacle density in [0, 0.5] on --density-scale",
+    )
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
-    c.add_argument("--range-sigma", "--noise", dest="noise", type=float, default=None,
-                   help="rangefinder noise σ, m (the name `mardpg fly` and `mardpg train` use too)")  # fmt: skip
-    c.add_argument("--response", default="none",
-                   choices=("none", "random", "ideal", "px4", "arducopter", "lag03"),
-                   help="simulated vehicle response (docs/SIMULATOR.md; none = equation (1))")  # fmt: skip
-    parser.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                        help="paper: the paper's density axis, calibrated on ORCA-3D (docs/SIMULATOR.md); "
-                             "volume: the literal occupied volume fraction (applies to --sweep too)")  # fmt: skip
+    c.add_argument(
+        "--range-sigma",
+        "--noise",
+        dest="noise",
+        type=float,
+        default=None,
+        help="rangefinder noise σ, m (the name `mardpg fly` and `mardpg train` use too)",
+    )
+    c.add_argument(
+        "--response",
+        default="none",
+        choices=("none", "random", "ideal", "px4", "arducopter", "lag03"),
+        help="simulated vehicle response (docs/SIMULATOR.md; none = equation (1))",
+    )
+    parser.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis, calibrated on ORCA-3D (docs/SIMULATOR.md); "
+        "volume: the literal occupied volume fraction (applies to --sweep too)",
+    )
     r = parser.add_argument_group("episodes and execution")
     r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
-    r.add_argument("--seed", type=int, default=0,
-                   help="base seed S: episode k flies world seed 10**6 + S*10**4 + k")  # fmt: skip
+    r.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="base seed S: episode k flies world seed 10**6 + S*10**4 + k",
+    )
     r.add_argument("--max-steps", type=int, default=400, help="time limit per episode, steps")
     r.add_argument(
         "--workers", type=int, default=None, help="local worker processes (default: all cores)"
     )
-    r.add_argument("--ray", metavar="ADDRESS", default=None,
-                   help="run the conditions as Ray tasks on this cluster ('local' starts a local Ray)")  # fmt: skip
+    r.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
+        help="run the conditions as Ray tasks on this cluster ('local' starts a local Ray)",
+    )
     o = parser.add_argument_group("output")
     o.add_argument(
         "--json", metavar="FILE", help="write the results JSON here (and FILE's .md table)"
@@ -69,11 +111,19 @@ def configure(parser: argparse.ArgumentParser) -> None:
     o.add_argument(
         "--from-json", metavar="FILE", help="only plot: re-draw Fig. 9 from a saved sweep JSON"
     )
-    o.add_argument("--training-curves", nargs="+", metavar="RUN",
-                   help="only plot: training reward curves (Fig. 8) from run folders (CSV or TensorBoard)")  # fmt: skip
-    o.add_argument("--convergence", nargs="+", metavar="RUN",
-                   help="only summarise: Fig. 10 (final return and time to converge vs UAVs) from "
-                        "training run folders; prints a table, and with --plot DIR draws fig10.png")  # fmt: skip
+    o.add_argument(
+        "--training-curves",
+        nargs="+",
+        metavar="RUN",
+        help="only plot: training reward curves (Fig. 8) from run folders (CSV or TensorBoard)",
+    )
+    o.add_argument(
+        "--convergence",
+        nargs="+",
+        metavar="RUN",
+        help="only summarise: Fig. 10 (final return and time to converge vs UAVs) from "
+        "training run folders; prints a table, and with --plot DIR draws fig10.png",
+    )
     o.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -83,7 +133,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 def make_policy(kind: str, path: str | None = None, shield: bool = False):
     """Build a policy from its picklable description (runs inside worker processes).
 
-    ``shield``: fly it under memplan's safety shield (:class:`~mardpg_core.planner.ShieldedPolicy`)."""
+    ``shield``: fly it under memplan's safety shield
+    (:class:`~mardpg_core.planner.ShieldedPolicy`)."""
     if shield:
         from mardpg_core.planner import ShieldedPolicy
 
@@ -126,14 +177,17 @@ def describe_policy(arg: str) -> tuple[str, str, str | None]:
         if any(f.suffix in CHECKPOINT_SUFFIXES for f in p.iterdir()):
             return p.name, "checkpoint", str(p)
         raise ValueError(
-            f"--policy {arg!r}: folder holds no actor (*.onnx) and no checkpoint ({', '.join(CHECKPOINT_SUFFIXES)})"
+            f"--policy {arg!r}: folder holds no actor (*.onnx) and no checkpoint "
+            f"({', '.join(CHECKPOINT_SUFFIXES)})"
         )
     if p.suffix == ".onnx":
         return p.stem, "onnx", str(p)
     if p.suffix in CHECKPOINT_SUFFIXES:
         return p.stem, "checkpoint", str(p)
-    raise ValueError(f"--policy {arg!r}: expected a .onnx file, a model folder, a checkpoint "
-                     f"({', '.join(CHECKPOINT_SUFFIXES)}) or one of {', '.join(BASELINE_NAMES)}")  # fmt: skip
+    raise ValueError(
+        f"--policy {arg!r}: expected a .onnx file, a model folder, a checkpoint "
+        f"({', '.join(CHECKPOINT_SUFFIXES)}) or one of {', '.join(BASELINE_NAMES)}"
+    )
 
 
 def _policy_args(values: list[str] | None) -> list[str]:
@@ -154,7 +208,8 @@ def _validate(args) -> None:
     }
     if args.sweep and single:
         raise ValueError(
-            f"--sweep {args.sweep} fixes the conditions itself; drop {', '.join('--' + k for k in single)}"
+            f"--sweep {args.sweep} fixes the conditions itself; drop "
+            f"{', '.join('--' + k for k in single)}"
         )
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -187,12 +242,17 @@ def _convergence(args) -> int:
 
     rows = [plots.convergence_summary(r) for r in args.convergence]
     rows.sort(key=lambda r: (r["algo"], r["uavs"]))
-    print("| run | algo | UAVs | best eval success | converged: min / episodes / updates | final return |")
+    print(
+        "| run | algo | UAVs | best eval success | converged: min / episodes / updates | "
+        "final return |"
+    )
     print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['run']} | {r['algo']} | {r['uavs']} | {r['best_success']:.3f} | "
-              f"{r['converged_min']:.1f} / {r['converged_episodes']} / {r['converged_updates']} | "
-              f"{r['final_return']:.1f} |")  # fmt: skip
+        print(
+            f"| {r['run']} | {r['algo']} | {r['uavs']} | {r['best_success']:.3f} | "
+            f"{r['converged_min']:.1f} / {r['converged_episodes']} / {r['converged_updates']} | "
+            f"{r['final_return']:.1f} |"
+        )
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(rows, indent=2))
@@ -238,7 +298,8 @@ def run(args) -> int:
     names = _policy_args(args.policy)
     if not names:
         raise ValueError(
-            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d, greedy, gap or oracle)"
+            "--policy is required (PATH.onnx, model folder, CHECKPOINT, orca3d, greedy, "
+            "gap or oracle)"
         )
     return evaluate_cli(args, names)
 
@@ -260,11 +321,17 @@ def evaluate_cli(args, names: list[str]) -> int:
     factories = {}
     suffix = "+shield"
     described = [
-        (arg, arg.endswith(suffix), *describe_policy(arg[: -len(suffix)] if arg.endswith(suffix) else arg))
+        (
+            arg,
+            arg.endswith(suffix),
+            *describe_policy(arg[: -len(suffix)] if arg.endswith(suffix) else arg),
+        )
         for arg in names
     ]
     learned = ("onnx", "checkpoint")
-    if getattr(args, "shield", False) and not any(kind in learned for _, _, _, kind, _ in described):
+    if getattr(args, "shield", False) and not any(
+        kind in learned for _, _, _, kind, _ in described
+    ):
         raise ValueError("--shield needs a learned --policy (a model folder, .onnx or checkpoint)")
     for arg, plus, label, kind, path in described:
         shield = plus or (bool(getattr(args, "shield", False)) and kind in learned)
@@ -281,8 +348,15 @@ def evaluate_cli(args, names: list[str]) -> int:
 
     if args.sweep:
         conditions = [
-            Condition(c.scene, c.density, c.uavs, c.noise, args.max_steps,
-                      density_scale=args.density_scale, response=args.response)
+            Condition(
+                c.scene,
+                c.density,
+                c.uavs,
+                c.noise,
+                args.max_steps,
+                density_scale=args.density_scale,
+                response=args.response,
+            )
             for c in sweep_conditions(args.sweep, args.density_scale)
         ]
     else:
@@ -319,8 +393,10 @@ def evaluate_cli(args, names: list[str]) -> int:
         seed=args.seed,
         max_steps=args.max_steps,
         spec_hash=DEFAULT_SPEC.hash(),
-        policies={label: {"kind": f.args[0], "path": f.args[1], "shield": bool(f.keywords.get("shield"))}
-                  for label, f in factories.items()},  # fmt: skip
+        policies={
+            label: {"kind": f.args[0], "path": f.args[1], "shield": bool(f.keywords.get("shield"))}
+            for label, f in factories.items()
+        },
     )
     cols = SWEEP_COLUMNS.get(args.sweep, ALL_COLUMNS) if args.sweep else ALL_COLUMNS
     md = markdown_table(report, cols)
@@ -349,8 +425,10 @@ def evaluate_cli(args, names: list[str]) -> int:
                 cfg = cond.sim_config(spec=getattr(pol, "spec", None))
                 for rec in evaluate_records(pol, cfg, seeds[:k], keep_trajectories=True):
                     name = f"traj_{label}_{rec.scene}_d{cond.density:g}_n{cond.uavs}_{rec.seed}.png"
-                    title = (f"{label}: {rec.scene}, density {cond.density:g}, {cond.uavs} UAVs, "
-                             f"seed {rec.seed}")  # fmt: skip
+                    title = (
+                        f"{label}: {rec.scene}, density {cond.density:g}, {cond.uavs} UAVs, "
+                        f"seed {rec.seed}"
+                    )
                     print(
                         f"wrote {plots.plot_trajectories(rec, pdir / name, title)}", file=sys.stderr
                     )

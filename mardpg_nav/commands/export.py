@@ -1,4 +1,5 @@
-"""``mardpg export``: trained actors -> ONNX files with the spec and provenance in their metadata."""
+"""``mardpg export``: trained actors -> ONNX files with the spec and provenance in their
+metadata."""
 
 from __future__ import annotations
 
@@ -10,13 +11,20 @@ def configure(p: argparse.ArgumentParser) -> None:
     src.add_argument(
         "--checkpoint", help="training checkpoint (read with mardpg_train.checkpoint.load_actors)"
     )
-    src.add_argument("--untrained", action="store_true",
-                     help="export freshly initialised actors (tests, HIL plumbing before training)")  # fmt: skip
+    src.add_argument(
+        "--untrained",
+        action="store_true",
+        help="export freshly initialised actors (tests, HIL plumbing before training)",
+    )
     p.add_argument(
         "--out", required=True, help="output folder (actor.onnx or actor_<i>.onnx + MODEL_CARD.md)"
     )
-    p.add_argument("--algo", default="mardpg", choices=("mardpg", "maddpg", "rdpg"),
-                   help="with --untrained: algorithm (maddpg = feed-forward actor)")  # fmt: skip
+    p.add_argument(
+        "--algo",
+        default="mardpg",
+        choices=("mardpg", "maddpg", "rdpg"),
+        help="with --untrained: algorithm (maddpg = feed-forward actor)",
+    )
     p.add_argument(
         "--n-actors", type=int, default=1, help="with --untrained: number of actor files"
     )
@@ -27,8 +35,11 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--metrics", default=None, help="JSON file of evaluation metrics to store in the metadata"
     )
-    p.add_argument("--notes", default=None,
-                   help="markdown file placed near the top of MODEL_CARD.md (e.g. the held-out evaluation)")  # fmt: skip
+    p.add_argument(
+        "--notes",
+        default=None,
+        help="markdown file placed near the top of MODEL_CARD.md (e.g. the held-out evaluation)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,17 +70,23 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--n-actors must be >= 1, got {args.n_actors}")
         with torch.random.fork_rng():  # nn.Module init draws from the global RNG; keep it local
             torch.manual_seed(args.seed)
-            actors = [Actor(DEFAULT_SPEC, hidden_size=args.hidden, recurrent=args.algo != "maddpg")
-                      for _ in range(args.n_actors)]  # fmt: skip
-        meta = {"algo": args.algo, "sharing": "none" if args.n_actors > 1 else "all",
-                "train_config": {"untrained": True, "seed": args.seed, "hidden_size": args.hidden}}  # fmt: skip
+            actors = [
+                Actor(DEFAULT_SPEC, hidden_size=args.hidden, recurrent=args.algo != "maddpg")
+                for _ in range(args.n_actors)
+            ]
+        meta = {
+            "algo": args.algo,
+            "sharing": "none" if args.n_actors > 1 else "all",
+            "train_config": {"untrained": True, "seed": args.seed, "hidden_size": args.hidden},
+        }
         spec = DEFAULT_SPEC
     else:
         try:
             from mardpg_train.checkpoint import load_actors
         except ImportError:
             raise ValueError(
-                "--checkpoint needs mardpg_train.checkpoint.load_actors, which this tree does not have yet; "
+                "--checkpoint needs mardpg_train.checkpoint.load_actors, which this tree "
+                "does not have yet; "
                 "use --untrained"
             ) from None
         if not Path(args.checkpoint).exists():

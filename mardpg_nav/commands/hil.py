@@ -12,8 +12,11 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="exported ONNX actor (.onnx) or folder (actor.onnx / actor_<i>.onnx), or memplan "
         "(the sensed-memory planner flies each UAV; the world box is its geofence)",
     )
-    p.add_argument("--shield", action="store_true",
-                   help="fly the model under memplan's safety shield in every runtime (`mardpg fly --shield`)")  # fmt: skip
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="fly the model under memplan's safety shield in every runtime (`mardpg fly --shield`)",
+    )
     p.add_argument(
         "--uavs",
         type=int,
@@ -21,13 +24,27 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="number of UAVs (one runtime process and one UDP link each)",
     )
     p.add_argument("--scene", default="pillars", help="pillars | cylinders | forest | rings | all")
-    p.add_argument("--density", type=float, default=0.2, help="obstacle density in [0, 0.5] on --density-scale")
-    p.add_argument("--density-scale", choices=("paper", "volume"), default="paper",
-                   help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied volume fraction")  # fmt: skip
+    p.add_argument(
+        "--density", type=float, default=0.2, help="obstacle density in [0, 0.5] on --density-scale"
+    )
+    p.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
+        "volume fraction",
+    )
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
-    p.add_argument("--range-sigma", "--noise", dest="noise", type=float, default=0.0, metavar="SIGMA",
-                   help="Gaussian rangefinder noise sigma, m, on the bridge's readings (with --shield "
-                        "the runtimes are told it: `mardpg fly --range-sigma`)")  # fmt: skip
+    p.add_argument(
+        "--range-sigma",
+        "--noise",
+        dest="noise",
+        type=float,
+        default=0.0,
+        metavar="SIGMA",
+        help="Gaussian rangefinder noise sigma, m, on the bridge's readings (with --shield "
+        "the runtimes are told it: `mardpg fly --range-sigma`)",
+    )
     p.add_argument(
         "--seed",
         type=int,
@@ -45,7 +62,8 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--realtime",
         action="store_true",
-        help="sensors and control at real rates with plain `mardpg fly` runtimes (default: lock-step)",
+        help="sensors and control at real rates with plain `mardpg fly` runtimes "
+        "(default: lock-step)",
     )
     p.add_argument(
         "--sensor-hz", type=float, default=20.0, help="--realtime: sensor stream rate, Hz"
@@ -56,9 +74,14 @@ def configure(p: argparse.ArgumentParser) -> None:
         default="px4",
         help="mock autopilot personality",
     )
-    p.add_argument("--response", default="ideal", choices=("ideal", "px4", "arducopter", "lag03"),
-                   help="mock vehicle response: ideal (eq. (1) in lock-step), px4 / arducopter (lags and "
-                        "limits from the autopilots' parameter defaults, docs/HIL.md), lag03 (0.3 s lag, 200 deg/s yaw)")  # fmt: skip
+    p.add_argument(
+        "--response",
+        default="ideal",
+        choices=("ideal", "px4", "arducopter", "lag03"),
+        help="mock vehicle response: ideal (eq. (1) in lock-step), px4 / arducopter (lags and "
+        "limits from the autopilots' parameter defaults, docs/HIL.md), lag03 (0.3 s lag, "
+        "200 deg/s yaw)",
+    )
     p.add_argument(
         "--offboard-timeout",
         type=float,
@@ -66,17 +89,30 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="mock autopilot setpoint-loss timeout, s (default: PX4 COM_OF_LOSS_T 1 s, "
         "ArduCopter GUID_TIMEOUT 3 s)",
     )
-    p.add_argument("--reengage", action="store_true",
-                   help="runtimes ask for OFFBOARD again after the setpoint-loss failsafe (`mardpg fly --reengage`)")  # fmt: skip
+    p.add_argument(
+        "--reengage",
+        action="store_true",
+        help="runtimes ask for OFFBOARD again after the setpoint-loss failsafe (`mardpg "
+        "fly --reengage`)",
+    )
     p.add_argument(
         "--base-port", type=int, default=14540, help="UDP port of UAV 0; UAV i uses base + i"
     )
     p.add_argument("--max-steps", type=int, default=400, help="time limit, decision steps")
-    p.add_argument("--sensors", choices=("mavlink", "pointcloud"), default="mavlink",
-                   help="range source the runtimes fly (`mardpg fly --sensors`): the mock's DISTANCE_SENSOR, "
-                        "or a ray grid cast in PyBullet, published as ROS 2 PointCloud2 over DDS (ros2 extra)")  # fmt: skip
-    p.add_argument("--cloud-grid", type=float, default=2.5, metavar="DEG",
-                   help="--sensors pointcloud: angular spacing of the bridge's ray grid, deg")  # fmt: skip
+    p.add_argument(
+        "--sensors",
+        choices=("mavlink", "pointcloud"),
+        default="mavlink",
+        help="range source the runtimes fly (`mardpg fly --sensors`): the mock's DISTANCE_SENSOR, "
+        "or a ray grid cast in PyBullet, published as ROS 2 PointCloud2 over DDS (ros2 extra)",
+    )
+    p.add_argument(
+        "--cloud-grid",
+        type=float,
+        default=2.5,
+        metavar="DEG",
+        help="--sensors pointcloud: angular spacing of the bridge's ray grid, deg",
+    )
     p.add_argument(
         "--log-dir", default="hil_logs", help="folder for flight logs and runtime stderr"
     )
@@ -109,24 +145,48 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-    faults = FaultConfig(drop=args.drop, delay_ms=args.delay_ms, jitter_ms=args.jitter_ms,
-                         outage_s=args.outage_s, outage_at_s=args.outage_at,
-                         sensor_dropout=args.sensor_dropout)  # fmt: skip
-    cfg = HilConfig(model=args.model, uavs=args.uavs, scene=args.scene, density=args.density,
-                    density_scale=args.density_scale,
-                    episodes=args.episodes, seed=args.seed, realtime=args.realtime,
-                    sensor_hz=args.sensor_hz, autopilot=args.autopilot, faults=faults,
-                    fault_seed=args.fault_seed, base_port=args.base_port, max_steps=args.max_steps,
-                    offboard_timeout_s=args.offboard_timeout, log_dir=args.log_dir,
-                    shield=args.shield, noise=args.noise, response=args.response,
-                    reengage=args.reengage, sensors=args.sensors,
-                    cloud_grid_deg=args.cloud_grid)  # fmt: skip
+    faults = FaultConfig(
+        drop=args.drop,
+        delay_ms=args.delay_ms,
+        jitter_ms=args.jitter_ms,
+        outage_s=args.outage_s,
+        outage_at_s=args.outage_at,
+        sensor_dropout=args.sensor_dropout,
+    )
+    cfg = HilConfig(
+        model=args.model,
+        uavs=args.uavs,
+        scene=args.scene,
+        density=args.density,
+        density_scale=args.density_scale,
+        episodes=args.episodes,
+        seed=args.seed,
+        realtime=args.realtime,
+        sensor_hz=args.sensor_hz,
+        autopilot=args.autopilot,
+        faults=faults,
+        fault_seed=args.fault_seed,
+        base_port=args.base_port,
+        max_steps=args.max_steps,
+        offboard_timeout_s=args.offboard_timeout,
+        log_dir=args.log_dir,
+        shield=args.shield,
+        noise=args.noise,
+        response=args.response,
+        reengage=args.reengage,
+        sensors=args.sensors,
+        cloud_grid_deg=args.cloud_grid,
+    )
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
     o, h = rep["overall"], rep["hil"]
     print(
-        f"hil {rep['meta']['mode']}{'' if args.response == 'ideal' else ' ' + args.response}: {args.uavs} UAVs x {o['episodes']} episodes: success {o['success_rate']:.3f} "
-        f"collision {o['collision_rate']:.3f} trapped {o['trapped_rate']:.3f} | runtime missed periods "
-        f"{h['runtime_missed_periods']}/{h['runtime_ticks']} | CPU {100 * h['cpu_util_of_machine']:.0f}% of "
+        "hil "
+        f"{rep['meta']['mode']}{'' if args.response == 'ideal' else ' ' + args.response}: "
+        f"{args.uavs} UAVs x {o['episodes']} episodes: success {o['success_rate']:.3f} "
+        f"collision {o['collision_rate']:.3f} trapped {o['trapped_rate']:.3f} | runtime "
+        "missed periods "
+        f"{h['runtime_missed_periods']}/{h['runtime_ticks']} | CPU "
+        f"{100 * h['cpu_util_of_machine']:.0f}% of "
         f"machine | wall {h['wall_s']:.1f} s"
     )
     if args.json:

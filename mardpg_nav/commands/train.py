@@ -81,7 +81,8 @@ def build_config(args: argparse.Namespace):
         )
         if bad:
             raise ValueError(
-                f"--resume: cannot change {', '.join('--' + b.replace('_', '-') for b in bad)} of a run"
+                "--resume: cannot change "
+                f"{', '.join('--' + b.replace('_', '-') for b in bad)} of a run"
             )
         cfg = dataclasses.replace(cfg, **{k: v for k, v in kw.items() if k in RESUMABLE_OVERRIDES})
         return cfg.validate(), args.resume, True

@@ -62,8 +62,10 @@ def expert_actions(obs: np.ndarray, p: GapPolicy) -> np.ndarray:
 
     # free distance of each ray direction, capped by its 4 grid neighbours (+ margin)
     pad = np.pad(rng, ((0, 0), (1, 1), (1, 1)), mode="edge")
-    nb = np.minimum(np.minimum(pad[:, 1:-1, :-2], pad[:, 1:-1, 2:]),
-                    np.minimum(pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]))  # fmt: skip
+    nb = np.minimum(
+        np.minimum(pad[:, 1:-1, :-2], pad[:, 1:-1, 2:]),
+        np.minimum(pad[:, :-2, 1:-1], pad[:, 2:, 1:-1]),
+    )
     free = np.minimum(rng, nb + p.margin)
 
     yaw = p._yaw[None, None, :]

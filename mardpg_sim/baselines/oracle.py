@@ -67,8 +67,9 @@ def geodesic_cost_to_go(free: np.ndarray, goal_cells: np.ndarray, cell_m: float)
     for _ in range(X * Y * Z):
         best = core.copy()
         for (i, j, k), wk in zip(_OFFSETS, w, strict=True):
-            np.minimum(best, F[:, 1 + i : X + 1 + i, 1 + j : Y + 1 + j, 1 + k : Z + 1 + k] + wk,
-                       out=best)  # fmt: skip
+            np.minimum(
+                best, F[:, 1 + i : X + 1 + i, 1 + j : Y + 1 + j, 1 + k : Z + 1 + k] + wk, out=best
+            )
         best[~ok] = np.inf
         if np.array_equal(best, core):
             break
@@ -121,8 +122,11 @@ class OraclePolicy:
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    wgt = ((f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1])
-                           * (f[..., 2] if dz else 1 - f[..., 2]))  # fmt: skip
+                    wgt = (
+                        (f[..., 0] if dx else 1 - f[..., 0])
+                        * (f[..., 1] if dy else 1 - f[..., 1])
+                        * (f[..., 2] if dz else 1 - f[..., 2])
+                    )
                     v = self._ctg[agent, i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
                     good = np.isfinite(v)
                     out += wgt * np.where(good, v, 0.0)
@@ -138,8 +142,15 @@ class OraclePolicy:
     # -- per step -------------------------------------------------------------------
     def _rollout(self, sim, act: np.ndarray):
         """Primitives of the flying UAVs ``act``: points (k, H, m, 3), first actions (k, m, 2)."""
-        return rollout_primitives(sim.pos[act], sim.heading[act], sim.climb[act],
-                                  self._dyaw, self._pitch, self.horizon, self.spec)  # fmt: skip
+        return rollout_primitives(
+            sim.pos[act],
+            sim.heading[act],
+            sim.climb[act],
+            self._dyaw,
+            self._pitch,
+            self.horizon,
+            self.spec,
+        )
 
     def _judge(self, sim, act: np.ndarray, pts: np.ndarray, vel: np.ndarray):
         """Primitives of UAVs ``act`` (points (k, H, m, 3)) against obstacles, bounds and every

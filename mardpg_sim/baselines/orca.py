@@ -10,7 +10,8 @@ UAV ``i`` separately (decentralised, like the learned actors):
    (``spec.range_max_m``) are dropped — ORCA-3D's usual perfect-perception assumption,
    limited to what the UAV's sensors could reach. One point per obstacle is not enough: a
    sphere at the nearest point of a floor-to-ceiling wall can be "avoided" by diving along
-   the wall, the extra points make the surface patch around the UAV solid. When the condition has sensor noise
+   the wall, the extra points make the surface patch around the UAV solid. When the condition has
+   sensor noise
    σ > 0 each perceived point is displaced by N(0, σ²) per axis, so noisy conditions hurt
    ORCA-3D as they hurt the learned policies. ``obstacle_source="rays"``: the UAV's own 25
    rangefinder hits (``pos + range·dir`` for readings below range_max), taken from the

@@ -25,7 +25,8 @@ class _Group:
 
 
 class SurfacePoints:
-    """The obstacles (and world box faces) of one world, grouped by shape for nearest-point queries."""
+    """The obstacles (and world box faces) of one world, grouped by shape for nearest-point
+    queries."""
 
     SHAPES = ("box", "cylinder", "sphere", "torus")
 
@@ -69,7 +70,8 @@ class SurfacePoints:
         """Nearest surface point of every obstacle to each query point.
 
         p_m (m, 3) -> (points (m, K, 3), distances (m, K)) with K = obstacles (+ the six faces
-        of the world box when known and ``include_bounds``). A query point inside an obstacle gets the
+        of the world box when known and ``include_bounds``). A query point inside an obstacle gets
+        the
         nearest point on its surface and distance 0.
         """
         p = np.asarray(p_m, dtype=np.float64).reshape(-1, 3)
