@@ -51,30 +51,13 @@ def test_slots_rotate_over_every_agent():
 
 pytest.importorskip("pybullet")
 
+from tiny_train import TINY as _TINY  # noqa: E402
+from tiny_train import train_tiny  # noqa: E402
+
 from mardpg_train.collect import CollectorCore  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
 
-TINY = dict(
-    uavs=3,
-    density=0.0,
-    max_steps=30,
-    n_envs=2,
-    n_workers=0,
-    total_steps=240,
-    learning_starts=60,
-    batch_size=4,
-    window=6,
-    burn_in=2,
-    actor_hidden=8,
-    critic_hidden=8,
-    update_every=20,
-    eval_every=0,
-    checkpoint_every=1000,
-    log_every=2,
-    wall_minutes=0,
-    buffer_capacity=600,
-    curriculum="1:0.0,3:0.0",
-)
+TINY = dict(_TINY, uavs=3, curriculum="1:0.0,3:0.0")
 
 
 def test_a_small_stage_flies_some_slots_and_leaves_the_others_empty():
@@ -110,16 +93,13 @@ class _StubTrainer(Trainer):
         self.stage = next_stage(
             self.stage, len(self.stages), row["success_rate"], self.cfg.curriculum_threshold
         )
-        self._stages_seen.append(self.stage)
+        self.__dict__.setdefault("stages_seen", []).append(self.stage)
         return row
 
 
 def _train(cfg, run_dir, resume=False):
-    with _StubTrainer(cfg, run_dir, resume=resume, progress=False, tensorboard=False) as tr:
-        tr._stages_seen = []
-        res = tr.train()
-        params = [p.detach().clone() for p in tr.learner.critic.parameters()]
-        return res, tr.history, params, tr._stages_seen, tr.stage
+    res, history, params, tr = train_tiny(cfg, run_dir, resume, trainer_cls=_StubTrainer)
+    return res, history, params, tr.stages_seen, tr.stage
 
 
 def test_curriculum_advances_and_resume_is_exact(tmp_path):

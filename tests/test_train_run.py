@@ -16,31 +16,12 @@ import torch
 
 pytest.importorskip("pybullet")
 
+from tiny_train import TINY, train_tiny  # noqa: E402
+
 from mardpg_nav.cli import main as cli_main  # noqa: E402
 from mardpg_train.checkpoint import load_actors, load_policy  # noqa: E402
 from mardpg_train.config import TrainConfig  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
-
-TINY = dict(
-    uavs=2,
-    density=0.0,
-    max_steps=30,
-    n_envs=2,
-    n_workers=0,
-    total_steps=240,
-    learning_starts=60,
-    batch_size=4,
-    window=6,
-    burn_in=2,
-    actor_hidden=8,
-    critic_hidden=8,
-    update_every=20,
-    eval_every=0,
-    checkpoint_every=1000,
-    log_every=2,
-    wall_minutes=0,
-    buffer_capacity=600,
-)
 
 
 def _tiny(algo="mardpg", **kw):
@@ -50,11 +31,8 @@ def _tiny(algo="mardpg", **kw):
 
 
 def _train(cfg, run_dir, resume=False):
-    with Trainer(cfg, run_dir, resume=resume, progress=False, tensorboard=False) as tr:
-        res = tr.train()
-        params = [p.detach().clone() for p in tr.learner.actors.parameters()]
-        crit = [p.detach().clone() for p in tr.learner.critic.parameters()]
-        return res, tr.history, params + crit
+    res, history, params, _ = train_tiny(cfg, run_dir, resume)
+    return res, history, params
 
 
 def _same(a, b):
