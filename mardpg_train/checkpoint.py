@@ -100,19 +100,25 @@ def build_group(meta: dict[str, Any]) -> ActorGroup:
     )
 
 
-def load_actors(path: str | os.PathLike):
-    """``(actors: list[Actor], meta: dict)`` from a checkpoint file or run folder.
-
-    UAV ``i`` of a team is flown by ``actors[i % len(actors)]``. With ``sharing='lower'``
-    the actors share one encoder module (exporting each actor exports the encoder too).
-    """
+def load_actor_group(path: str | os.PathLike):
+    """``(group: ActorGroup, meta: dict)`` from a checkpoint file or run folder."""
     p = resolve(path)
     d = _load(p)
     meta = d["meta"]
     group = build_group(meta)
     group.load_state_dict(d["actors"])
     group.eval()
-    return list(group.actors), dict(meta, path=str(p))
+    return group, dict(meta, path=str(p))
+
+
+def load_actors(path: str | os.PathLike):
+    """``(actors: list[Actor], meta: dict)`` from a checkpoint file or run folder.
+
+    UAV ``i`` of a team is flown by ``actors[i % len(actors)]``. With ``sharing='lower'``
+    the actors share one encoder module (exporting each actor exports the encoder too).
+    """
+    group, meta = load_actor_group(path)
+    return list(group.actors), meta
 
 
 def load_policy(path: str | os.PathLike, name: str | None = None):

@@ -70,7 +70,7 @@ class CollectorCore:
         self.hs = cfg.actor_hidden if cfg.recurrent else 0
         self.rng = np.random.default_rng([cfg.seed, 3, worker])
         # curriculum: a stage flies m <= n UAVs in m of the n agent slots (curriculum.py)
-        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
+        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density, cfg.density_scale)
         self.stage = 0
         self._sim_config = sim_config
         self._make_sim = MultiUAVSim

@@ -242,7 +242,9 @@ class TrainConfig:
             )
         from .curriculum import parse_schedule
 
-        parse_schedule(self.curriculum, self.uavs, self.density)  # one-line error on a bad spec
+        parse_schedule(
+            self.curriculum, self.uavs, self.density, self.density_scale
+        )  # one-line error
         if self.ray and self.n_workers < 1:
             raise ValueError(
                 "--ray runs the collector workers as Ray actors: n_workers must be >= 1"

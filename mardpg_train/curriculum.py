@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mardpg_sim.density import DENSITY_RANGES
+
 EXAMPLE = "1:0.0,3:0.05,5:0.2"
 
 
@@ -31,7 +33,7 @@ class Stage:
         return f"{self.uavs}:{self.density:g}"
 
 
-def parse_schedule(spec: str, uavs: int, density: float) -> list[Stage]:
+def parse_schedule(spec: str, uavs: int, density: float, scale: str = "paper") -> list[Stage]:
     """Stages of ``spec`` (empty = no curriculum: the target alone); one-line ValueError on bad
     input. The last stage must be the target ``(uavs, density)``."""
     if not spec.strip():
@@ -52,9 +54,11 @@ def parse_schedule(spec: str, uavs: int, density: float) -> list[Stage]:
             raise ValueError(
                 f"--curriculum {spec!r}: stage {k} has {st.uavs} UAVs; expected 1 to --uavs {uavs}"
             )
-        if not 0.0 <= st.density <= 0.5:
+        lo, hi = DENSITY_RANGES[scale]  # the densities of the run's scale (mardpg_sim.density)
+        if not lo <= st.density <= hi:
             raise ValueError(
-                f"--curriculum {spec!r}: stage {k} density {st.density:g} is outside [0, 0.5]"
+                f"--curriculum {spec!r}: stage {k} density {st.density:g} is outside "
+                f"[{lo:g}, {hi:g}] ({scale} scale)"
             )
         stages.append(st)
     if stages[-1] != Stage(uavs, density):

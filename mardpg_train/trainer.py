@@ -31,7 +31,7 @@ from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector
-from .config import PREDATED, TrainConfig
+from .config import TrainConfig
 from .curriculum import next_stage, parse_schedule
 from .learner import Learner
 from .policy import TorchPolicy
@@ -120,7 +120,7 @@ class Trainer:
         self.replay = EpisodeReplay(
             cfg.buffer_capacity, cfg.max_steps, cfg.uavs, spec.obs_dim, spec.act_dim, hs
         )
-        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density)
+        self.stages = parse_schedule(cfg.curriculum, cfg.uavs, cfg.density, cfg.density_scale)
         self.stage = 0  # curriculum stage (0 = the target when there is no curriculum)
         self.env_steps = 0
         self.episodes = 0
@@ -337,13 +337,12 @@ class Trainer:
                 f"--resume: {self.run_dir} was trained with spec {meta['spec_hash']}, "
                 f"this build uses spec {self.spec.hash()}"
             )
-        saved = meta["train_config"]
-        # a field the saved run predates had its value of that time
-        defaults = {**TrainConfig().to_dict(), **PREDATED}
+        # the saved config as loading reads it (retired options dropped, predated fields filled)
+        saved = TrainConfig.from_dict(meta["train_config"]).to_dict()
         diff = [
             k
             for k, v in self.cfg.to_dict().items()
-            if k not in RESUMABLE_OVERRIDES and k != "run_dir" and saved.get(k, defaults[k]) != v
+            if k not in RESUMABLE_OVERRIDES and k != "run_dir" and saved[k] != v
         ]
         if diff:
             raise ValueError(

@@ -41,9 +41,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--sigmas must be >= 0 and --episodes >= 1")
     state, base = None, TrainConfig(uavs=args.uavs, scene=args.scene, density=args.density)
     if args.checkpoint:
-        from mardpg_train.checkpoint import load_actors
+        from mardpg_train.checkpoint import load_actor_group
 
-        actors, meta = load_actors(args.checkpoint)
+        group, meta = load_actor_group(args.checkpoint)
         tc = meta.get("train_config", {})
         base = TrainConfig(
             uavs=args.uavs,
@@ -53,9 +53,7 @@ def run(args: argparse.Namespace) -> int:
             algo=tc.get("algo", "mardpg"),
             actor_hidden=tc.get("actor_hidden", 64),
         )
-        state = {
-            f"actors.{j}.{k}": v for j, a in enumerate(actors) for k, v in a.state_dict().items()
-        }
+        state = group.state_dict()  # what the collector's own ActorGroup loads
     out = []
     for t in types:
         for s in sigmas:
