@@ -237,9 +237,13 @@ class Trainer:
         if len(self.stages) > 1:
             self._log("curriculum/stage", self.stage)
         key = (row["success_rate"], row["mean_reward"])
-        # best.pt is the best policy on the target; earlier stages' worlds are easier
-        if final and (
-            self.best is None or key > (self.best["success_rate"], self.best["mean_reward"])
+        # best.pt is the best policy on the target; earlier stages' worlds are easier. With a
+        # demonstration warm-start that decays to 0, only the RL-only policies compete.
+        rl_only = not (cfg.guided and cfg.bc_weight_end == 0.0 and self.learner.bc_weight() > 0)
+        if (
+            final
+            and rl_only
+            and (self.best is None or key > (self.best["success_rate"], self.best["mean_reward"]))
         ):
             self.best = row
             self._write_best()

@@ -3,6 +3,7 @@ threshold."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -59,6 +60,17 @@ def test_resume_equals_uninterrupted(tmp_path):
     _, h_b, p_res = _train(full, tmp_path / "part", resume=True)
     assert h_a + h_b == h_full
     _same(p_res, p_full)
+
+
+def test_best_is_chosen_among_rl_only_evaluations_of_a_warm_start(tmp_path):
+    # demonstrations decaying to 0 at update 6: evaluations while bc > 0 never become best.pt
+    cfg = _tiny(eval_every=2, eval_episodes=1, bc_weight=1.0, bc_weight_end=0.0)
+    res, _, _ = _train(dataclasses.replace(cfg, bc_decay_updates=6), tmp_path / "w")
+    rows = (tmp_path / "w" / "eval.csv").read_text().splitlines()[1:]
+    assert min(int(r.split(",")[2]) for r in rows) < 6 <= res["best"]["updates"]
+    # a weight still above 0 at the end: no RL-only evaluation, no best.pt
+    res, _, _ = _train(dataclasses.replace(cfg, bc_decay_updates=10_000), tmp_path / "g")
+    assert res["best"] is None and not (tmp_path / "g" / "best.pt").exists()
 
 
 def test_checkpoint_files_and_loaders(tmp_path):
