@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from mardpg_core.spec import DEFAULT_SPEC, Spec
 
@@ -163,13 +164,49 @@ class Learner:
 
     # ------------------------------------------------------------------ update
     def update(self, batch: Batch) -> dict[str, float]:
+        """One update of Algorithm 1 on a batch of windows: the critic on the n-step target
+        (13), then the actors on (11) (every ``policy_delay`` updates), then the soft target
+        updates. Each phase is a ``torch.profiler`` range (``mardpg bench train --profile``)."""
         cfg = self.cfg
         if self.device.type != "cpu":
             batch = _to(batch, self.device)
         w = batch.act.shape[1]
         state = (batch.h0, batch.c0) if cfg.recurrent else None
         valid = batch.valid * batch.loss_mask.unsqueeze(-1)
+        with record_function("update/target"):
+            y = self._target(batch, state)
+        with record_function("update/critic_forward"):
+            z = self.critic.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
+            q = self.critic.q(z, batch.act)
+            critic_loss = _masked_mean((q - y) ** 2, valid)
+        with record_function("update/critic_backward"):
+            self.critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+        with record_function("update/critic_step"):
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
+            self.critic_opt.step()
 
+        # TD3-style delayed policy (and target) updates; the first update always trains it
+        stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
+        if self.n_updates % cfg.policy_delay == 0:
+            stats = self._actor_stats = self._actor_update(batch, state, z, valid, w)
+
+        with record_function("update/soft_update"):
+            soft_update(self.critic_targ, self.critic, cfg.tau)
+        self.n_updates += 1
+        with torch.no_grad():
+            q_mean = _masked_mean(q, valid)
+        return {
+            "critic_loss": float(critic_loss.detach()),
+            **stats,
+            "q_mean": float(q_mean),
+            "target_mean": float(_masked_mean(y, valid)),
+        }
+
+    def _target(self, batch: Batch, state) -> torch.Tensor:
+        """The n-step target y of (13) from the target actors and the target critic."""
+        cfg = self.cfg
         with torch.no_grad():
             a_next, _ = self.actors_targ(batch.obs, state)  # (B, W+1, n, 2)
             a_next = a_next[:, 1:]
@@ -189,20 +226,13 @@ class Learner:
             a_next = a_next * flying.unsqueeze(-1)
             z_targ = self.critic_targ.trunk(batch.obs, batch.prev_act)  # (B, W+1, G, H)
             q_next = self.critic_targ.q(z_targ[:, 1:], a_next)  # (B, W, n)
-            y = n_step_target(batch, q_next, cfg.gamma, cfg.n_step)
+            return n_step_target(batch, q_next, cfg.gamma, cfg.n_step)
 
-        z = self.critic.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
-        q = self.critic.q(z, batch.act)
-        critic_loss = _masked_mean((q - y) ** 2, valid)
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        if cfg.grad_clip > 0:
-            nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
-        self.critic_opt.step()
-
-        # TD3-style delayed policy (and target) updates; the first update always trains it
-        stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
-        if self.n_updates % cfg.policy_delay == 0:
+    def _actor_update(self, batch: Batch, state, z, valid, w: int) -> dict[str, float]:
+        """The actors on (11): -Q_i with agent i's action from its policy and the others'
+        from the replay, plus the pre-tanh penalty and the optional demonstration term."""
+        cfg = self.cfg
+        with record_function("update/actor_forward"):
             u_pi, _ = self.actors(batch.obs[:, :w], state, pre=True)
             a_pi = torch.tanh(u_pi)
             self.critic.requires_grad_(False)
@@ -217,33 +247,25 @@ class Learner:
                 a_exp = self.expert_labels(batch.obs[:, :w])
                 bc_loss = _masked_mean(((a_pi - a_exp) ** 2).sum(-1), valid)
                 actor_loss = actor_loss + bc_w * bc_loss
+        with record_function("update/actor_backward"):
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
+        with record_function("update/actor_step"):
             if cfg.grad_clip > 0:
                 nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
             self.actor_opt.step()
+        with record_function("update/soft_update"):
             soft_update(self.actors_targ, self.actors, cfg.tau)
-            with torch.no_grad():
-                stats = self._actor_stats = {
-                    "actor_loss": float(actor_loss.detach()),
-                    "bc_loss": float(bc_loss.detach()),
-                    "bc_weight": float(bc_w),
-                    "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
-                    "action_saturated": float(
-                        _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)
-                    ),
-                }
-
-        soft_update(self.critic_targ, self.critic, cfg.tau)
-        self.n_updates += 1
         with torch.no_grad():
-            q_mean = _masked_mean(q, valid)
-        return {
-            "critic_loss": float(critic_loss.detach()),
-            **stats,
-            "q_mean": float(q_mean),
-            "target_mean": float(_masked_mean(y, valid)),
-        }
+            return {
+                "actor_loss": float(actor_loss.detach()),
+                "bc_loss": float(bc_loss.detach()),
+                "bc_weight": float(bc_w),
+                "pre_tanh_abs": float(_masked_mean(u_pi.abs().mean(-1), valid)),
+                "action_saturated": float(
+                    _masked_mean((a_pi.abs() > 0.99).float().mean(-1), valid)
+                ),
+            }
 
     # ------------------------------------------------------------------ persistence
     def actor_state_cpu(self) -> dict[str, torch.Tensor]:

@@ -32,6 +32,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "volume fraction",
     )
     parser.add_argument("--skip-paper-size", action="store_true", help="only the default sizes")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also print where an update's time goes, phase by phase (torch.profiler), for the "
+        "first algorithm at each size",
+    )
 
 
 def _synthetic_replay(cfg, spec, rng):
@@ -73,6 +79,40 @@ def _updates_per_s(learner, replay, cfg, seconds: float) -> float:
         learner.update(replay.sample(cfg.batch_size, cfg.window, cfg.burn_in, learner.rng))
         n += 1
     return n / (time.perf_counter() - t0)
+
+
+PHASES = (
+    "sample",
+    "update/target",
+    "update/critic_forward",
+    "update/critic_backward",
+    "update/critic_step",
+    "update/actor_forward",
+    "update/actor_backward",
+    "update/actor_step",
+    "update/soft_update",
+)
+
+
+def profile_update(learner, replay, cfg, n: int = 4) -> dict:
+    """Milliseconds per update inside each phase of ``Learner.update`` (its ``record_function``
+    ranges, elapsed time) and of drawing the batch, over ``n`` updates after a warm-up, with
+    the process's CPU milliseconds per update. On a loaded machine the elapsed times stretch;
+    the shares of their sum still say where the time goes."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    def sample():
+        with record_function("sample"):
+            return replay.sample(cfg.batch_size, cfg.window, cfg.burn_in, learner.rng)
+
+    learner.update(sample())
+    t0 = time.process_time()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(n):
+            learner.update(sample())
+    total = (time.process_time() - t0) / n * 1e3
+    ms = {e.key: e.cpu_time_total / 1e3 / n for e in prof.key_averages() if e.key in PHASES}
+    return {"ms_per_update": total, **{k: ms.get(k, 0.0) for k in PHASES}}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,6 +166,17 @@ def run(args: argparse.Namespace) -> int:
                 f"{args.uavs} UAVs: {ups:7.2f} updates/s",
                 flush=True,
             )
+            if args.profile and algo == algos[0]:
+                prof = profile_update(learner, rp, cfg)
+                out["learner"][key]["profile_ms"] = prof
+                tot = sum(prof[k] for k in PHASES)
+                print(
+                    f"  profile {key}: {prof['ms_per_update']:.0f} ms CPU per update (profiled); "
+                    f"phases, elapsed ms per update and share of their sum {tot:.0f} ms:",
+                    flush=True,
+                )
+                for k in PHASES:
+                    print(f"    {k:24s} {prof[k]:8.1f} ms {100 * prof[k] / tot:5.1f} %", flush=True)
 
     # collection concurrent with learning, as in training (default sizes, first algo)
     algo = algos[0]
