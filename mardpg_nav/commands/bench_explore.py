@@ -21,7 +21,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--types", default="gaussian,ar1", help="comma-separated noise types")
     parser.add_argument("--uavs", type=int, default=5, help="UAVs per world")
     parser.add_argument("--scene", default="pillars", help="scene family")
-    parser.add_argument("--density", type=float, default=0.05, help="obstacle density")
+    parser.add_argument(
+        "--density", type=float, default=0.05, help="obstacle density on --density-scale"
+    )
+    parser.add_argument(
+        "--density-scale",
+        choices=("paper", "volume"),
+        default="paper",
+        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
+        "volume fraction",
+    )
     parser.add_argument("--episodes", type=int, default=16, help="episodes per setting (>= n_envs)")
     parser.add_argument("--json", metavar="FILE", default=None, help="also write the figures here")
 
@@ -39,16 +48,17 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--types: unknown noise type {t!r}; expected {NOISE_TYPES}")
     if any(s < 0 for s in sigmas) or args.episodes < 1:
         raise ValueError("--sigmas must be >= 0 and --episodes >= 1")
-    state, base = None, TrainConfig(uavs=args.uavs, scene=args.scene, density=args.density)
+    world = dict(
+        uavs=args.uavs, scene=args.scene, density=args.density, density_scale=args.density_scale
+    )
+    state, base = None, TrainConfig(**world)
     if args.checkpoint:
         from mardpg_train.checkpoint import load_actor_group
 
         group, meta = load_actor_group(args.checkpoint)
         tc = meta.get("train_config", {})
         base = TrainConfig(
-            uavs=args.uavs,
-            scene=args.scene,
-            density=args.density,
+            **world,
             sharing=tc.get("sharing", "lower"),
             algo=tc.get("algo", "mardpg"),
             actor_hidden=tc.get("actor_hidden", 64),
@@ -97,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
                     "checkpoint": args.checkpoint or None,
                     "scene": args.scene,
                     "density": args.density,
+                    "density_scale": args.density_scale,
                     "uavs": args.uavs,
                     "rows": out,
                 },
