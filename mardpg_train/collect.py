@@ -14,6 +14,10 @@ the learner's snapshot), its exploration-noise RNG and the open episodes; it run
 round (inference, noise, stepping, episode assembly) and ships finished episodes back, so
 the learner's process never competes with collection for the GIL. Workers ignore SIGINT:
 the trainer handles it and checkpoints.
+
+The actors run as :class:`~mardpg_train.np_actor.NumpyActorGroup` (plain numpy, all worlds ×
+all UAVs in one batched step, BLAS held to one thread); ``actor="torch"`` runs the
+``ActorGroup`` itself under ``inference_mode`` (the reference the numpy one is tested against).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import time
 from typing import Any
 
 import numpy as np
@@ -28,6 +33,8 @@ import numpy as np
 from mardpg_sim.evaluation import EVAL_SEED_BASE as EVAL_SEED_FLOOR
 
 from .curriculum import parse_schedule, stage_slots
+
+ACTOR_BACKENDS = ("numpy", "torch")
 
 
 def episode_seed(seed: int, episode: int, env: int, n_envs: int) -> int:
@@ -42,22 +49,33 @@ class CollectorCore:
     learner's process never competes with collection for the GIL.
     """
 
-    def __init__(self, cfg_dict: dict, sim_config, envs: list[int], n_envs: int, worker: int):
-        import torch
+    def __init__(
+        self,
+        cfg_dict: dict,
+        sim_config,
+        envs: list[int],
+        n_envs: int,
+        worker: int,
+        actor: str = "numpy",
+    ):
+        from threadpoolctl import threadpool_limits
 
         from mardpg_sim.core import MultiUAVSim
 
         from .config import TrainConfig
-        from .networks import ActorGroup
 
-        self._torch = torch
+        if actor not in ACTOR_BACKENDS:
+            raise ValueError(f"collector actor {actor!r}: expected one of {ACTOR_BACKENDS}")
+        # the actor's matmuls are small: extra BLAS threads only fight the learner for the cores
+        self._blas = threadpool_limits(1, user_api="blas")
         cfg = TrainConfig.from_dict(cfg_dict)
         self.cfg = cfg
         self.envs = list(envs)
         self.n_envs = n_envs
         self.k = len(self.envs)
         self.n = cfg.uavs
-        self.policy = ActorGroup(
+        self.backend = actor
+        self._net_args = (
             sim_config.spec,
             cfg.uavs,
             cfg.sharing,
@@ -65,7 +83,8 @@ class CollectorCore:
             cfg.recurrent,
             cfg.conv_channels,
             cfg.enc_dim,
-        ).requires_grad_(False)
+        )
+        self.policy = None  # built on the first collect (from its snapshot, or a fresh init)
         self.recurrent = cfg.recurrent
         self.hs = cfg.actor_hidden if cfg.recurrent else 0
         self.rng = np.random.default_rng([cfg.seed, 3, worker])
@@ -86,6 +105,53 @@ class CollectorCore:
         self.noise = np.zeros((self.k, self.n, 2))  # correlated exploration noise state
         self.bufs = [self._empty(i) for i in range(self.k)]
         self.env_steps = 0
+        # diagnostics for `mardpg bench train` (not checkpointed): flying UAVs stepped and
+        # this process's CPU seconds in collect(), split into actor / sim.step / sim.reset
+        self.cpu = dict(agent_steps=0, collect_s=0.0, actor_s=0.0, step_s=0.0, reset_s=0.0)
+
+    def _load_actor(self, actor_state: dict | None) -> None:
+        """Load the learner's snapshot (tensors or arrays); a fresh init when there is none."""
+        if self.policy is None:
+            if self.backend == "torch":
+                from .networks import ActorGroup
+
+                self.policy = ActorGroup(*self._net_args).requires_grad_(False)
+            else:
+                from .np_actor import NumpyActorGroup
+
+                self.policy = NumpyActorGroup(*self._net_args)
+                if actor_state is None:
+                    from .networks import ActorGroup
+
+                    actor_state = ActorGroup(*self._net_args).state_dict()
+        if actor_state is None:
+            return
+        if self.backend == "torch":
+            import torch
+
+            self.policy.load_state_dict({k: torch.as_tensor(v) for k, v in actor_state.items()})
+        else:
+            self.policy.load_state_dict(actor_state)
+
+    def _act(self) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Every world's UAVs one step: (actions (k, n, 2) float64, next h, next c)."""
+        if self.backend == "numpy":
+            a, h2, c2 = self.policy.step(self.obs, self.h, self.c)
+            return a.astype(np.float64), h2, c2
+        import torch
+
+        with torch.inference_mode():
+            o = torch.from_numpy(self.obs)
+            st = (torch.from_numpy(self.h), torch.from_numpy(self.c)) if self.recurrent else None
+            a, st = self.policy.step(o, st)
+            a = a.numpy().astype(np.float64)
+        if not self.recurrent:
+            return a, None, None
+        return a, st[0].numpy().copy(), st[1].numpy().copy()
+
+    def counters(self) -> dict[str, float]:
+        """Cumulative diagnostics since this core was built (see ``self.cpu``)."""
+        return {"env_steps": self.env_steps, **self.cpu}
 
     def _sim_for(self, stage: int):
         st = self.stages[stage]
@@ -142,26 +208,24 @@ class CollectorCore:
         curriculum stage ``stage``. Returns (episodes, per-episode stats, env_steps)."""
         from .replay import Episode
 
-        torch = self._torch
+        clock = time.process_time
+        t_start = clock()
         self.stage = stage
-        if actor_state is not None:
-            self.policy.load_state_dict(actor_state)
+        self._load_actor(actor_state)
+        cpu = self.cpu
         episodes, stats = [], []
         for _ in range(vec_steps):
-            with torch.inference_mode():
-                o = torch.from_numpy(self.obs)
-                st = (
-                    (torch.from_numpy(self.h), torch.from_numpy(self.c)) if self.recurrent else None
-                )
-                a, st = self.policy.step(o, st)
-                a = a.numpy().astype(np.float64)
+            t0 = clock()
+            a, h2, c2 = self._act()
+            cpu["actor_s"] += clock() - t0
             a = self._explore(a, sigma)
             a = (np.clip(a, -1.0, 1.0) * self.active[..., None]).astype(np.float32)
-            if self.recurrent:
-                h2, c2 = st[0].numpy().copy(), st[1].numpy().copy()
+            cpu["agent_steps"] += int(self.active.sum())
             for i, sim in enumerate(self.sims):
                 sl = self.slots(i)
+                t0 = clock()
                 o2, r, ev, done = self._step_world(i, a[i], sl)
+                cpu["step_s"] += clock() - t0
                 b = self.bufs[i]
                 b["act"].append(a[i])
                 b["rew"].append(r.astype(np.float32))
@@ -198,12 +262,15 @@ class CollectorCore:
                     }
                 )
                 self.ep_idx[i] += 1
+                t0 = clock()
                 self._reset_world(i)
+                cpu["reset_s"] += clock() - t0
                 self.h[i] = 0.0
                 self.c[i] = 0.0
                 self.noise[i] = 0.0
                 self.bufs[i] = self._empty(i)
             self.env_steps += self.k
+        cpu["collect_s"] += clock() - t_start
         return episodes, stats, self.env_steps
 
     def _step_world(self, i: int, a: np.ndarray, sl: np.ndarray):
@@ -262,6 +329,7 @@ class CollectorCore:
         for s in self.sims:
             s.close()
         self.sims = []
+        self._blas.restore_original_limits()
 
 
 def _worker(conn, args) -> None:
@@ -269,9 +337,10 @@ def _worker(conn, args) -> None:
     # pybullet prints a line per world on the C stdout; keep the trainer's terminal clean
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    import torch
+    if "torch" in args[5:]:  # the numpy actor (the default) needs no torch here
+        import torch
 
-    torch.set_num_threads(1)
+        torch.set_num_threads(1)
     core = None
     try:
         core = CollectorCore(*args)
@@ -297,9 +366,12 @@ class Collector:
 
     ``start(vec_steps, sigma, actors)`` ships a snapshot of the actors and returns at once;
     ``wait()`` gathers (episodes, stats) in world order. Between the two the trainer learns.
+    ``actor``: the workers' actor implementation (:data:`ACTOR_BACKENDS`, numpy by default).
     """
 
-    def __init__(self, cfg, sim_config):
+    def __init__(self, cfg, sim_config, actor: str = "numpy"):
+        if actor not in ACTOR_BACKENDS:
+            raise ValueError(f"collector actor {actor!r}: expected one of {ACTOR_BACKENDS}")
         self.n_envs = cfg.n_envs
         self.n_workers = cfg.n_workers
         self.env_steps = 0
@@ -311,21 +383,22 @@ class Collector:
         self._procs: list = []
         self._pending: tuple | None = None
         if cfg.n_workers == 0:
-            self._local = CollectorCore(cfg.to_dict(), sim_config, splits[0], cfg.n_envs, 0)
+            self._local = CollectorCore(cfg.to_dict(), sim_config, splits[0], cfg.n_envs, 0, actor)
             return
         if getattr(cfg, "ray", False):  # the same workers as Ray actors (ray_collect.py)
             from .ray_collect import RayConn, init_ray
 
             ray = init_ray(cfg.ray_address)
             for w, envs in enumerate(splits):
-                self._conns.append(RayConn(ray, (cfg.to_dict(), sim_config, envs, cfg.n_envs, w)))
+                args = (cfg.to_dict(), sim_config, envs, cfg.n_envs, w, actor)
+                self._conns.append(RayConn(ray, args))
             for c in self._conns:
                 self._recv(c)
             return
         ctx = mp.get_context("forkserver" if os.name == "posix" else "spawn")
         for w, envs in enumerate(splits):
             parent, child = ctx.Pipe()
-            args = (cfg.to_dict(), sim_config, envs, cfg.n_envs, w)
+            args = (cfg.to_dict(), sim_config, envs, cfg.n_envs, w, actor)
             p = ctx.Process(target=_worker, args=(child, args), daemon=True, name=f"collector-{w}")
             p.start()
             child.close()
@@ -352,7 +425,8 @@ class Collector:
         return [self._recv(c) for c in self._conns]
 
     def start(self, vec_steps: int, sigma: float, actors, stage: int = 0) -> None:
-        state = {k: v.detach().to("cpu", copy=True) for k, v in actors.state_dict().items()}
+        # numpy arrays: the workers' actor reads them as they are (and pickles them cheaply)
+        state = {k: v.detach().cpu().numpy().copy() for k, v in actors.state_dict().items()}
         if self._local is not None:
             self._pending = ("local", self._local.collect(vec_steps, sigma, state, stage))
             return
@@ -373,6 +447,14 @@ class Collector:
 
     def state_dict(self) -> list[dict]:
         return self._call_all("state_dict", [()] * max(1, len(self._conns)))
+
+    def counters(self) -> dict[str, float]:
+        """The workers' :meth:`CollectorCore.counters`, summed (diagnostics, not checkpointed)."""
+        out: dict[str, float] = {}
+        for c in self._call_all("counters", [()] * max(1, len(self._conns))):
+            for k, v in c.items():
+                out[k] = out.get(k, 0) + v
+        return out
 
     def load_state_dict(self, states: list[dict]) -> None:
         if len(states) != max(1, len(self._conns)):
