@@ -105,9 +105,10 @@ class CollectorCore:
         self.noise = np.zeros((self.k, self.n, 2))  # correlated exploration noise state
         self.bufs = [self._empty(i) for i in range(self.k)]
         self.env_steps = 0
-        # diagnostics for `mardpg bench train` (not checkpointed): flying UAVs stepped and
-        # this process's CPU seconds in collect(), split into actor / sim.step / sim.reset
-        self.cpu = dict(agent_steps=0, collect_s=0.0, actor_s=0.0, step_s=0.0, reset_s=0.0)
+        # diagnostics for `mardpg bench train` (not checkpointed): flying UAVs stepped, episodes
+        # finished and this process's CPU seconds in collect(): actor / sim.step / sim.reset
+        self.cpu = dict(agent_steps=0, episodes=0, collect_s=0.0, actor_s=0.0, step_s=0.0)
+        self.cpu["reset_s"] = 0.0
 
     def _load_actor(self, actor_state: dict | None) -> None:
         """Load the learner's snapshot (tensors or arrays); a fresh init when there is none."""
@@ -251,6 +252,7 @@ class CollectorCore:
                     np.stack(b["c"]) if self.recurrent else None,
                 )
                 episodes.append(ep)
+                cpu["episodes"] += 1
                 stats.append(
                     {
                         "seed": self.seed_of(i),

@@ -75,8 +75,14 @@ def _collect(cfg, actors, backend, rounds, vec):
             episodes += eps
             stats += st
         open_eps = col.state_dict()
+        counters = col.counters()
     finally:
         col.close()
+    # the bench's diagnostics count what was collected: flying UAVs stepped, episodes finished
+    flying = sum(int(e.active.sum()) for e in episodes)
+    flying += sum(int(np.sum(b["active"])) for w in open_eps for b in w["bufs"])
+    assert (counters["agent_steps"], counters["episodes"]) == (flying, len(episodes))
+    assert counters["env_steps"] == rounds * vec * cfg.n_envs
     return episodes, stats, open_eps
 
 

@@ -1,10 +1,16 @@
-"""``mardpg bench train``: learner updates/s per algorithm and collector agent-steps/s while
-learning.
+"""``mardpg bench train``: learner updates/s per algorithm and collector agent-steps/s, alone
+and while learning, against the bare simulator's.
 
 Learner figures use synthetic episodes (the update cost does not depend on the data) at
 two sizes: the paper's (batch 128 x 80 steps + 20 burn-in) and this build's defaults.
-The collection figure runs the real collector (worker processes, pillars) concurrently
-with learner updates, as in training. Prints figures; ``--json FILE`` writes them too.
+The collection figures run the real collector (worker processes, numpy actors) alone, then
+concurrently with learner updates at the training ratio (``--update-every`` env steps per
+``--updates-per-round`` updates), as in training. Agent-steps count flying UAVs, as
+``mardpg bench sim`` does; its figure for the same scene, density and team is measured in
+this process (``bench_sim._bench_one``) and each collector figure is printed as a ratio of
+it. Per round, the collector's CPU seconds (in the worker, split into actor / sim.step /
+sim.reset / the rest) and the learner's (this process) say which side bounds collection
+while learning. Prints figures; ``--json FILE`` writes them too.
 """
 
 from __future__ import annotations
@@ -32,6 +38,21 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "volume fraction",
     )
     parser.add_argument("--skip-paper-size", action="store_true", help="only the default sizes")
+    parser.add_argument(
+        "--update-every",
+        type=int,
+        default=None,
+        help="env steps per round of the collection figures (default: the training default)",
+    )
+    parser.add_argument(
+        "--updates-per-round",
+        type=int,
+        default=None,
+        help="learner updates per round while learning (default: the training default)",
+    )
+    parser.add_argument(
+        "--sim-steps", type=int, default=300, help="timed steps of the bare-simulator figure"
+    )
 
 
 def _synthetic_replay(cfg, spec, rng):
@@ -82,7 +103,6 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from mardpg_core.spec import DEFAULT_SPEC
-    from mardpg_train.collect import Collector
     from mardpg_train.config import ALGOS, TrainConfig
     from mardpg_train.learner import Learner
 
@@ -93,6 +113,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--algos: unknown algorithm {a!r}; expected {sorted(ALGOS)}")
     if args.uavs < 1 or args.seconds <= 0:
         raise ValueError("--uavs must be >= 1 and --seconds > 0")
+    for name in ("update_every", "updates_per_round", "sim_steps"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     base = TrainConfig()
     torch.set_num_threads(base.torch_threads)
     sizes = {"default": {}}
@@ -127,8 +151,74 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    # collection concurrent with learning, as in training (default sizes, first algo)
-    algo = algos[0]
+    # the collector's actor step, numpy (the default) against torch inference_mode
+    out["actor_step"] = _actor_step(args, algos[0])
+    # collection alone and concurrent with learning, as in training (default sizes, first algo)
+    out["collector"] = _collection(args, algos[0], rng)
+    out["sim"] = out["collector"].pop("sim")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+        print(f"wrote {args.json}", file=sys.stderr)
+    return 0
+
+
+def _actor_step(args: argparse.Namespace, algo: str, steps: int = 300) -> dict:
+    """CPU µs of one collector actor step (every world's UAVs), numpy against torch."""
+    import numpy as np
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from mardpg_core.spec import DEFAULT_SPEC
+    from mardpg_train.config import TrainConfig
+    from mardpg_train.networks import ActorGroup
+    from mardpg_train.np_actor import NumpyActorGroup
+
+    cfg = TrainConfig(algo=algo, uavs=args.uavs, sharing="full" if algo == "rdpg" else "lower")
+    net = (DEFAULT_SPEC, cfg.uavs, cfg.sharing, cfg.actor_hidden, cfg.recurrent)
+    net += (cfg.conv_channels, cfg.enc_dim)
+    group = ActorGroup(*net).requires_grad_(False)
+    fast = NumpyActorGroup(*net)
+    fast.load_state_dict(group.state_dict())
+    rng = np.random.default_rng(0)
+    obs = rng.random((cfg.n_envs, cfg.uavs, DEFAULT_SPEC.obs_dim), dtype=np.float32)
+    h = np.zeros((cfg.n_envs, cfg.uavs, cfg.actor_hidden), np.float32)
+
+    def torch_step():
+        with torch.inference_mode():
+            st = (torch.from_numpy(h), torch.from_numpy(h)) if cfg.recurrent else None
+            group.step(torch.from_numpy(obs), st)
+
+    res = {}
+    with threadpool_limits(1, user_api="blas"):  # as in the collector
+        for name, fn in (("numpy", lambda: fast.step(obs, h, h)), ("torch", torch_step)):
+            fn()
+            t0 = time.process_time()
+            for _ in range(steps):
+                fn()
+            res[f"{name}_us"] = round((time.process_time() - t0) / steps * 1e6, 1)
+    print(
+        f"collector actor step ({algo}, {cfg.n_envs} worlds x {cfg.uavs} UAVs), CPU: numpy "
+        f"{res['numpy_us']:.0f} µs, torch inference_mode {res['torch_us']:.0f} µs",
+        flush=True,
+    )
+    return res
+
+
+def _collection(args: argparse.Namespace, algo: str, rng) -> dict:
+    """The collector's figures, alone and while learning, with the bare simulator's beside them."""
+    from mardpg_core.spec import DEFAULT_SPEC
+    from mardpg_train.collect import Collector
+    from mardpg_train.config import TrainConfig
+    from mardpg_train.learner import Learner
+
+    from .bench_sim import _bench_one
+
+    kw = {}
+    if args.update_every is not None:
+        kw["update_every"] = args.update_every
+    if args.updates_per_round is not None:
+        kw["updates_per_round"] = args.updates_per_round
     cfg = TrainConfig(
         algo=algo,
         uavs=args.uavs,
@@ -136,29 +226,74 @@ def run(args: argparse.Namespace) -> int:
         density=args.density,
         density_scale=args.density_scale,
         sharing="full" if algo == "rdpg" else "lower",
+        **kw,
     ).validate()
+    # the bare simulator, same scene / density / team, in this process (`mardpg bench sim`)
+    sim = {
+        clk: _bench_one(
+            args.scene, args.uavs, args.density, args.sim_steps, 0, fn, args.density_scale
+        )["agent_steps_per_s"]
+        for clk, fn in (("wall", time.perf_counter), ("cpu", time.process_time))
+    }
+    print(
+        f"bare simulator  {args.scene} {args.density} ({args.density_scale}), {args.uavs} UAVs: "
+        f"{sim['wall']:8.1f} agent-steps/s, {sim['cpu']:8.1f} per CPU-s (mardpg bench sim)",
+        flush=True,
+    )
+    res: dict = {"sim": {"agent_steps_per_s": round(sim["wall"], 1)}}
+    res["sim"]["agent_steps_per_cpu_s"] = round(sim["cpu"], 1)
     learner = Learner(cfg, DEFAULT_SPEC)
     rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
     col = Collector(cfg, cfg.sim_config())
+    vec = max(1, -(-cfg.update_every // cfg.n_envs))
     try:
+        col.start(vec, cfg.noise_start, learner.actors)  # warm-up: worker start, first worlds
+        col.wait()
         for learn in (False, True):
-            vec = max(1, -(-cfg.update_every // cfg.n_envs))
-            steps0, upd, t0 = col.env_steps, 0, time.perf_counter()
+            c0, upd, rounds = col.counters(), 0, 0
+            learn_cpu = wait_s = 0.0
+            t0 = time.perf_counter()
             while time.perf_counter() - t0 < args.seconds:
                 col.start(vec, cfg.noise_start, learner.actors)
                 if learn:
+                    p0 = time.process_time()
                     for _ in range(cfg.updates_per_round):
                         learner.update(
                             rp.sample(cfg.batch_size, cfg.window, cfg.burn_in, learner.rng)
                         )
                         upd += 1
+                    learn_cpu += time.process_time() - p0
+                w0 = time.perf_counter()
                 col.wait()
+                wait_s += time.perf_counter() - w0
+                rounds += 1
             dt = time.perf_counter() - t0
+            c1 = col.counters()
+            d = {k: c1[k] - c0[k] for k in c1}
+            steps = d["agent_steps"]
             key = "while_learning" if learn else "alone"
-            out["collector"][key] = {
-                "agent_steps_per_s": round((col.env_steps - steps0) * args.uavs / dt, 1),
-                "env_steps_per_s": round((col.env_steps - steps0) / dt, 1),
+            other = d["collect_s"] - d["actor_s"] - d["step_s"] - d["reset_s"]
+            r = {
+                "agent_steps_per_s": round(steps / dt, 1),
+                "ratio_to_sim": round(steps / dt / sim["wall"], 3),
+                "agent_steps_per_collector_cpu_s": round(steps / d["collect_s"], 1),
+                "ratio_to_sim_cpu": round(steps / d["collect_s"] / sim["cpu"], 3),
+                "env_steps_per_s": round(d["env_steps"] / dt, 1),
+                "episodes": d["episodes"],
+                "mean_episode_env_steps": round(d["env_steps"] / max(1, d["episodes"]), 1),
                 "updates_per_s": round(upd / dt, 3),
+                "rounds": rounds,
+                "collector_cpu_s_per_round": round(d["collect_s"] / rounds, 4),
+                "collector_cpu_split": {
+                    "actor": round(d["actor_s"] / d["collect_s"], 3),
+                    "sim_step": round(d["step_s"] / d["collect_s"], 3),
+                    "sim_reset": round(d["reset_s"] / d["collect_s"], 3),
+                    "rest": round(other / d["collect_s"], 3),
+                },
+                "learner_cpu_s_per_round": round(learn_cpu / rounds, 4),
+                "learner_wait_s_per_round": round(wait_s / rounds, 4),
+                "update_every": cfg.update_every,
+                "updates_per_round": cfg.updates_per_round if learn else 0,
                 "n_envs": cfg.n_envs,
                 "n_workers": cfg.n_workers,
                 "algo": algo,
@@ -166,18 +301,31 @@ def run(args: argparse.Namespace) -> int:
                 "density": args.density,
                 "density_scale": args.density_scale,
             }
-            c = out["collector"][key]
+            res[key] = r
+            sp = r["collector_cpu_split"]
             print(
-                f"collector {key:15s} {cfg.n_envs} worlds / {cfg.n_workers} worker(s), "
-                f"{args.scene} "
-                f"{args.density}: {c['agent_steps_per_s']:8.1f} agent-steps/s, "
-                f"learner {c['updates_per_s']:.2f} updates/s",
+                f"collector {key:15s} {cfg.n_envs} worlds / {cfg.n_workers} worker(s): "
+                f"{r['agent_steps_per_s']:8.1f} agent-steps/s = {r['ratio_to_sim']:.0%} of the "
+                f"bare simulator; per collector CPU-s {r['agent_steps_per_collector_cpu_s']:.0f} "
+                f"= {r['ratio_to_sim_cpu']:.0%} (actor {sp['actor']:.0%}, sim.step "
+                f"{sp['sim_step']:.0%}, sim.reset {sp['sim_reset']:.0%}, rest {sp['rest']:.0%}); "
+                f"{r['episodes']} episodes of {r['mean_episode_env_steps']:.0f} steps",
                 flush=True,
             )
+            if learn:
+                bound = (
+                    "the learner (the collector waits for the round's updates)"
+                    if r["learner_cpu_s_per_round"] > r["collector_cpu_s_per_round"]
+                    else "the collector"
+                )
+                print(
+                    f"  round of {vec * cfg.n_envs} env steps + {cfg.updates_per_round} "
+                    f"update(s): collector {r['collector_cpu_s_per_round']:.3f} CPU-s, learner "
+                    f"{r['learner_cpu_s_per_round']:.3f} CPU-s, learner waited "
+                    f"{r['learner_wait_s_per_round']:.3f} s; {r['updates_per_s']:.2f} updates/s; "
+                    f"bounded by {bound}",
+                    flush=True,
+                )
     finally:
         col.close()
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
-        print(f"wrote {args.json}", file=sys.stderr)
-    return 0
+    return res
