@@ -122,3 +122,11 @@ def test_collector_numpy_actor_gives_the_torch_actors_transitions(algo, density,
 def test_collector_rejects_unknown_actor_backend():
     with pytest.raises(ValueError, match="collector actor 'jax'"):
         Collector(tiny_config(), tiny_config().sim_config(), actor="jax")
+
+
+def test_bench_train_bad_ratio_is_one_line(capsys):
+    from mardpg_nav.cli import main as cli_main
+
+    assert cli_main(["bench", "train", "--update-every", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--update-every" in err[0] and ">= 1" in err[0]

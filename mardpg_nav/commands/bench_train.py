@@ -205,6 +205,43 @@ def _actor_step(args: argparse.Namespace, algo: str, steps: int = 300) -> dict:
     return res
 
 
+def _collector_backends(cfg, actors, vec: int, rounds: int = 4, per: int = 5) -> dict:
+    """The whole collector's CPU per flying agent-step with each actor backend, in this
+    process, rounds interleaved so that both see the same load."""
+    from mardpg_train.collect import ACTOR_BACKENDS, CollectorCore
+
+    state = {k: v.detach().cpu().numpy().copy() for k, v in actors.state_dict().items()}
+    envs = list(range(cfg.n_envs))
+    cores = {
+        b: CollectorCore(cfg.to_dict(), cfg.sim_config(), envs, cfg.n_envs, 0, b)
+        for b in ACTOR_BACKENDS
+    }
+    try:
+        for c in cores.values():
+            c.collect(vec, cfg.noise_start, state)  # warm-up
+        c0 = {b: c.counters() for b, c in cores.items()}
+        for _ in range(rounds):
+            for c in cores.values():
+                for _ in range(per):
+                    c.collect(vec, cfg.noise_start, state)
+        res = {}
+        for b, c in cores.items():
+            c1 = c.counters()
+            res[b] = round(
+                (c1["agent_steps"] - c0[b]["agent_steps"]) / (c1["collect_s"] - c0[b]["collect_s"]),
+                1,
+            )
+    finally:
+        for c in cores.values():
+            c.close()
+    print(
+        f"collector agent-steps per CPU-s, in this process: numpy actor {res['numpy']:.0f}, "
+        f"torch actor {res['torch']:.0f}",
+        flush=True,
+    )
+    return {f"{b}_agent_steps_per_cpu_s": v for b, v in res.items()}
+
+
 def _collection(args: argparse.Namespace, algo: str, rng) -> dict:
     """The collector's figures, alone and while learning, with the bare simulator's beside them."""
     from mardpg_core.spec import DEFAULT_SPEC
@@ -243,9 +280,10 @@ def _collection(args: argparse.Namespace, algo: str, rng) -> dict:
     res: dict = {"sim": {"agent_steps_per_s": round(sim["wall"], 1)}}
     res["sim"]["agent_steps_per_cpu_s"] = round(sim["cpu"], 1)
     learner = Learner(cfg, DEFAULT_SPEC)
+    vec = max(1, -(-cfg.update_every // cfg.n_envs))
+    res["backends"] = _collector_backends(cfg, learner.actors, vec)
     rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
     col = Collector(cfg, cfg.sim_config())
-    vec = max(1, -(-cfg.update_every // cfg.n_envs))
     try:
         col.start(vec, cfg.noise_start, learner.actors)  # warm-up: worker start, first worlds
         col.wait()
