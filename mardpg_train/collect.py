@@ -35,6 +35,19 @@ from mardpg_sim.evaluation import EVAL_SEED_BASE as EVAL_SEED_FLOOR
 from .curriculum import parse_schedule, stage_slots
 
 ACTOR_BACKENDS = ("numpy", "torch")
+_BLAS_LIMITED = False
+
+
+def _one_blas_thread() -> None:
+    """numpy's BLAS on one thread in this process, from the first collector core on (kept):
+    at the actor's sizes extra OpenBLAS threads add CPU time, not speed, and fight the
+    learner for the cores."""
+    global _BLAS_LIMITED
+    if not _BLAS_LIMITED:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1, user_api="blas")
+        _BLAS_LIMITED = True
 
 
 def episode_seed(seed: int, episode: int, env: int, n_envs: int) -> int:
@@ -58,16 +71,13 @@ class CollectorCore:
         worker: int,
         actor: str = "numpy",
     ):
-        from threadpoolctl import threadpool_limits
-
         from mardpg_sim.core import MultiUAVSim
 
         from .config import TrainConfig
 
         if actor not in ACTOR_BACKENDS:
             raise ValueError(f"collector actor {actor!r}: expected one of {ACTOR_BACKENDS}")
-        # the actor's matmuls are small: extra BLAS threads only fight the learner for the cores
-        self._blas = threadpool_limits(1, user_api="blas")
+        _one_blas_thread()
         cfg = TrainConfig.from_dict(cfg_dict)
         self.cfg = cfg
         self.envs = list(envs)
@@ -331,7 +341,6 @@ class CollectorCore:
         for s in self.sims:
             s.close()
         self.sims = []
-        self._blas.restore_original_limits()
 
 
 def _worker(conn, args) -> None:
