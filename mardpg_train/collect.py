@@ -74,6 +74,9 @@ class CollectorCore:
         from mardpg_sim.core import MultiUAVSim
 
         from .config import TrainConfig
+        from .replay import Episode  # imports torch: here, not in the first round
+
+        self._episode = Episode
 
         if actor not in ACTOR_BACKENDS:
             raise ValueError(f"collector actor {actor!r}: expected one of {ACTOR_BACKENDS}")
@@ -217,8 +220,7 @@ class CollectorCore:
     def collect(self, vec_steps: int, sigma: float, actor_state: dict | None, stage: int = 0):
         """Step every world ``vec_steps`` times; episodes that start from now on are of
         curriculum stage ``stage``. Returns (episodes, per-episode stats, env_steps)."""
-        from .replay import Episode
-
+        Episode = self._episode
         clock = time.process_time
         t_start = clock()
         self.stage = stage
@@ -348,10 +350,9 @@ def _worker(conn, args) -> None:
     # pybullet prints a line per world on the C stdout; keep the trainer's terminal clean
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)
-    if "torch" in args[5:]:  # the numpy actor (the default) needs no torch here
-        import torch
+    import torch
 
-        torch.set_num_threads(1)
+    torch.set_num_threads(1)
     core = None
     try:
         core = CollectorCore(*args)
