@@ -81,3 +81,133 @@ PINNED = {
 @pytest.mark.parametrize("key", sorted(PINNED))
 def test_rollout_bit_identical(key):
     assert rollout_digest(*key) == PINNED[key]
+
+
+def generated_digest(
+    scene: str, n: int, seed: int, response: str = "none", cone_deg: float = 0.0
+) -> str:
+    """sha256 over a 160-step rollout in generated worlds (volume scale: the generator's own
+    axis), with a vehicle response or cone beams where asked: the step's other code paths."""
+    from mardpg_sim.spec import Spec
+
+    cfg = SimConfig(
+        scene=scene,
+        density=0.1,
+        density_scale="volume",
+        n_uavs=n,
+        max_steps=90,
+        response=response,
+        spec=Spec(ray_cone_half_angle_deg=cone_deg),
+    )
+    sim = MultiUAVSim(cfg)
+    rng = np.random.default_rng(seed)
+    h = hashlib.sha256()
+    obs = sim.reset(seed)
+    h.update(obs.tobytes())
+    for t in range(160):
+        if sim.all_done:
+            obs = sim.reset(seed + 1000 + t)
+            h.update(obs.tobytes())
+        a = np.clip(3.0 * obs[:, -2:].astype(np.float64) + rng.normal(0, 0.3, (n, 2)), -1, 1)
+        obs, reward, event, done = sim.step(a)
+        for arr in (obs, reward, event, done, sim.ranges_m, sim.ray_dirs, sim.pos, sim.clearance()):
+            h.update(np.ascontiguousarray(arr).tobytes())
+    sim.close()
+    return h.hexdigest()
+
+
+def env_digest(scene: str, n: int, seed: int) -> str:
+    """sha256 over a PettingZoo rollout: observations, rewards, flags and infos per agent."""
+    from mardpg_sim.env import make_env
+
+    env = make_env(scene=scene, density=0.1, density_scale="volume", n_uavs=n, max_steps=60)
+    rng = np.random.default_rng(seed)
+    h = hashlib.sha256()
+    obs, infos = env.reset(seed=seed)
+    for _t in range(120):
+        if not env.agents:
+            obs, infos = env.reset()
+        act = {
+            a: np.clip(3.0 * obs[a][-2:] + rng.normal(0, 0.3, 2), -1, 1).astype(np.float32)
+            for a in env.agents
+        }
+        obs, rew, term, trunc, infos = env.step(act)
+        for a in sorted(obs):
+            h.update(a.encode())
+            h.update(obs[a].tobytes())
+            h.update(np.float64(rew[a]).tobytes())
+            h.update(bytes([term[a], trunc[a]]))
+            i = infos[a]
+            for k in ("position", "goal", "ranges_m", "ray_dirs"):
+                h.update(np.ascontiguousarray(i[k]).tobytes())
+            h.update(repr((i["heading"], i["climb"], i["event"], i["path_length_m"])).encode())
+    env.close()
+    return h.hexdigest()
+
+
+# computed on the simulator before the per-step cost and the ring-ray pass were batched
+PINNED_GENERATED = {
+    (
+        "pillars",
+        10,
+        11,
+        "none",
+        0.0,
+    ): "8b2820a2cab66b467218d7dd674d5391824a95aaea1d7cb45d5ffcc94e09f43d",
+    (
+        "cylinders",
+        10,
+        12,
+        "none",
+        0.0,
+    ): "475457672e5f8e421576debf90503f976ffac12dfe68ccdecc8536eeb446dcb6",
+    (
+        "forest",
+        10,
+        13,
+        "none",
+        0.0,
+    ): "a4fd8afd3d4b7e3e344b9721686ca60439ff12a1fbf23528f36dc597ac138cf5",
+    (
+        "rings",
+        10,
+        14,
+        "none",
+        0.0,
+    ): "40ea87afd1dc89c82ba920f71fe2a03b984a623bc0fbf58e601ca7831b555ce1",
+    (
+        "rings",
+        5,
+        15,
+        "none",
+        3.0,
+    ): "0c6842a835bd3c1eddbd0170f5bc402a8adeea8b82be670be694c45ca9d3a45c",
+    (
+        "pillars",
+        5,
+        16,
+        "random",
+        0.0,
+    ): "7fce0d0ecf21361f78d76f309fd9dab25f7a6293734eaf093cea4b75c5389d57",
+    (
+        "rings",
+        5,
+        17,
+        "px4",
+        0.0,
+    ): "82940dfe2506567722a04a822e5f6be53f1e9e3b4616f59de06198e0f8d55430",
+}
+PINNED_ENV = {
+    ("pillars", 5, 21): "0e908b3fd303233bb4e55079c2dd6d00fb85e5edfe4b8e6050e6284c7c05f3c0",
+    ("rings", 5, 22): "921f8a25b3cef5355801db684e5e32b626b7de497e12ebb3cb99909f38478db6",
+}
+
+
+@pytest.mark.parametrize("key", sorted(PINNED_GENERATED))
+def test_generated_rollout_bit_identical(key):
+    assert generated_digest(*key) == PINNED_GENERATED[key]
+
+
+@pytest.mark.parametrize("key", sorted(PINNED_ENV))
+def test_env_rollout_bit_identical(key):
+    assert env_digest(*key) == PINNED_ENV[key]
