@@ -218,3 +218,26 @@ def test_ring_world_rays_agree_with_collision_sdf():
     ref = np.where(ref < rmax - r0, ref, np.inf)
     assert _check_against_reference(t, ref, ts_, vals, on) <= 2
     w.close()
+
+
+def _torus_digest() -> str:
+    """sha256 of first_hit over random, grazing and near-surface rays, grouped and single."""
+    import hashlib
+
+    rng = np.random.default_rng(5)
+    tori = _random_tori(rng, 8)
+    ts = TorusSet(tori)
+    start, dirs, _ = _rays(rng, tori, 70)
+    origins = rng.uniform(-10, 10, (60, 3))
+    gdirs = rng.normal(size=(60, 25, 3))
+    gdirs /= np.linalg.norm(gdirs, axis=2, keepdims=True)
+    h = hashlib.sha256()
+    h.update(ts.first_hit_rays(start, dirs, 9.49).tobytes())
+    h.update(ts.first_hit(origins, gdirs, 0.51, 10.0).tobytes())
+    return h.hexdigest()
+
+
+def test_torus_ranges_bit_identical():
+    """Pinned on the first analytic implementation: faster culls may drop only pairs that
+    cannot hit, and the surviving pairs' arithmetic is unchanged."""
+    assert _torus_digest() == "2c327ae3249e4dd710a40b90cf5c8628a9279d794787747182c62cf5714f03f9"
