@@ -41,13 +41,13 @@ from .spec import (
     add_range_noise,
     beam_directions,
     observation_unchecked,
+    ray_directions_body,
     ray_directions_world,
-    step_kinematics,
     validate_action,
     wrap_angle,
 )
 from .vehicle import RESPONSE_NAMES, ResponseParams, climb_rad, preset, response_step
-from .world import SCENES, World, WorldConfig, resolve_scene
+from .world import RAY_CULL_MARGIN_M, SCENES, World, WorldConfig, resolve_scene
 
 RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
 
@@ -163,7 +163,8 @@ class MultiUAVSim:
         self._noise_rng = np.random.default_rng(0)
         self._fwd_ray = self._forward_ray_index()
         self.response = None  # vehicle response parameters of the episode (SimConfig.response)
-        self._owner_all = np.repeat(np.arange(self.n_uavs), self.spec.n_rays)
+        body = ray_directions_body(self.spec)  # (n_rays, 3) level body frame
+        self._body_cols = (body[:, 0].copy(), body[:, 1].copy(), body[:, 2].copy())
 
     def _forward_ray_index(self) -> int:
         s = self.spec
@@ -272,15 +273,20 @@ class MultiUAVSim:
     def all_done(self) -> bool:
         return not self.active.any()
 
-    def _sense(self, who: np.ndarray) -> None:
-        """Cast the rays of the UAVs in ``who`` (one batched call); others keep old readings."""
+    def _sense(self, who: np.ndarray, trig=None, nearest_uav=None) -> None:
+        """Cast the rays of the UAVs in ``who`` (one batched call); others keep old readings.
+        ``trig``: (cos, sin) of every UAV's heading, (n,) each, and ``nearest_uav``: each UAV's
+        distance to the nearest other one in ``who`` (n,), where the step has them."""
+        near = None
+        if nearest_uav is not None:
+            reach = self.spec.range_max_m + self.spec.uav_radius_m + RAY_CULL_MARGIN_M
+            near = nearest_uav <= reach
         if not hasattr(self, "ranges_m"):
             self.ranges_m = np.full((self.n_uavs, self.spec.n_rays), self.spec.range_max_m)
             self.ray_dirs = ray_directions_world(self.heading, self.spec)
         idx = np.flatnonzero(who)
         if idx.size == 0:
             return
-        r = self.spec.n_rays
         if (
             self.spec.ray_cone_half_angle_deg > 0.0
         ):  # cone beams: nearest hit of each sub-ray bundle
@@ -289,17 +295,28 @@ class MultiUAVSim:
             self.ray_dirs[idx] = dirs
             return
         if idx.size == self.n_uavs:  # everyone: no gathers
-            dirs = ray_directions_world(self.heading, self.spec)  # (n, 25, 3)
-            origins = np.repeat(self.pos, r, axis=0)
-            self.ray_dirs = dirs
-            ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), self._owner_all)
-            self.ranges_m = ranges.reshape(self.n_uavs, r)
+            self.ray_dirs = dirs = self._ray_dirs_all(trig)  # (n, 25, 3)
+            self.ranges_m = self.world.cast_groups(self.pos, dirs, None, near)
             return
         dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
-        origins = np.repeat(self.pos[idx], r, axis=0)
-        ranges = self.world.cast_rays(origins, dirs.reshape(-1, 3), np.repeat(idx, r))
-        self.ranges_m[idx] = ranges.reshape(idx.size, r)
+        self.ranges_m[idx] = self.world.cast_groups(
+            self.pos[idx], dirs, idx, None if near is None else near[idx]
+        )
         self.ray_dirs[idx] = dirs
+
+    def _ray_dirs_all(self, trig=None) -> np.ndarray:
+        """:func:`ray_directions_world` of every UAV, from the step's cos/sin of the heading."""
+        if trig is None:
+            h = self.heading.reshape(-1, 1)
+            c, s = np.cos(h), np.sin(h)
+        else:
+            c, s = trig[0].reshape(-1, 1), trig[1].reshape(-1, 1)
+        bx, by, bz = self._body_cols
+        out = np.empty((self.n_uavs, bx.shape[0], 3))
+        out[..., 0] = c * bx - s * by
+        out[..., 1] = s * bx + c * by
+        out[..., 2] = bz
+        return out
 
     def _cast_beams(self, dirs: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """(k, n_rays) beam readings: :func:`beam_directions` sub-rays, one batch, min per beam."""
@@ -320,16 +337,46 @@ class MultiUAVSim:
 
     def clearance(self) -> np.ndarray:
         """(n,) d_min of each UAV: obstacles, floor/ceiling and other flying UAVs, minus radii."""
+        return self._clearance()[0]
+
+    def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
+        """(clearance (n,), centre distance to the nearest other flying UAV (n,), inf if none)."""
         R = self.spec.uav_radius_m
         d = self.world.clearance_m(self.pos) - R
-        act = np.flatnonzero(self.active)
-        if act.size > 1:
-            pa = self.pos[act]
-            diff = pa[:, None, :] - pa[None, :, :]
-            d2 = np.einsum("ijk,ijk->ij", diff, diff)
-            d2.flat[:: act.size + 1] = np.inf
-            d[act] = np.minimum(d[act], np.sqrt(d2.min(axis=1)) - 2 * R)
-        return d
+        everyone = self.active.all()
+        act = None if everyone else np.flatnonzero(self.active)
+        k = self.n_uavs if everyone else act.size
+        if k <= 1:
+            return d, np.full(self.n_uavs, np.inf)
+        pa = self.pos if everyone else self.pos[act]
+        diff = pa[:, None, :] - pa[None, :, :]
+        d2 = np.einsum("ijk,ijk->ij", diff, diff)
+        d2.flat[:: k + 1] = np.inf
+        nearest = np.sqrt(d2.min(axis=1))
+        near = nearest - 2 * R
+        if everyone:
+            np.minimum(d, near, out=d)
+            return d, nearest
+        d[act] = np.minimum(d[act], near)
+        out = np.full(self.n_uavs, np.inf)
+        out[act] = nearest
+        return d, out
+
+    def _kinematics(self, a: np.ndarray):
+        """:func:`step_kinematics` (equation (1)) on the simulator's own state, the same
+        arithmetic in fewer calls; also returns (cos, sin) of the new heading for the rays."""
+        s = self.spec
+        if not (a.min() >= -1.0 and a.max() <= 1.0):  # NaN fails here too
+            a = validate_action(a)  # raises, or clips what lies within its 1e-6 tolerance
+        k = s.max_steer_rad
+        heading = (self.heading + a[:, 0] * k + np.pi) % (2.0 * np.pi) - np.pi
+        climb = np.minimum(np.maximum(self.climb + a[:, 1] * k, -s.max_climb_rad), s.max_climb_rad)
+        cp, ch, sh = np.cos(climb), np.cos(heading), np.sin(heading)
+        d = np.empty((heading.shape[0], 3))
+        np.multiply(ch, cp, out=d[:, 0])
+        np.multiply(sh, cp, out=d[:, 1])
+        d[:, 2] = np.sin(climb)
+        return self.pos + s.step_length_m * d, heading, climb, (ch, sh)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if self.world is None:
@@ -337,14 +384,14 @@ class MultiUAVSim:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.n_uavs, 2):
             raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
-        a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
+        if not self.active.all():
+            a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
+        trig = None
         if self.response is None:
-            new_pos, new_h, new_c = step_kinematics(
-                self.pos, self.heading, self.climb, a, self.spec
-            )
+            new_pos, new_h, new_c, trig = self._kinematics(a)
         else:
             new_pos, new_h, new_c = self._respond(a)
-        reward, event = self.advance(new_pos, new_h, new_c)
+        reward, event = self._advance(new_pos, new_h, new_c, None, trig)
         return self.obs.copy(), reward, event, ~self.active
 
     def advance(
@@ -361,37 +408,50 @@ class MultiUAVSim:
         vehicles' positions. ``time_up`` overrides the time-limit test (default ``t >= max_steps``).
         Returns (reward (n,), event (n,)).
         """
+        return self._advance(
+            np.array(new_pos, dtype=np.float64),
+            np.array(new_heading, dtype=np.float64),
+            np.array(new_climb, dtype=np.float64),
+            time_up,
+            None,
+        )
+
+    def _advance(self, new_pos, new_heading, new_climb, time_up, trig):
+        """:meth:`advance` on float64 arrays of its own (kept, not copied); ``trig`` = (cos, sin)
+        of ``new_heading`` where the caller has them."""
         cfg, rc = self.config, self.config.reward
-        was = self.active.copy()
+        was = self.active  # replaced below, never written in place
         everyone = bool(was.all())
-        m = was[:, None]
-        new_pos = np.asarray(new_pos, dtype=np.float64)
-        moved = np.linalg.norm(new_pos - self.pos, axis=1)
-        if everyone:  # the np.where below would copy every row
-            self.pos = new_pos.copy()
-            self.heading = np.array(new_heading, dtype=np.float64)
-            self.climb = np.array(new_climb, dtype=np.float64)
+        step = new_pos - self.pos
+        moved = np.sqrt(np.add.reduce(step * step, axis=1))  # np.linalg.norm's arithmetic
+        if everyone:
+            self.pos, self.heading, self.climb = new_pos, new_heading, new_climb
             self.path_length_m += moved
         else:
+            trig = None
+            m = was[:, None]
             self.pos = np.where(m, new_pos, self.pos)
-            self.heading = np.where(was, np.asarray(new_heading, dtype=np.float64), self.heading)
-            self.climb = np.where(was, np.asarray(new_climb, dtype=np.float64), self.climb)
+            self.heading = np.where(was, new_heading, self.heading)
+            self.climb = np.where(was, new_climb, self.climb)
             self.path_length_m += np.where(was, moved, 0.0)
         self.t += 1
 
-        dmin = self.clearance()
-        new_dist = np.linalg.norm(self.goal - self.pos, axis=1)
-        event = np.zeros(self.n_uavs, dtype=np.int8)
-        collided = was & ((dmin < 0.0) | ~self.world.in_bounds(self.pos))
-        arrived = was & ~collided & (new_dist <= cfg.arrival_radius_m)
-        event[collided] = EVENT_COLLIDED
-        event[arrived] = EVENT_ARRIVED
+        dmin, nearest_uav = self._clearance()
+        to_goal = self.goal - self.pos
+        new_dist = np.sqrt(np.add.reduce(to_goal * to_goal, axis=1))
+        collided = (dmin < 0.0) | ~self.world.in_bounds(self.pos)
+        arrived = new_dist <= cfg.arrival_radius_m
+        if not everyone:
+            collided &= was
+            arrived &= was
+        arrived &= ~collided
+        event = arrived.view(np.int8) | (collided.view(np.int8) << 1)  # EVENT_ARRIVED, _COLLIDED
         if (self.t >= cfg.max_steps) if time_up is None else time_up:
             event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
 
         # rays of everyone who flew this step (their final observation too)
         self.world.set_uav_positions(self.pos, was)
-        self._sense(was)
+        self._sense(was, trig, nearest_uav)
         d1, d2, d3, d4 = rc.delta
         r_trans = rc.alpha * (self.dist_goal - new_dist)
         r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
@@ -409,7 +469,7 @@ class MultiUAVSim:
         # finished bodies are parked by the next call's set_uav_positions; until then only
         # clearance() reads positions, and it ignores inactive UAVs.
         obs = self._observe()
-        self.obs = obs if everyone else np.where(m, obs, self.obs)
+        self.obs = obs if everyone else np.where(was[:, None], obs, self.obs)
         return reward, event
 
     def close(self) -> None:

@@ -14,6 +14,8 @@ JSON-serialisable dicts of ``World.obstacles``:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 SHAPES = ("box", "cylinder", "sphere", "torus")
@@ -147,17 +149,46 @@ class ObstacleSet:
                 d = p[:, None, :] - g["c"][None, : g["K"], :]  # (m, K, 3)
                 np.minimum(best, self._exact(shape, g, d, k[None, :]).min(axis=1), out=best)
             return best
-        lo, nx, ny, tables = self._grid(cutoff)
-        ij = ((p[:, :2] - lo) // GRID_CELL_M).astype(np.int64)
-        cell = ij[:, 0] * ny + ij[:, 1]
-        outside = (ij[:, 0] < 0) | (ij[:, 0] >= nx) | (ij[:, 1] < 0) | (ij[:, 1] >= ny)
-        cell[outside] = nx * ny  # the empty row
-        best = np.full(p.shape[0], cutoff)
-        for shape, cg in self._cell_groups(cutoff).items():
-            cand = cell  # the per-cell tables are gathered already: (cells, width, ...)
-            d = p[:, None, :] - cg["c"][cand]
-            np.minimum(best, self._exact(shape, cg, d, cand).min(axis=1), out=best)
+        lo, cell_hi, stride, groups = self._padded_cells(cutoff)
+        # one ring of empty cells around the grid: a point outside clips onto one of them
+        ij = np.minimum(np.maximum((p[:, :2] - lo) // GRID_CELL_M, -1.0), cell_hi)
+        cell = (ij @ stride).astype(np.int64)
+        best = None
+        for exact, cg in groups:
+            d = p[:, None, :] - cg["c"][cell]  # the per-cell tables are gathered already
+            dk = exact(cg, d, cell).min(axis=1)
+            best = np.minimum(dk, cutoff) if best is None else np.minimum(best, dk, out=best)
         return best
+
+    def prepare(self, cutoff: float) -> None:
+        """Build :meth:`sdf`'s grid for ``cutoff`` now (a world does it at construction, so its
+        first step costs what the others do)."""
+        if self.groups and np.isfinite(cutoff):
+            self._padded_cells(cutoff)
+
+    def _padded_cells(self, cutoff: float):
+        """:meth:`_cell_groups` on the grid with one ring of empty cells around it: (lo, clip
+        limit (nx, ny), weights of the padded cell index, [(exact SDF, gathered arrays)])."""
+        key = ("padded", cutoff)
+        if key not in self._grids:
+            lo, nx, ny, _tables = self._grid(cutoff)
+            # grid cell (i, j), i in [-1, nx], j in [-1, ny], is row (i + 1)·(ny + 2) + j + 1;
+            # rows of cells outside the grid point at the tables' empty last row
+            ny2 = ny + 2
+            pad = np.full((nx + 2) * ny2, nx * ny, dtype=np.int64)
+            ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+            pad[((ii + 1) * ny2 + jj + 1).ravel()] = (ii * ny + jj).ravel()
+            pad = np.concatenate([pad[ny2 + 1 :], pad[: ny2 + 1]])  # index ij @ (ny2, 1)
+            groups = [
+                (
+                    functools.partial(self._exact, shape),
+                    {k: (a[pad] if isinstance(a, np.ndarray) else a) for k, a in cg.items()},
+                )
+                for shape, cg in self._cell_groups(cutoff).items()
+            ]
+            limit = np.array([float(nx), float(ny)])
+            self._grids[key] = (lo, limit, np.array([float(ny2), 1.0]), groups)
+        return self._grids[key]
 
     def _cell_groups(self, cutoff: float) -> dict[str, dict[str, np.ndarray]]:
         """Each group's arrays gathered through the grid's candidate table: (cells + 1, width, …),

@@ -52,6 +52,12 @@ from .torus import TorusSet
 SCENES = ("pillars", "cylinders", "forest", "rings")
 MAX_RAYS_PER_BATCH = 16383
 PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
+CLEARANCE_CUTOFF_M = 5.0
+"""Clearance is exact below this distance (the reward's exp(−15·d) is 0 beyond it)."""
+RAY_CULL_MARGIN_M = 0.25
+"""A UAV's rays go to Bullet unless every Bullet body's bounds (obstacles, floor, ceiling, other
+UAVs) lie farther than range_max_m + this from it; the others read no hit, as Bullet would say."""
+_CULL_CELL_M = 4.0
 _IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
 _HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
 
@@ -284,6 +290,7 @@ class World:
         self.bounds_m = ((0.0, 0.0, 0.0), (cfg.size_x_m, cfg.size_y_m, cfg.height_m))
         self._bounds_arrays = tuple(np.asarray(b, dtype=np.float64) for b in self.bounds_m)
         self.obstacle_set = ObstacleSet(obstacles)
+        self.obstacle_set.prepare(CLEARANCE_CUTOFF_M)  # the step's clearance grid, built once
         self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
         self.client = _quiet_client()
         self._build()
@@ -354,10 +361,60 @@ class World:
         self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
+        self._own_all = None  # body id of each ray's caster when every UAV casts (cast_groups)
+        self._all_uavs = np.arange(self.n_uavs)
+        self._build_ray_cull()
         # the per-step Bullet calls, bound once (BulletClient builds a partial on every lookup)
         cid = c._client
         self._ray_test_batch = functools.partial(p.rayTestBatch, physicsClientId=cid)
         self._reset_pose = functools.partial(p.resetBasePositionAndOrientation, physicsClientId=cid)
+
+    def _build_ray_cull(self) -> None:
+        """Static horizontal grid (4 m cells): whether any Bullet obstacle's bounds come within a
+        ray's reach of the cell (False cells: a UAV there can only see the floor, the ceiling and
+        other UAVs). None when the world has no Bullet obstacles."""
+        self._cull = None
+        obs = [o for o in self.obstacles if o["shape"] != "torus"]
+        if not obs:
+            return
+        reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
+        lo_hi = np.array([np.concatenate(obstacle_aabb(o)) for o in obs])
+        lo, hi = lo_hi[:, :2] - reach, lo_hi[:, 3:5] + reach
+        # one cell beyond everything on every side: points outside the grid clip onto it
+        origin = lo.min(axis=0) - _CULL_CELL_M
+        nx, ny = (int(v) + 2 for v in np.ceil((hi.max(axis=0) - origin) / _CULL_CELL_M))
+        i0 = np.floor((lo - origin) / _CULL_CELL_M).astype(int)
+        i1 = np.floor((hi - origin) / _CULL_CELL_M).astype(int)
+        seen = np.zeros((nx, ny), dtype=bool)
+        for a, b in zip(i0, i1):
+            seen[a[0] : b[0] + 1, a[1] : b[1] + 1] = True
+        self._cull = (
+            origin,
+            np.array([nx - 1.0, ny - 1.0]),
+            np.array([float(ny), 1.0]),
+            seen.ravel(),
+        )
+
+    def _needs_bullet(self, pos_m: np.ndarray, who: np.ndarray, uav_near) -> np.ndarray:
+        """(k,) bool: whether a Bullet body's bounds lie within a ray's reach (range_max_m +
+        RAY_CULL_MARGIN_M) of each UAV of ``who``; the rays of the others cannot hit anything
+        but tori. ``uav_near`` (k,): another UAV within reach (None: tested here)."""
+        reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
+        z = pos_m[:, 2]
+        need = (z <= reach) | (z >= self.cfg.height_m - reach)  # floor top z = 0, ceiling
+        if uav_near is None and self.n_uavs > 1:  # other UAV bodies (parked ones are far away)
+            diff = pos_m[:, None, :] - self._uav_pos[None, :, :]
+            d2 = np.einsum("kni,kni->kn", diff, diff)
+            d2[np.arange(len(who)), who] = np.inf  # its own body is masked anyway
+            reach_uav = reach + self.spec.uav_radius_m
+            uav_near = d2.min(axis=1) <= reach_uav * reach_uav
+        if uav_near is not None:
+            need |= uav_near
+        if self._cull is not None:
+            origin, limit, stride, seen = self._cull
+            ij = np.minimum(np.maximum((pos_m[:, :2] - origin) // _CULL_CELL_M, 0.0), limit)
+            need |= seen[(ij @ stride).astype(np.int64)]
+        return need
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
         """Move the UAV bodies that moved; inactive UAVs are parked out of every ray's reach."""
@@ -368,6 +425,67 @@ class World:
             for i in moved.tolist():
                 reset(ids[i], rows[i], q)
         self._uav_pos = target
+
+    def cast_groups(
+        self,
+        pos_m: np.ndarray,
+        dirs: np.ndarray,
+        who: np.ndarray | None = None,
+        uav_near: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(k, r) ranges (m) of the r rays of each of k UAVs: :meth:`cast_rays` for rays in
+        groups from UAV centres, without repeating the origins per ray.
+
+        pos_m (k, 3) UAV centres, dirs (k, r, 3) unit directions, who (k,) their UAV indices
+        (None: every UAV, in order); uav_near (k,) bool, optional: whether another UAV's centre
+        lies within range_max_m + radius + RAY_CULL_MARGIN_M (the caller may know). Only rays
+        that may meet a Bullet body go to Bullet: the same ranges as :meth:`cast_rays`.
+        """
+        rmax = self.spec.range_max_m
+        r0 = self.spec.uav_radius_m * 1.02
+        k, r = dirs.shape[:2]
+        c = pos_m[:, None, :]
+        start = (c + dirs * r0).reshape(-1, 3)
+        end = (c + dirs * rmax).reshape(-1, 3)
+        if who is None:
+            if k != self.n_uavs:
+                raise ValueError(f"cast_groups without who needs all {self.n_uavs} UAVs, got {k}")
+            who = self._all_uavs
+            if self._own_all is None or self._own_all.shape[0] != k * r:
+                self._own_all = np.repeat(self.uav_ids, r)
+            own = self._own_all
+        else:
+            own = np.repeat(self.uav_ids[who], r)
+        need = self._needs_bullet(pos_m, who, uav_near)
+        if need.all():
+            ranges = self._bullet_ranges(start, end, own, r0, rmax)
+        else:  # the others read no hit, as Bullet would say
+            ranges = np.full(k * r, rmax)
+            sel = np.flatnonzero(np.repeat(need, r))
+            if sel.size:
+                ranges[sel] = self._bullet_ranges(start[sel], end[sel], own[sel], r0, rmax)
+        if self.tori.n:
+            np.minimum(ranges, self.tori.first_hit(pos_m, dirs, r0, rmax).reshape(-1), out=ranges)
+        return ranges.reshape(k, r)
+
+    def _bullet_ranges(self, start, end, own, r0, rmax) -> np.ndarray:
+        """(m,) ranges of one batched Bullet ray test; a hit on the caster's body ``own`` (m,)
+        or none reads rmax."""
+        m = len(start)
+        if m <= MAX_RAYS_PER_BATCH:
+            res = self._ray_test_batch(start, end, numThreads=1)
+        else:
+            res = []
+            for k in range(0, m, MAX_RAYS_PER_BATCH):
+                sl = slice(k, k + MAX_RAYS_PER_BATCH)
+                res += self._ray_test_batch(start[sl], end[sl], numThreads=1)
+        hit_ids = np.fromiter(map(_HIT_ID, res), dtype=np.int64, count=m)
+        frac = np.fromiter(map(_HIT_FRACTION, res), dtype=np.float64, count=m)
+        ranges = r0 + frac * (rmax - r0)
+        masked = hit_ids == own
+        masked |= hit_ids < 0
+        ranges[masked] = rmax
+        return ranges
 
     def cast_rays(self, origins: np.ndarray, dirs: np.ndarray, owner: np.ndarray) -> np.ndarray:
         """Ranges (m) of rays from UAV centres: one batched ray test for all rays of the world.
@@ -381,20 +499,7 @@ class World:
         r0 = self.spec.uav_radius_m * 1.02
         start = origins + dirs * r0
         end = origins + dirs * rmax
-        m = len(origins)
-        if m <= MAX_RAYS_PER_BATCH:
-            res = self._ray_test_batch(start, end, numThreads=1)
-        else:
-            res = []
-            for k in range(0, m, MAX_RAYS_PER_BATCH):
-                sl = slice(k, k + MAX_RAYS_PER_BATCH)
-                res += self._ray_test_batch(start[sl], end[sl], numThreads=1)
-        hit_ids = np.fromiter(map(_HIT_ID, res), dtype=np.int64, count=m)
-        frac = np.fromiter(map(_HIT_FRACTION, res), dtype=np.float64, count=m)
-        ranges = r0 + frac * (rmax - r0)
-        masked = hit_ids == self.uav_ids[owner]
-        masked |= hit_ids < 0
-        ranges[masked] = rmax
+        ranges = self._bullet_ranges(start, end, self.uav_ids[owner], r0, rmax)
         if self.tori.n:
             np.minimum(ranges, self._torus_ranges(origins, dirs, r0, rmax), out=ranges)
         return ranges
@@ -410,7 +515,7 @@ class World:
                 return self.tori.first_hit(o3[:, 0], dirs.reshape(-1, k, 3), r0, rmax).reshape(m)
         return self.tori.first_hit(origins, dirs.reshape(m, 1, 3), r0, rmax).reshape(m)
 
-    def clearance_m(self, points: np.ndarray, cutoff_m: float = 5.0) -> np.ndarray:
+    def clearance_m(self, points: np.ndarray, cutoff_m: float = CLEARANCE_CUTOFF_M) -> np.ndarray:
         """(m, 3) -> (m,) distance to the nearest obstacle surface, floor or ceiling (negative
         inside).
 

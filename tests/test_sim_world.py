@@ -205,3 +205,29 @@ def test_world_deterministic_per_seed(scene):
     assert a.reset(6) is not None and a.world.obstacles != b.world.obstacles
     a.close()
     b.close()
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_culled_group_cast_equals_the_full_cast(scene):
+    """cast_groups sends Bullet only the rays of UAVs near a Bullet body; every range equals
+    cast_rays' (all rays through Bullet), near the floor, the ceiling, obstacles and UAVs."""
+    from mardpg_core.spec import ray_directions_world
+
+    rng = np.random.default_rng(7)
+    n = 12
+    w = World.generate(scene, 0.15, n, rng)
+    checked = 0
+    for trial in range(30):
+        pos = rng.uniform([-5, -5, 0.6], [85, 85, 59.4], (n, 3))
+        if trial % 3 == 0:  # a cluster: UAVs within each other's reach
+            pos[: n // 2] = pos[0] + rng.uniform(-6, 6, (n // 2, 3))
+        active = rng.uniform(size=n) < 0.8
+        w.set_uav_positions(pos, active)
+        who = np.flatnonzero(active)
+        dirs = ray_directions_world(rng.uniform(-np.pi, np.pi, who.size))
+        got = w.cast_groups(pos[who], dirs, who)
+        want = w.cast_rays(np.repeat(pos[who], 25, axis=0), dirs.reshape(-1, 3), np.repeat(who, 25))
+        assert np.array_equal(got.reshape(-1), want)
+        checked += int((want < DEFAULT_SPEC.range_max_m).sum())
+    assert checked > 200  # many hits among the compared rays
+    w.close()
