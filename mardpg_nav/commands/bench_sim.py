@@ -1,7 +1,9 @@
 """``mardpg bench sim``: simulator agent-steps/s and env step time over a bare rayTestBatch.
 
-``cast µs`` / ``rays/s`` time ``World.cast_rays`` on the same rays: the bare Bullet test plus
-the exact torus pass (rings) and the range read-back, i.e. what a step's rays cost."""
+``cast µs`` / ``rays/s`` time ``World.cast_groups`` on the same rays, the call a step makes:
+the Bullet test of the UAVs with a Bullet body in reach, the exact torus pass (rings) and the
+range read-back, i.e. what a step's rays cost. ``Bullet %`` is the share of the step's rays
+that went to Bullet (the others had no Bullet body within reach)."""
 
 from __future__ import annotations
 
@@ -59,31 +61,35 @@ def _bench_one(
     env_t = 0.0
     agent_steps = 0
     done_steps = 0
+    to_bullet = 0
     for t in range(steps):
         if sim.all_done or sim.active.sum() < max(1, n // 2):
             sim.reset(seed + 1 + t)
-        k = int(sim.active.sum())
+        flying = np.flatnonzero(sim.active)
         t0 = clock()
         sim.step(actions[t])
         env_t += clock() - t0
-        agent_steps += k
+        agent_steps += flying.size
         done_steps += 1
+        # the UAVs whose rays this step sent to Bullet (outside the timed call)
+        to_bullet += int(sim.world._needs_bullet(sim.pos[flying], flying, None).sum())
     # bare ray test: the same number of rays from the same kind of poses, same world
     w = sim.world
     pos = sim.pos
     dirs = ray_directions_world(sim.heading, sim.spec).reshape(-1, 3)
     org = np.repeat(pos, sim.spec.n_rays, axis=0)
     s, e = org + dirs * sim.spec.uav_radius_m * 1.02, org + dirs * sim.spec.range_max_m
+    w.set_uav_positions(pos, np.ones(n, dtype=bool))  # every UAV body where its rays start
     reps = 100
     t0 = clock()
     for _ in range(reps):
         w.client.rayTestBatch(s, e, numThreads=1)
     bare = (clock() - t0) / reps
-    # World.cast_rays: everything the step's rays cost (Bullet + the exact torus pass + masks)
-    owner = np.repeat(np.arange(n), sim.spec.n_rays)
+    # World.cast_groups: everything the step's rays cost (Bullet + the exact torus pass + masks)
+    gdirs = dirs.reshape(n, sim.spec.n_rays, 3)
     t0 = clock()
     for _ in range(reps):
-        w.cast_rays(org, dirs, owner)
+        w.cast_groups(pos, gdirs)
     cast = (clock() - t0) / reps
     mean_agents = agent_steps / done_steps
     step_time = env_t / done_steps
@@ -102,6 +108,8 @@ def _bench_one(
         "cast_rays_us": cast * mean_agents / n * 1e6,
         "rays_per_s": n * sim.spec.n_rays / cast,
         "rays_per_step": mean_agents * sim.spec.n_rays,
+        "bullet_ray_share": to_bullet / agent_steps,
+        "other_us": (step_time - cast * mean_agents / n) * 1e6,
     }
 
 
@@ -122,8 +130,16 @@ def run(args: argparse.Namespace) -> int:
         check_density(d, args.density_scale, "--densities")
     results = []
     print(
+        f"{args.clock} clock, one thread, {args.steps} steps per row, density on the "
+        f"{args.density_scale} scale. step µs: MultiUAVSim.step; bare ray µs: one "
+        "rayTestBatch of all the step's rays; env/bare: their ratio; cast µs, rays/s: "
+        "World.cast_groups (the step's ray cast); other µs: step - cast; Bullet %: share "
+        "of the step's rays sent to Bullet"
+    )
+    print(
         f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
-        f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s}"
+        f"{'bare ray µs':>11s} {'env/bare':>8s} {'cast µs':>8s} {'rays/s':>9s} "
+        f"{'other µs':>8s} {'Bullet %':>8s}"
     )
     for sc in scenes:
         for d in dens:
@@ -134,7 +150,8 @@ def run(args: argparse.Namespace) -> int:
                     f"{sc:10s} {n:4d} {d:5.2f} {r['agent_steps_per_s']:14.0f} "
                     f"{r['env_step_us']:9.0f} {r['bare_ray_us']:11.0f} "
                     f"{r['env_over_bare_ray_ratio']:8.2f} {r['cast_rays_us']:8.0f} "
-                    f"{r['rays_per_s']:9.0f}",
+                    f"{r['rays_per_s']:9.0f} {r['other_us']:8.0f} "
+                    f"{100 * r['bullet_ray_share']:8.0f}",
                     flush=True,
                 )
     if args.json:
