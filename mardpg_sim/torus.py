@@ -72,7 +72,7 @@ class TorusSet:
         # stage 2: (ray, torus) pairs whose segment [t0, t1] passes the bounding sphere
         dq = d[gi]  # (Q, k, 3)
         proj = np.matmul(dq, v[:, :, None])[:, :, 0]  # (Q, k)
-        s = np.clip(proj, t0, t1)
+        s = np.minimum(np.maximum(proj, t0), t1)  # np.clip's values, fewer calls
         vv = np.einsum("qi,qi->q", v, v)
         q, j = np.nonzero(vv[:, None] + s * (s - 2.0 * proj) <= (self.bound[ki] ** 2)[:, None])
         if q.size == 0:
@@ -155,7 +155,8 @@ def _first_root(o, d, R, r, ta, tb):
     coef = np.stack([4 * b, 4 * b * b + 2 * k - R2 * e, 4 * b * k - 2 * R2 * g, k * k - R2 * w], -1)
     crit = _cubic_real_roots(3 * b, coef[:, 1] / 2, coef[:, 2] / 4)  # roots of f'/4
     crit = np.where(np.isfinite(crit), crit, h[:, None])
-    knots = np.concatenate([-h[:, None], np.clip(crit, -h[:, None], h[:, None]), h[:, None]], 1)
+    hc = h[:, None]
+    knots = np.concatenate([-hc, np.minimum(np.maximum(crit, -hc), hc), hc], 1)
     knots.sort(axis=1)
     fk, _ = _horner(coef[:, None, :], knots)
     neg = fk <= 0.0
@@ -187,7 +188,7 @@ def _cubic_real_roots(B, C, D):
         one = u - np.where(u != 0.0, p / (3.0 * u), 0.0)
         # three real roots (disc < 0, so p < 0): trigonometric form
         mm = 2.0 * np.sqrt(np.maximum(-p / 3.0, 0.0))
-        arg = np.clip(np.where(mm > 0, 3.0 * q / (p * mm), 0.0), -1.0, 1.0)
+        arg = np.minimum(np.maximum(np.where(mm > 0, 3.0 * q / (p * mm), 0.0), -1.0), 1.0)
         th = np.arccos(arg) / 3.0
         three = mm[:, None] * np.cos(th[:, None] - 2.0 * np.pi / 3.0 * np.arange(3))
     y = np.where((disc >= 0)[:, None], one[:, None], three)
@@ -199,6 +200,7 @@ def _bracketed_newton(coef, lo, hi, flo, fhi):
     steps from the secant point, each kept in the shrinking bracket (bisection where a step
     leaves it); three steps on all, then more only on those not yet converged."""
     a = [np.ascontiguousarray(coef[:, i]) for i in range(4)]
+    a += [3.0 * a[0], 2.0 * a[1]]  # the derivative's coefficients, once
     s = lo + flo * (hi - lo) / (flo - fhi)  # flo - fhi > 0
     s, lo, hi, conv = _newton_steps(a, s, lo, hi, 3)
     left = np.flatnonzero(~conv)
@@ -210,17 +212,19 @@ def _bracketed_newton(coef, lo, hi, flo, fhi):
 
 
 def _newton_steps(a, s, lo, hi, n, stop=False):
-    a3, a2, a1, a0 = a
+    a3, a2, a1, a0, b3, b2 = a  # b3 = 3·a3, b2 = 2·a2
     conv = np.zeros(s.shape, dtype=bool)
     for _ in range(n):
         f = (((s + a3) * s + a2) * s + a1) * s + a0
-        df = ((4.0 * s + 3.0 * a3) * s + 2.0 * a2) * s + a1
+        df = ((4.0 * s + b3) * s + b2) * s + a1
         pos = f > 0.0
         lo = np.where(pos, s, lo)
         hi = np.where(pos, hi, s)
         nxt = s - f / np.where(df == 0.0, -np.inf, df)  # df = 0: no step, then bisect
-        nxt = np.where(f == 0.0, s, np.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi)))
-        nxt = np.where(conv, s, nxt)  # converged ones stay put
+        nxt = np.where((nxt >= lo) & (nxt <= hi), nxt, 0.5 * (lo + hi))
+        stay = f == 0.0
+        stay |= conv  # converged ones stay put
+        nxt = np.where(stay, s, nxt)
         conv |= (np.abs(nxt - s) < NEWTON_TOL_M) | (hi - lo < NEWTON_TOL_M)
         s = nxt
         if stop and conv.all():
