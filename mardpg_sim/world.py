@@ -55,9 +55,8 @@ PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
 CLEARANCE_CUTOFF_M = 5.0
 """Clearance is exact below this distance (the reward's exp(−15·d) is 0 beyond it)."""
 RAY_CULL_MARGIN_M = 0.25
-"""A UAV's rays go to Bullet unless every Bullet body's bounds (obstacles, floor, ceiling, other
-UAVs) lie farther than range_max_m + this from it; the others read no hit, as Bullet would say."""
-_CULL_CELL_M = 4.0
+"""In a world without Bullet obstacles, a UAV's rays go to Bullet only if the floor, the ceiling
+or another UAV lies within range_max_m + this of it; the others read no hit, as Bullet would."""
 _IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
 _HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
 
@@ -363,42 +362,22 @@ class World:
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
         self._own_all = None  # body id of each ray's caster when every UAV casts (cast_groups)
         self._all_uavs = np.arange(self.n_uavs)
-        self._build_ray_cull()
+        # without Bullet obstacles (rings: tori are cast analytically) a UAV's rays can only meet
+        # the floor, the ceiling and other UAVs, so most need no Bullet test at all
+        self._cull = not any(o["shape"] != "torus" for o in self.obstacles)
         # the per-step Bullet calls, bound once (BulletClient builds a partial on every lookup)
         cid = c._client
         self._ray_test_batch = functools.partial(p.rayTestBatch, physicsClientId=cid)
         self._reset_pose = functools.partial(p.resetBasePositionAndOrientation, physicsClientId=cid)
 
-    def _build_ray_cull(self) -> None:
-        """Static horizontal grid (4 m cells): whether any Bullet obstacle's bounds come within a
-        ray's reach of the cell (False cells: a UAV there can only see the floor, the ceiling and
-        other UAVs). None when the world has no Bullet obstacles."""
-        self._cull = None
-        obs = [o for o in self.obstacles if o["shape"] != "torus"]
-        if not obs:
-            return
-        reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
-        lo_hi = np.array([np.concatenate(obstacle_aabb(o)) for o in obs])
-        lo, hi = lo_hi[:, :2] - reach, lo_hi[:, 3:5] + reach
-        # one cell beyond everything on every side: points outside the grid clip onto it
-        origin = lo.min(axis=0) - _CULL_CELL_M
-        nx, ny = (int(v) + 2 for v in np.ceil((hi.max(axis=0) - origin) / _CULL_CELL_M))
-        i0 = np.floor((lo - origin) / _CULL_CELL_M).astype(int)
-        i1 = np.floor((hi - origin) / _CULL_CELL_M).astype(int)
-        seen = np.zeros((nx, ny), dtype=bool)
-        for a, b in zip(i0, i1):
-            seen[a[0] : b[0] + 1, a[1] : b[1] + 1] = True
-        self._cull = (
-            origin,
-            np.array([nx - 1.0, ny - 1.0]),
-            np.array([float(ny), 1.0]),
-            seen.ravel(),
-        )
-
-    def _needs_bullet(self, pos_m: np.ndarray, who: np.ndarray, uav_near) -> np.ndarray:
-        """(k,) bool: whether a Bullet body's bounds lie within a ray's reach (range_max_m +
-        RAY_CULL_MARGIN_M) of each UAV of ``who``; the rays of the others cannot hit anything
-        but tori. ``uav_near`` (k,): another UAV within reach (None: tested here)."""
+    def _needs_bullet(self, pos_m: np.ndarray, who: np.ndarray, uav_near) -> np.ndarray | None:
+        """(k,) bool in a world without Bullet obstacles: whether the floor, the ceiling or
+        another UAV body lies within a ray's reach (range_max_m + RAY_CULL_MARGIN_M) of each
+        UAV of ``who``; the rays of the others can meet only tori. None (all rays to Bullet)
+        in a world with Bullet obstacles. ``uav_near`` (k,): another UAV within reach (None:
+        tested here)."""
+        if not self._cull:
+            return None
         reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
         z = pos_m[:, 2]
         need = (z <= reach) | (z >= self.cfg.height_m - reach)  # floor top z = 0, ceiling
@@ -410,10 +389,6 @@ class World:
             uav_near = d2.min(axis=1) <= reach_uav * reach_uav
         if uav_near is not None:
             need |= uav_near
-        if self._cull is not None:
-            origin, limit, stride, seen = self._cull
-            ij = np.minimum(np.maximum((pos_m[:, :2] - origin) // _CULL_CELL_M, 0.0), limit)
-            need |= seen[(ij @ stride).astype(np.int64)]
         return need
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
@@ -457,7 +432,7 @@ class World:
         else:
             own = np.repeat(self.uav_ids[who], r)
         need = self._needs_bullet(pos_m, who, uav_near)
-        if need.all():
+        if need is None or need.all():
             ranges = self._bullet_ranges(start, end, own, r0, rmax)
         else:  # the others read no hit, as Bullet would say
             ranges = np.full(k * r, rmax)

@@ -72,7 +72,8 @@ def _bench_one(
         agent_steps += flying.size
         done_steps += 1
         # the UAVs whose rays this step sent to Bullet (outside the timed call)
-        to_bullet += int(sim.world._needs_bullet(sim.pos[flying], flying, None).sum())
+        need = sim.world._needs_bullet(sim.pos[flying], flying, None)
+        to_bullet += flying.size if need is None else int(need.sum())
     # bare ray test: the same number of rays from the same kind of poses, same world
     w = sim.world
     pos = sim.pos
