@@ -275,8 +275,9 @@ class MultiUAVSim:
 
     def _sense(self, who: np.ndarray, trig=None, nearest_uav=None) -> None:
         """Cast the rays of the UAVs in ``who`` (one batched call); others keep old readings.
-        ``trig``: (cos, sin) of every UAV's heading, (n,) each, and ``nearest_uav``: each UAV's
-        distance to the nearest other one in ``who`` (n,), where the step has them."""
+        ``trig``: (cos, sin) of the step's new heading of every UAV (n,) each (for those in
+        ``who``, their heading), and ``nearest_uav``: each UAV's distance to the nearest other
+        one in ``who`` (n,), where the step has them."""
         near = None
         if nearest_uav is not None:
             reach = self.spec.range_max_m + self.spec.uav_radius_m + RAY_CULL_MARGIN_M
@@ -298,7 +299,10 @@ class MultiUAVSim:
             self.ray_dirs = dirs = self._ray_dirs_all(trig)  # (n, 25, 3)
             self.ranges_m = self.world.cast_groups(self.pos, dirs, None, near)
             return
-        dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
+        if trig is None:
+            dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
+        else:  # cos/sin of every UAV's new heading; the flying ones' are their headings
+            dirs = self._ray_dirs_all(trig)[idx]
         self.ranges_m[idx] = self.world.cast_groups(
             self.pos[idx], dirs, idx, None if near is None else near[idx]
         )
@@ -428,8 +432,7 @@ class MultiUAVSim:
             self.pos, self.heading, self.climb = new_pos, new_heading, new_climb
             self.path_length_m += moved
         else:
-            trig = None
-            m = was[:, None]
+            m = was[:, None]  # trig stays: the flying UAVs' headings are new_heading's
             self.pos = np.where(m, new_pos, self.pos)
             self.heading = np.where(was, new_heading, self.heading)
             self.climb = np.where(was, new_climb, self.climb)
