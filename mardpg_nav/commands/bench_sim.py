@@ -1,9 +1,10 @@
 """``mardpg bench sim``: simulator agent-steps/s and env step time over a bare rayTestBatch.
 
-``cast µs`` / ``rays/s`` time ``World.cast_groups`` on the same rays, the call a step makes:
-the Bullet test of the UAVs with a Bullet body in reach, the exact torus pass (rings) and the
-range read-back, i.e. what a step's rays cost. ``Bullet %`` is the share of the step's rays
-that went to Bullet (the others had no Bullet body within reach)."""
+Every timed step is replayed afterwards in its own world (its UAV bodies put back): ``bare ray
+µs`` is one ``rayTestBatch`` of exactly that step's rays, ``cast µs`` / ``rays/s`` one
+``World.cast_groups`` of them, the call the step makes (Bullet for the UAVs with a Bullet body
+in reach, the exact torus pass in rings worlds, the read-back). ``Bullet %`` is the share of
+the step's rays that went to Bullet."""
 
 from __future__ import annotations
 
@@ -48,7 +49,6 @@ def _bench_one(
 ) -> dict:
     import numpy as np
 
-    from mardpg_core.spec import ray_directions_world
     from mardpg_sim.core import MultiUAVSim, SimConfig
 
     # A long time limit and UAVs that circle in place keep every agent flying: steady-state load.
@@ -62,39 +62,28 @@ def _bench_one(
     agent_steps = 0
     done_steps = 0
     to_bullet = 0
+    bare_t = cast_t = 0.0
+    record: list = []  # this world's steps: (UAV positions, flying mask, flying indices)
     for t in range(steps):
         if sim.all_done or sim.active.sum() < max(1, n // 2):
+            bare_t, cast_t = _replay(sim, record, clock, bare_t, cast_t)
             sim.reset(seed + 1 + t)
-        flying = np.flatnonzero(sim.active)
+        was = sim.active.copy()
+        flying = np.flatnonzero(was)
         t0 = clock()
         sim.step(actions[t])
         env_t += clock() - t0
         agent_steps += flying.size
         done_steps += 1
+        record.append((sim.pos.copy(), was, flying, sim.ray_dirs[flying]))
         # the UAVs whose rays this step sent to Bullet (outside the timed call)
         need = sim.world._needs_bullet(sim.pos[flying], flying, None)
         to_bullet += flying.size if need is None else int(need.sum())
-    # bare ray test: the same number of rays from the same kind of poses, same world
+    bare_t, cast_t = _replay(sim, record, clock, bare_t, cast_t)
     w = sim.world
-    pos = sim.pos
-    dirs = ray_directions_world(sim.heading, sim.spec).reshape(-1, 3)
-    org = np.repeat(pos, sim.spec.n_rays, axis=0)
-    s, e = org + dirs * sim.spec.uav_radius_m * 1.02, org + dirs * sim.spec.range_max_m
-    w.set_uav_positions(pos, np.ones(n, dtype=bool))  # every UAV body where its rays start
-    reps = 100
-    t0 = clock()
-    for _ in range(reps):
-        w.client.rayTestBatch(s, e, numThreads=1)
-    bare = (clock() - t0) / reps
-    # World.cast_groups: everything the step's rays cost (Bullet + the exact torus pass + masks)
-    gdirs = dirs.reshape(n, sim.spec.n_rays, 3)
-    t0 = clock()
-    for _ in range(reps):
-        w.cast_groups(pos, gdirs)
-    cast = (clock() - t0) / reps
-    mean_agents = agent_steps / done_steps
     step_time = env_t / done_steps
-    bare_scaled = bare * mean_agents / n  # bare time for the mean number of flying UAVs
+    bare = bare_t / done_steps
+    cast = cast_t / done_steps
     sim.close()
     return {
         "scene": scene,
@@ -104,14 +93,43 @@ def _bench_one(
         "volume_fraction": float(w.density_measured),
         "agent_steps_per_s": agent_steps / env_t,
         "env_step_us": step_time * 1e6,
-        "bare_ray_us": bare_scaled * 1e6,
-        "env_over_bare_ray_ratio": step_time / bare_scaled,
-        "cast_rays_us": cast * mean_agents / n * 1e6,
-        "rays_per_s": n * sim.spec.n_rays / cast,
-        "rays_per_step": mean_agents * sim.spec.n_rays,
+        "bare_ray_us": bare * 1e6,
+        "env_over_bare_ray_ratio": step_time / bare,
+        "cast_rays_us": cast * 1e6,
+        "rays_per_s": agent_steps * sim.spec.n_rays / cast_t,
+        "rays_per_step": agent_steps / done_steps * sim.spec.n_rays,
         "bullet_ray_share": to_bullet / agent_steps,
-        "other_us": (step_time - cast * mean_agents / n) * 1e6,
+        "other_us": (step_time - cast) * 1e6,
     }
+
+
+REPLAYS = 3
+"""Each step's rays are cast this many times in the replay (the mean is kept)."""
+
+
+def _replay(sim, record: list, clock, bare_t: float, cast_t: float) -> tuple[float, float]:
+    """Replay the recorded steps of the current world: each step's bodies put back, then one
+    bare rayTestBatch of that step's rays and one World.cast_groups of them (mean of
+    REPLAYS), added to the running totals. Empties ``record``."""
+    w = sim.world
+    r0 = sim.spec.uav_radius_m * 1.02
+    rmax = sim.spec.range_max_m
+    for pos, was, flying, dirs in record:
+        w.set_uav_positions(pos, was)
+        p = pos[flying]
+        start = (p[:, None, :] + dirs * r0).reshape(-1, 3)
+        end = (p[:, None, :] + dirs * rmax).reshape(-1, 3)
+        t0 = clock()
+        for _ in range(REPLAYS):
+            w.client.rayTestBatch(start, end, numThreads=1)
+        t1 = clock()
+        for _ in range(REPLAYS):
+            w.cast_groups(p, dirs, flying)
+        t2 = clock()
+        bare_t += (t1 - t0) / REPLAYS
+        cast_t += (t2 - t1) / REPLAYS
+    record.clear()
+    return bare_t, cast_t
 
 
 def run(args: argparse.Namespace) -> int:
@@ -133,9 +151,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{args.clock} clock, one thread, {args.steps} steps per row, density on the "
         f"{args.density_scale} scale. step µs: MultiUAVSim.step; bare ray µs: one "
-        "rayTestBatch of all the step's rays; env/bare: their ratio; cast µs, rays/s: "
-        "World.cast_groups (the step's ray cast); other µs: step - cast; Bullet %: share "
-        "of the step's rays sent to Bullet"
+        "rayTestBatch of the step's rays; env/bare: their ratio; cast µs, rays/s: "
+        "World.cast_groups (the step's ray cast); both replayed on each step's own rays; "
+        "other µs: step - cast; Bullet %: share of the step's rays sent to Bullet"
     )
     print(
         f"{'scene':10s} {'uavs':>4s} {'dens':>5s} {'agent-steps/s':>14s} {'step µs':>9s} "
