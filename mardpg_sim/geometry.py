@@ -38,8 +38,9 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
 
 def _box(local: np.ndarray, half: np.ndarray) -> np.ndarray:
     q = np.abs(local) - half
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    return outside + np.minimum(q.max(axis=-1), 0.0)
+    out = np.maximum(q, 0.0)
+    outside = np.sqrt(np.add.reduce(out * out, axis=-1))  # np.linalg.norm's arithmetic
+    return outside + np.minimum(np.maximum.reduce(q, axis=-1), 0.0)
 
 
 def _cylinder(local: np.ndarray, radius: np.ndarray, half_h: np.ndarray) -> np.ndarray:
