@@ -39,8 +39,8 @@ import numpy as np
 
 from deploy import mavlink_io as mio
 from deploy.ranges import RangeFrame, hold_frame
-from mardpg_sim.frames import quat_forward_frd, ray_directions_frd
-from mardpg_sim.spec import Spec
+from mardpg_core.frames import quat_forward_frd, ray_directions_frd
+from mardpg_core.spec import Spec
 
 LAYOUT_TOL_DEG = 1.0
 """A sensor covers a thin ray when it points within this angle of it, deg."""

@@ -2,7 +2,7 @@
 
 Frame: points are in the vehicle's body frame FLU (x forward, y left, z up; ROS REP 103
 ``base_link``), metres, relative to the vehicle's centre — the frame of the spec's rays
-(:func:`mardpg_sim.spec.ray_directions_body`) — or, with ``frame='optical'``, in a
+(:func:`mardpg_core.spec.ray_directions_body`) — or, with ``frame='optical'``, in a
 forward-facing camera's optical frame (z forward, x right, y down), as depth-camera drivers
 publish. A sensor mounted elsewhere is transformed by its driver (a ROS 2 static
 transform) before it publishes. A depth image becomes points by its pinhole intrinsics
@@ -33,7 +33,7 @@ from collections.abc import Callable
 import numpy as np
 
 from deploy.ranges import RangeFrame, hold_frame
-from mardpg_sim.spec import Spec, ray_directions_body
+from mardpg_core.spec import Spec, ray_directions_body
 
 MIN_CONE_DEG = 1.5
 """Narrowest cone a point-cloud reading uses, deg (the thin ray's tolerance)."""

@@ -62,8 +62,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from deploy import mavlink_io as mio
-from mardpg_sim.frames import quat_forward_frd, ray_directions_frd
-from mardpg_sim.spec import Spec
+from mardpg_core.frames import quat_forward_frd, ray_directions_frd
+from mardpg_core.spec import Spec
 
 _LAYOUT_TOL_RAD = math.radians(1.0)
 UINT16_MAX = 65535

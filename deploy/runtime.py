@@ -59,7 +59,7 @@ from deploy.policy import OnnxPolicy
 from deploy.ranges import RangeFrame, RangeSource, make_range_source
 from deploy.sensors import SensorState
 from deploy.states import FLYING, TERMINAL, State, StateMachine
-from mardpg_sim.frames import (
+from mardpg_core.frames import (
     attitude_to_heading_climb,
     heading_to_yaw_ned,
     ned_to_sim,
@@ -67,7 +67,7 @@ from mardpg_sim.frames import (
     velocity_ned,
     yaw_ned_to_heading,
 )
-from mardpg_sim.spec import build_observation, wrap_angle
+from mardpg_core.spec import build_observation, wrap_angle
 
 log = logging.getLogger("mardpg.fly")
 

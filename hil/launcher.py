@@ -312,11 +312,11 @@ def _install_signal_handlers():
 def run_hil(cfg: HilConfig, progress=None) -> dict:
     """Fly ``cfg.episodes`` HIL episodes; returns the metrics report (see the module docstring)."""
     from hil.bridge import Bridge, BridgeConfig
+    from mardpg_core.frames import sim_to_ned
+    from mardpg_core.spec import DEFAULT_SPEC
     from mardpg_sim.core import SimConfig
     from mardpg_sim.evaluation import Condition, eval_seeds, sweep_meta
-    from mardpg_sim.frames import sim_to_ned
     from mardpg_sim.metrics import compute_metrics, condition_result
-    from mardpg_sim.spec import DEFAULT_SPEC
 
     cfg.validate()
     # the runtimes run with the repository as their cwd: hand them absolute paths

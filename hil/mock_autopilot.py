@@ -45,8 +45,8 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from deploy import mavlink_io as mio
-from mardpg_sim.frames import ray_quaternions_frd
-from mardpg_sim.spec import DEFAULT_SPEC, Spec, wrap_angle
+from mardpg_core.frames import ray_quaternions_frd
+from mardpg_core.spec import DEFAULT_SPEC, Spec, wrap_angle
 from mardpg_sim.vehicle import (
     ResponseParams,
     VehicleResponse,

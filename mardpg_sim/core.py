@@ -3,7 +3,7 @@
 Used directly by the evaluation harness and the batched collector, and wrapped
 by the PettingZoo env. Per step, for the agents still flying:
 
-1. equation (1) kinematics (:func:`mardpg_sim.spec.step_kinematics`);
+1. equation (1) kinematics (:func:`mardpg_core.spec.step_kinematics`);
 2. clearance ``d_min`` = min over obstacles (signed distance − R), floor and
    ceiling (z − R, height − z − R) and other flying UAVs (distance − 2R);
 3. events: collided if ``d_min < 0`` or the UAV left the world box; arrived if
@@ -33,9 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .density import check_density, volume_fraction
-from .frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
-from .spec import (
+from mardpg_core.frames import heading_to_yaw_ned, ned_to_sim, velocity_ned, yaw_ned_to_heading
+from mardpg_core.spec import (
     DEFAULT_SPEC,
     Spec,
     add_range_noise,
@@ -46,6 +45,8 @@ from .spec import (
     validate_action,
     wrap_angle,
 )
+
+from .density import check_density, volume_fraction
 from .vehicle import RESPONSE_NAMES, ResponseParams, climb_rad, preset, response_step
 from .world import SCENES, World, WorldConfig, resolve_scene
 

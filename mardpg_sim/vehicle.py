@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .spec import wrap_angle
+from mardpg_core.spec import wrap_angle
 
 G_M_S2 = 9.80665
 

@@ -44,9 +44,10 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
+from mardpg_core.primitives import in_box
+from mardpg_core.spec import DEFAULT_SPEC, Spec
+
 from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
-from .primitives import in_box
-from .spec import DEFAULT_SPEC, Spec
 from .torus import TorusSet
 
 SCENES = ("pillars", "cylinders", "forest", "rings")

@@ -15,7 +15,7 @@ import pytest
 pytest.importorskip("cyclonedds")
 
 from deploy import dds  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 
 
 def _cdr_string(s: str) -> bytes:
@@ -68,7 +68,7 @@ _PUBLISHER = textwrap.dedent("""
     import sys, time
     import numpy as np
     from deploy import dds
-    from mardpg_sim.spec import DEFAULT_SPEC, ray_directions_body
+    from mardpg_core.spec import DEFAULT_SPEC, ray_directions_body
     pub = dds.PointCloud2Publisher(sys.argv[1])
     t = time.monotonic()
     while pub.matched() == 0 and time.monotonic() - t < 20:

@@ -12,8 +12,8 @@ import pytest
 
 from deploy import mavlink_io as mio
 from deploy.distance_sensors import MavlinkRangeSource, orientation_direction_frd
-from mardpg_sim.frames import ray_quaternions_frd
-from mardpg_sim.spec import DEFAULT_SPEC, Spec
+from mardpg_core.frames import ray_quaternions_frd
+from mardpg_core.spec import DEFAULT_SPEC, Spec
 
 mavlink = mio.mavlink
 # one horizontal row, FLU yaw (left positive): right 90, right 45, ahead, left 45, left 90

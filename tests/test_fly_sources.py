@@ -19,7 +19,7 @@ from test_deploy_runtime import (
 
 from deploy import mavlink_io as mio
 from hil.mock_autopilot import MockThread
-from mardpg_sim.spec import DEFAULT_SPEC
+from mardpg_core.spec import DEFAULT_SPEC
 
 
 def test_rangefinder_array_on_a_second_link(models, tmp_path):

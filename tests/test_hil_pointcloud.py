@@ -16,7 +16,7 @@ pytest.importorskip("cyclonedds")
 
 from hil.bridge import cloud_grid  # noqa: E402
 from hil.launcher import HilConfig, run_hil  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec, ray_directions_body  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC, Spec, ray_directions_body  # noqa: E402
 
 
 def _port(offset: int) -> int:

@@ -7,10 +7,6 @@ lazy ones inside functions (a lazy upward import is still an upward dependency).
 - the third-party packages the two onboard layers import at module level: ``mardpg_core``
   numpy only, ``deploy`` numpy, onnxruntime, pymavlink and pyserial (optional extras must
   sit behind a lazy import inside a function).
-
-``mardpg_sim.spec``, ``mardpg_sim.frames`` and ``mardpg_sim.primitives`` are the old names of
-``mardpg_core`` modules (re-exports kept for the files that still import them) and count as
-``mardpg_core``.
 """
 
 from __future__ import annotations
@@ -42,7 +38,6 @@ EXTRA_MODULES: dict[str, set[str]] = {
         "cyclonedds"
     },  # the ROS 2 message types; deploy.dds imports it on first use
 }
-ALIASES = {f"mardpg_sim.{m}": f"mardpg_core.{m}" for m in ("spec", "frames", "primitives")}
 # The hil -> CLI cycle: the lock-step runtime reuses `mardpg fly`'s argument parser. It goes
 # with the Runtime split (an injected clock instead of a subclass); until then this one
 # import is expected and nothing else may join it.
@@ -92,7 +87,6 @@ def violations(root: Path = ROOT) -> tuple[list[str], set[tuple[str, str]]]:
         for path in sorted((root / pkg).rglob("*.py")):
             me = module_name(path, root)
             for mod, line, lazy in imports_of(path, root):
-                mod = ALIASES.get(mod, mod)
                 top = mod.split(".")[0]
                 where = f"{path.relative_to(root)}:{line}"
                 if top in PACKAGES:
@@ -124,7 +118,7 @@ def test_the_contract_check_fails_on_a_planted_upward_import(tmp_path):
     (tmp_path / "deploy" / "bad.py").write_text("import numpy\nfrom mardpg_sim.core import X\n")
     (tmp_path / "mardpg_core" / "bad.py").write_text("def f():\n    from ..deploy import y\n")
     (tmp_path / "mardpg_sim" / "bad.py").write_text(
-        "from mardpg_sim.spec import Spec\nimport mardpg_train.learner\n"
+        "from mardpg_core.spec import Spec\nimport mardpg_train.learner\n"
     )
     (tmp_path / "hil" / "bad.py").write_text("import torch\nfrom mardpg_nav.cli import main\n")
     (tmp_path / "deploy" / "extra.py").write_text("import torch\ndef f():\n    import cyclonedds\n")

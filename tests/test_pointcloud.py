@@ -18,7 +18,7 @@ from deploy.pointcloud import (
     cone_ranges,
     pointcloud2_xyz,
 )
-from mardpg_sim.spec import DEFAULT_SPEC, Spec, beam_directions, ray_directions_body
+from mardpg_core.spec import DEFAULT_SPEC, Spec, beam_directions, ray_directions_body
 
 SPEC = DEFAULT_SPEC
 DIRS = ray_directions_body(SPEC)

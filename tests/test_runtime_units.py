@@ -23,8 +23,8 @@ from deploy.states import (  # noqa: E402
     State,
     StateMachine,
 )
-from mardpg_sim.frames import ray_quaternions_frd  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC  # noqa: E402
+from mardpg_core.frames import ray_quaternions_frd  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -223,8 +223,8 @@ def test_runtime_observes_the_measured_attitude_and_holds_on_a_large_yaw_error(m
 
     from deploy.runtime import FlyConfig, Runtime
     from hil.lockstep_runtime import SteppedClock
-    from mardpg_sim.frames import yaw_ned_to_heading
-    from mardpg_sim.spec import wrap_angle
+    from mardpg_core.frames import yaw_ned_to_heading
+    from mardpg_core.spec import wrap_angle
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

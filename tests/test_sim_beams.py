@@ -9,8 +9,8 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from mardpg_core.spec import DEFAULT_SPEC, Spec, beam_directions, ray_directions_world  # noqa: E402
 from mardpg_sim.core import MultiUAVSim, SimConfig  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec, beam_directions, ray_directions_world  # noqa: E402
 
 # a thin pole 4 m ahead of the UAV (heading +x), between the forward ray and its neighbours
 POLE = {

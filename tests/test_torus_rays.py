@@ -4,8 +4,8 @@ independent reference (dense sampling of the signed distance along the ray + bis
 import numpy as np
 import pytest
 
+from mardpg_core.spec import DEFAULT_SPEC
 from mardpg_sim.geometry import obstacle_sdf, quat_xyzw_to_matrix
-from mardpg_sim.spec import DEFAULT_SPEC
 from mardpg_sim.torus import TorusSet
 from mardpg_sim.world import World
 

@@ -11,7 +11,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mardpg_sim.spec import wrap_angle  # noqa: E402
+from mardpg_core.spec import wrap_angle  # noqa: E402
 from mardpg_sim.vehicle import (  # noqa: E402
     ARDUCOPTER_PARAMS,
     G_M_S2,

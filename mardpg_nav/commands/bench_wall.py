@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         rec = rep["_records"][0]
         ep = rep["hil"]["episodes"][0]
         rt = ep["runtimes"][0]
-        from mardpg_sim.spec import DEFAULT_SPEC
+        from mardpg_core.spec import DEFAULT_SPEC
 
         clearance = _wall_clearance_m(
             rec.trajectory_m[:, 0], args.wall_half_width, DEFAULT_SPEC.uav_radius_m

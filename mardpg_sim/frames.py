@@ -1,4 +1,0 @@
-"""Moved to :mod:`mardpg_core.frames` (the bottom layer that ``deploy/`` shares); this name stays
-for the modules that still import it from the simulator package."""
-
-from mardpg_core.frames import *  # noqa: F403
