@@ -310,13 +310,14 @@ def _install_signal_handlers():
 
 
 def run_hil(cfg: HilConfig, progress=None) -> dict:
-    """Fly ``cfg.episodes`` HIL episodes; returns the metrics report (see the module docstring)."""
-    from hil.bridge import Bridge, BridgeConfig
-    from mardpg_core.frames import sim_to_ned
-    from mardpg_core.spec import DEFAULT_SPEC
-    from mardpg_sim.core import SimConfig
-    from mardpg_sim.evaluation import Condition, eval_seeds, sweep_meta
-    from mardpg_sim.metrics import compute_metrics, condition_result
+    """Fly ``cfg.episodes`` HIL episodes; returns the metrics report (see the module docstring).
+
+    One shape for every configuration: ``conditions`` (one entry), ``overall`` keyed by the
+    policy's name (as ``mardpg eval``'s), ``meta``, ``hil`` and ``_records`` (the episodes'
+    :class:`~mardpg_sim.metrics.EpisodeRecord`, left out of the JSON by :func:`write_report`).
+    """
+    from hil.bridge import Bridge
+    from mardpg_sim.evaluation import eval_seeds
 
     cfg.validate()
     # the runtimes run with the repository as their cwd: hand them absolute paths
@@ -325,12 +326,44 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
     seeds = (
         list(cfg.world_seeds) if cfg.world_seeds is not None else eval_seeds(cfg.seed, cfg.episodes)
     )
+    spec = _model_spec(cfg)
+    old_term = _install_signal_handlers()
+    group = RuntimeGroup()
+    bridge = Bridge(_bridge_config(cfg, spec))
+    usage = _Usage()
+    try:
+        records, episodes = _fly_episodes(cfg, seeds, bridge, group, usage, progress)
+    finally:
+        group.stop()
+        bridge.close()
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+    usage.finish()
+    report = {
+        **_metrics_report(cfg, records),
+        "meta": _meta(cfg, seeds, spec, bridge),
+        "hil": _hil_block(usage, episodes),
+    }
+    report["_records"] = records
+    return report
+
+
+def _model_spec(cfg: HilConfig):
+    """The spec the runtimes fly: the model's (from its ONNX metadata) or the default."""
+    from mardpg_core.spec import DEFAULT_SPEC
+
     try:
         from deploy.policy import OnnxPolicy
 
-        spec = DEFAULT_SPEC if cfg.is_planner else OnnxPolicy(cfg.model).spec
+        return DEFAULT_SPEC if cfg.is_planner else OnnxPolicy(cfg.model).spec
     except ImportError:  # pragma: no cover - onnxruntime is part of the deploy layer
-        spec = DEFAULT_SPEC
+        return DEFAULT_SPEC
+
+
+def _bridge_config(cfg: HilConfig, spec):
+    from hil.bridge import BridgeConfig
+    from mardpg_sim.core import SimConfig
+
     sim_cfg = SimConfig(
         scene="custom" if cfg.obstacles is not None else cfg.scene,
         density=float(cfg.density),
@@ -344,7 +377,7 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
         starts=cfg.starts,
         goals=cfg.goals,
     )
-    bcfg = BridgeConfig(
+    return BridgeConfig(
         sim=sim_cfg,
         lockstep=not cfg.realtime,
         base_port=cfg.base_port,
@@ -357,80 +390,97 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
         sensors=cfg.sensors,
         cloud_grid_deg=cfg.cloud_grid_deg,
     )
-    log_root = Path(cfg.log_dir)
-    flight_dir = log_root / "flight_logs"
-    old_term = _install_signal_handlers()
-    group = RuntimeGroup()
-    bridge = Bridge(bcfg)
+
+
+class _Usage:
+    """Wall time, flight time and CPU time (this process, the runtimes) of a HIL run."""
+
+    def __init__(self) -> None:
+        self._self0 = resource.getrusage(resource.RUSAGE_SELF)
+        self._child0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        self._wall0 = time.monotonic()
+        self.flight_s = 0.0
+
+    def finish(self) -> None:
+        self.wall_s = time.monotonic() - self._wall0
+        s1 = resource.getrusage(resource.RUSAGE_SELF)
+        c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        self.cpu_self = (s1.ru_utime - self._self0.ru_utime) + (s1.ru_stime - self._self0.ru_stime)
+        self.cpu_child = (c1.ru_utime - self._child0.ru_utime) + (
+            c1.ru_stime - self._child0.ru_stime
+        )
+
+
+def _fly_episodes(cfg: HilConfig, seeds, bridge, group: RuntimeGroup, usage: _Usage, progress):
+    """Each seed's episode: open the world, start the runtimes, fly, stop them, collect the logs.
+    Returns (records, per-episode link and runtime summaries)."""
+    from mardpg_core.frames import sim_to_ned
+    from mardpg_sim.metrics import compute_metrics
+
+    flight_dir = Path(cfg.log_dir) / "flight_logs"
     records, episodes = [], []
-    ru0_self = resource.getrusage(resource.RUSAGE_SELF)
-    ru0_child = resource.getrusage(resource.RUSAGE_CHILDREN)
-    wall0 = time.monotonic()
-    flight_s = 0.0
-    try:
-        for e, seed in enumerate(seeds):
-            check_ports_free(cfg.base_port, cfg.uavs)
-            bridge.open(seed)
-            goals = bridge.goals_ned()
-            fence = None
-            if cfg.is_planner or cfg.shield:
-                fence = sim_to_ned(np.asarray(bridge.sim.world.bounds_m, dtype=np.float64))
-            stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]
-            for i in range(cfg.uavs):
-                cloud = None
-                if cfg.sensors == "pointcloud":
-                    cloud = (bridge.cloud_topic(i), bridge.cloud_points_per_uav)
-                argv = _runtime_argv(
-                    cfg,
-                    i,
-                    goals[i],
-                    float(bridge.sim.start[i, 2]),
-                    stems[i],
-                    flight_dir,
-                    fence,
-                    cloud,
-                )
-                group.start(argv, flight_dir / f"{stems[i]}.stderr")
-            bridge.alive_check = group.alive
-            t_fly = time.monotonic()
-            res = bridge.run_realtime() if cfg.realtime else bridge.run_lockstep()
-            flight_s += time.monotonic() - t_fly
-            codes = group.stop()
-            fl = [_flight_summary(flight_dir, s) for s in stems]
-            res.calc_ms = np.asarray(
-                [x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64
+    for e, seed in enumerate(seeds):
+        check_ports_free(cfg.base_port, cfg.uavs)
+        bridge.open(seed)
+        goals = bridge.goals_ned()
+        fence = None
+        if cfg.is_planner or cfg.shield:
+            fence = sim_to_ned(np.asarray(bridge.sim.world.bounds_m, dtype=np.float64))
+        stems = [f"ep{e:03d}_uav{i:02d}" for i in range(cfg.uavs)]
+        for i in range(cfg.uavs):
+            cloud = None
+            if cfg.sensors == "pointcloud":
+                cloud = (bridge.cloud_topic(i), bridge.cloud_points_per_uav)
+            argv = _runtime_argv(
+                cfg,
+                i,
+                goals[i],
+                float(bridge.sim.start[i, 2]),
+                stems[i],
+                flight_dir,
+                fence,
+                cloud,
             )
-            records.append(res)
-            episodes.append(
-                {
-                    "seed": int(seed),
-                    "outcome": res.outcome.tolist(),
-                    "setup_s": res.extra["setup_s"],
-                    "wall_s": res.extra["wall_s"],
-                    "links": res.extra["links"],
-                    "runtimes": fl,
-                    "exit_codes": codes,
-                    "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
-                }
+            group.start(argv, flight_dir / f"{stems[i]}.stderr")
+        bridge.alive_check = group.alive
+        t_fly = time.monotonic()
+        res = bridge.run_realtime() if cfg.realtime else bridge.run_lockstep()
+        usage.flight_s += time.monotonic() - t_fly
+        codes = group.stop()
+        fl = [_flight_summary(flight_dir, s) for s in stems]
+        res.calc_ms = np.asarray([x for f in fl for x in f.pop("_calc_ms", [])], dtype=np.float64)
+        records.append(res)
+        episodes.append(
+            {
+                "seed": int(seed),
+                "outcome": res.outcome.tolist(),
+                "setup_s": res.extra["setup_s"],
+                "wall_s": res.extra["wall_s"],
+                "links": res.extra["links"],
+                "runtimes": fl,
+                "exit_codes": codes,
+                "missed_bridge_ticks": getattr(bridge, "missed_bridge_ticks", 0),
+            }
+        )
+        if progress is not None:
+            m = compute_metrics([res])
+            progress(
+                f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
+                f"collision {m['collision_rate']:.2f} ({res.extra['wall_s']:.1f} s wall)"
             )
-            if progress is not None:
-                m = compute_metrics([res])
-                progress(
-                    f"episode {e + 1}/{len(seeds)} seed {seed}: success {m['success_rate']:.2f} "
-                    f"collision {m['collision_rate']:.2f} ({res.extra['wall_s']:.1f} s wall)"
-                )
-    finally:
-        group.stop()
-        bridge.close()
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
-    wall = time.monotonic() - wall0
-    ru1_self = resource.getrusage(resource.RUSAGE_SELF)
-    ru1_child = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu_self = (ru1_self.ru_utime - ru0_self.ru_utime) + (ru1_self.ru_stime - ru0_self.ru_stime)
-    cpu_child = (ru1_child.ru_utime - ru0_child.ru_utime) + (
-        ru1_child.ru_stime - ru0_child.ru_stime
-    )
+    return records, episodes
+
+
+def policy_label(cfg: HilConfig) -> str:
+    """The policy's name in the report: ``hil:<model>`` (``+shield`` when shielded)."""
+    return f"hil:{Path(cfg.model).name}" + ("+shield" if cfg.shield else "")
+
+
+def _metrics_report(cfg: HilConfig, records) -> dict:
+    """``conditions`` and ``overall``, the shape of :func:`mardpg_sim.evaluation.run_sweep`'s."""
+    from mardpg_sim.evaluation import Condition
+    from mardpg_sim.metrics import compute_metrics, condition_result
+
     cond = Condition(
         scene=cfg.scene if cfg.obstacles is None else "custom",
         density=cfg.density,
@@ -439,63 +489,61 @@ def run_hil(cfg: HilConfig, progress=None) -> dict:
         max_steps=cfg.max_steps,
         density_scale=cfg.density_scale,
     )
-    name = f"hil:{Path(cfg.model).name}" + ("+shield" if cfg.shield else "")
-    result = condition_result(cond.as_dict(name), records)
-    missed = [
-        f["counts"]["missed_periods"] for ep in episodes for f in ep["runtimes"] if f.get("counts")
-    ]
-    ticks = [f["counts"]["ticks"] for ep in episodes for f in ep["runtimes"] if f.get("counts")]
+    name = policy_label(cfg)
+    return {
+        "conditions": [condition_result(cond.as_dict(name), records)],
+        "overall": {name: {"policy": name, **compute_metrics(records)}},
+    }
+
+
+def _meta(cfg: HilConfig, seeds, spec, bridge) -> dict:
+    from mardpg_sim.evaluation import sweep_meta
+
+    return sweep_meta(
+        command="hil",
+        model=str(cfg.model),
+        seeds=[int(s) for s in seeds],
+        mode="realtime" if cfg.realtime else "lockstep",
+        autopilot=cfg.autopilot,
+        response=cfg.response,
+        faults=cfg.faults.as_dict(),
+        fault_seed=cfg.fault_seed,
+        sensor_hz=cfg.sensor_hz if cfg.realtime else 1 / spec.step_dt_s,
+        offboard_timeout_s=bridge.offboard_timeout_s,
+        reengage=cfg.reengage,
+        base_port=cfg.base_port,
+    )
+
+
+def _hil_block(usage: _Usage, episodes: list[dict]) -> dict:
+    """Wall and CPU time, the runtimes' missed periods and lateness, and the episodes."""
+    runtimes = [f for ep in episodes for f in ep["runtimes"]]
+    missed = [f["counts"]["missed_periods"] for f in runtimes if f.get("counts")]
+    ticks = [f["counts"]["ticks"] for f in runtimes if f.get("counts")]
     late_p99 = [
         f["late_us"]["p99"]
-        for ep in episodes
-        for f in ep["runtimes"]
+        for f in runtimes
         if f.get("late_us") and f["late_us"]["p99"] is not None
     ]
-    report = {
-        "conditions": [result],
-        "overall": {"policy": name, **compute_metrics(records)},
-        "meta": sweep_meta(
-            command="hil",
-            model=str(cfg.model),
-            seeds=[int(s) for s in seeds],
-            mode="realtime" if cfg.realtime else "lockstep",
-            autopilot=cfg.autopilot,
-            response=cfg.response,
-            faults=cfg.faults.as_dict(),
-            fault_seed=cfg.fault_seed,
-            sensor_hz=cfg.sensor_hz if cfg.realtime else 1 / spec.step_dt_s,
-            offboard_timeout_s=bridge.offboard_timeout_s,
-            reengage=cfg.reengage,
-            base_port=cfg.base_port,
+    wall = usage.wall_s
+    return {
+        "wall_s": wall,
+        "flight_wall_s": usage.flight_s,
+        "cpu_s": {"bridge": usage.cpu_self, "runtimes": usage.cpu_child},
+        "cpu_util_of_machine": (usage.cpu_self + usage.cpu_child)
+        / max(wall, 1e-9)
+        / (os.cpu_count() or 1),
+        "runtime_missed_periods": int(sum(missed)),
+        "runtime_ticks": int(sum(ticks)),
+        "runtime_late_p99_us_max": max(late_p99) if late_p99 else None,
+        "policy_ticks": int(sum(f.get("policy_ticks", 0) for f in runtimes)),
+        "policy_late_over_50ms": int(sum(f.get("policy_late_over_50ms", 0) for f in runtimes)),
+        "policy_late_p99_us_max": max(
+            (f["policy_late_p99_us"] for f in runtimes if f.get("policy_late_p99_us") is not None),
+            default=None,
         ),
-        "hil": {
-            "wall_s": wall,
-            "flight_wall_s": flight_s,
-            "cpu_s": {"bridge": cpu_self, "runtimes": cpu_child},
-            "cpu_util_of_machine": (cpu_self + cpu_child) / max(wall, 1e-9) / (os.cpu_count() or 1),
-            "runtime_missed_periods": int(sum(missed)),
-            "runtime_ticks": int(sum(ticks)),
-            "runtime_late_p99_us_max": max(late_p99) if late_p99 else None,
-            "policy_ticks": int(
-                sum(f.get("policy_ticks", 0) for ep in episodes for f in ep["runtimes"])
-            ),
-            "policy_late_over_50ms": int(
-                sum(f.get("policy_late_over_50ms", 0) for ep in episodes for f in ep["runtimes"])
-            ),
-            "policy_late_p99_us_max": max(
-                (
-                    f["policy_late_p99_us"]
-                    for ep in episodes
-                    for f in ep["runtimes"]
-                    if f.get("policy_late_p99_us") is not None
-                ),
-                default=None,
-            ),
-            "episodes": episodes,
-        },
+        "episodes": episodes,
     }
-    report["_records"] = records
-    return report
 
 
 def write_report(report: dict, path: str | os.PathLike) -> None:

@@ -241,13 +241,13 @@ def run_sweep(
 ) -> dict:
     """Evaluate every policy on every condition with the same ``seeds``.
 
-    Returns ``{"conditions": [...], "overall": {...}}`` where ``conditions`` holds one entry per
-    (condition, policy) in condition-major order and ``overall`` pools all of a policy's
-    episodes: a metrics dict (with ``"policy"``) for one policy, or ``{name: metrics}`` for
-    several. Work is split into (policy, condition, seed chunk) tasks and run in ``workers``
-    local processes (``workers=1``: in this process), or as Ray tasks when ``ray_address`` is
-    given (``"local"`` starts a local Ray instance). Results do not depend on how the work was
-    split or where it ran (except ``calc_time_ms``).
+    Returns ``{"conditions": [...], "overall": {name: metrics}}`` whatever the number of
+    policies: ``conditions`` holds one entry per (condition, policy) in condition-major order and
+    ``overall`` pools all of a policy's episodes (a metrics dict with ``"policy"``), keyed by the
+    policy's name in the order of ``policies``. Work is split into (policy, condition, seed
+    chunk) tasks and run in ``workers`` local processes (``workers=1``: in this process), or as
+    Ray tasks when ``ray_address`` is given (``"local"`` starts a local Ray instance). Results do
+    not depend on how the work was split or where it ran (except ``calc_time_ms``).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -323,10 +323,7 @@ def run_sweep(
                     ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
                     oth_recs += [_tagged(r, tag) for r in per_cell[i]]
             overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}
-    return {
-        "conditions": out_conditions,
-        "overall": overall[next(iter(policies))] if len(policies) == 1 else overall,
-    }
+    return {"conditions": out_conditions, "overall": overall}
 
 
 def _tagged(rec: EpisodeRecord, tag: str) -> EpisodeRecord:

@@ -156,8 +156,7 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
         ]
         cells += [_fmt(c, r[c]) for c in columns]
         lines.append("| " + " | ".join(cells) + " |")
-    overall = report["overall"]
-    per_policy = [overall] if "policy" in overall else list(overall.values())
+    per_policy = list(report["overall"].values())
     for o in per_policy:
         cells = ["**overall**", "", "", "", o["policy"], str(o["episodes"])] + [
             _fmt(c, o[c]) for c in columns

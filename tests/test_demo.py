@@ -54,7 +54,8 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "| pillars | 0 | 2 |" in table and "hil:" in table
     report = json.loads((out / "demo.json").read_text())
-    assert report["overall"]["success_rate"] == pytest.approx(1.0)  # free space: both arrive
+    (overall,) = report["overall"].values()  # one policy
+    assert overall["success_rate"] == pytest.approx(1.0)  # free space: both arrive
     assert report["hil"]["runtime_ticks"] > 0
     img = read_png(out / "demo_trajectories.png", (12, 5.5))
     assert pixels_of(img, "tab:green") > 200  # both paths drawn as arrived, not just the legend
@@ -85,8 +86,9 @@ def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
     )
     assert rc == 0
     report = json.loads((out / "demo.json").read_text())
-    assert report["overall"]["policy"] == "hil:actor.onnx+shield"
-    assert report["overall"]["success_rate"] == pytest.approx(1.0)
+    (overall,) = report["overall"].values()  # one policy
+    assert overall["policy"] == "hil:actor.onnx+shield"
+    assert overall["success_rate"] == pytest.approx(1.0)
     runtimes = report["hil"]["episodes"][0]["runtimes"]
     assert all(rt["counts"]["shield_decisions"] > 0 for rt in runtimes)
     assert main(["demo", "--baselines", "--shield", "--out", str(out)]) == 2
@@ -146,4 +148,5 @@ def test_demo_default_flies_the_shipped_mardpg(tmp_path, capsys):
     assert rc == 0
     assert "hil:" in capsys.readouterr().out
     report = json.loads((out / "demo.json").read_text())
-    assert report["hil"]["runtime_ticks"] > 0 and report["overall"]["episodes"] == 1
+    (overall,) = report["overall"].values()  # one policy
+    assert report["hil"]["runtime_ticks"] > 0 and overall["episodes"] == 1

@@ -145,8 +145,9 @@ def test_cli_writes_the_json_schema_and_markdown(tmp_path, capsys):
     (cond,) = rep["conditions"]
     assert list(cond)[: len(CONDITION_KEYS)] == CONDITION_KEYS
     assert cond["policy"] == "greedy" and cond["episodes"] == 2 and cond["uavs"] == 2
-    _check_metrics(rep["overall"])
-    assert rep["overall"]["policy"] == "greedy"
+    (overall,) = rep["overall"].values()  # one policy
+    _check_metrics(overall)
+    assert overall["policy"] == "greedy"
     assert "| greedy |" in capsys.readouterr().out
     assert out.with_suffix(".md").read_text().count("| pillars |") == 1
 

@@ -84,7 +84,8 @@ def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
             log_dir=str(tmp_path),
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     for i, (link, rt) in enumerate(zip(ep["links"], ep["runtimes"], strict=True)):
         # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR +
@@ -96,7 +97,7 @@ def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
         assert Path(rt["log"]).is_file() and Path(rt["log"]).with_suffix(".csv").is_file()
     assert all(c == 0 for c in ep["exit_codes"])
     assert all(not _procs_on_port(port + i) for i in range(n))
-    assert set(rep["overall"]) >= {
+    assert set(overall) >= {
         "success_rate",
         "collision_rate",
         "trapped_rate",
@@ -172,7 +173,8 @@ def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
     if faults.delay_ms:
         assert all(f["down_delivered"] > 0 for f in fc)
     assert all(Path(rt["log"]).is_file() for rt in ep["runtimes"])  # flight logs survive
-    assert rep["overall"]["success_rate"] == 1.0  # free space: the team still arrives
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0  # free space: the team still arrives
 
 
 @pytest.mark.parametrize("autopilot,offset", [("ardupilot", 60), ("px4", 100)])
@@ -215,7 +217,8 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
         )
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
 
 
 def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
@@ -232,7 +235,8 @@ def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
             log_dir=str(tmp_path),
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     assert all(link["setpoints_received"] > 50 for link in ep["links"])
@@ -331,5 +335,6 @@ def test_relative_model_and_log_paths_from_another_folder(goal_seeker, tmp_path,
             log_dir="logs",
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     assert list((tmp_path / "logs" / "flight_logs").glob("*.json"))

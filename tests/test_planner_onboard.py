@@ -315,10 +315,11 @@ def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, 
         )
     )
     ep = rep["hil"]["episodes"][0]
-    assert rep["overall"]["success_rate"] == 1.0, ep
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0, ep
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     if shield:
-        assert rep["overall"]["policy"].endswith("+shield")
+        assert overall["policy"].endswith("+shield")
         assert sum(rt["counts"]["shield_vetoes"] for rt in ep["runtimes"]) > 0
 
 

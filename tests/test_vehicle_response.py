@@ -376,7 +376,8 @@ def test_hil_lockstep_with_a_slow_vehicle_flies_its_response(tmp_path):
                 **w,
             )
         )
-        assert rep["overall"]["success_rate"] == 1.0 and rep["meta"]["response"] == resp
+        (overall,) = rep["overall"].values()  # one policy
+        assert overall["success_rate"] == 1.0 and rep["meta"]["response"] == resp
         steps[resp] = int(rep["_records"][0].steps[0])
     assert steps["ideal"] == math.ceil(
         (25.0 - 2.0) / 0.5

@@ -305,18 +305,21 @@ def run(args) -> int:
 
 
 def evaluate_cli(args, names: list[str]) -> int:
+    """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0."""
+    factories = build_policies(args, names)
+    conditions = build_conditions(args)
+    report = evaluate(args, factories, conditions)
+    write_outputs(args, report, factories, conditions)
+    return 0
+
+
+def build_policies(args, names: list[str]) -> dict:
+    """``--policy`` values (and ``--shield``) -> ``{label: factory}``, each factory built once
+    here so that a bad file or a spec mismatch fails in this process."""
     import functools
 
     from mardpg_core.spec import DEFAULT_SPEC
-    from mardpg_sim.evaluation import (
-        Condition,
-        check_policy_spec,
-        eval_seeds,
-        evaluate_records,
-        run_sweep,
-        sweep_meta,
-    )
-    from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
+    from mardpg_sim.evaluation import check_policy_spec
 
     factories = {}
     suffix = "+shield"
@@ -345,9 +348,16 @@ def evaluate_cli(args, names: list[str]) -> int:
         check_policy_spec(probe, DEFAULT_SPEC)
         del probe
         factories[label] = factory
+    return factories
+
+
+def build_conditions(args) -> list:
+    """The conditions to fly: the ``--sweep`` table's, or the one single condition."""
+    from mardpg_sim.evaluation import Condition
+    from mardpg_sim.sweeps import sweep_conditions
 
     if args.sweep:
-        conditions = [
+        return [
             Condition(
                 c.scene,
                 c.density,
@@ -359,18 +369,24 @@ def evaluate_cli(args, names: list[str]) -> int:
             )
             for c in sweep_conditions(args.sweep, args.density_scale)
         ]
-    else:
-        conditions = [
-            Condition(
-                scene=args.scene or "pillars",
-                density=0.2 if args.density is None else args.density,
-                uavs=5 if args.uavs is None else args.uavs,
-                noise=0.0 if args.noise is None else args.noise,
-                max_steps=args.max_steps,
-                density_scale=args.density_scale,
-                response=args.response,
-            )
-        ]
+    return [
+        Condition(
+            scene=args.scene or "pillars",
+            density=0.2 if args.density is None else args.density,
+            uavs=5 if args.uavs is None else args.uavs,
+            noise=0.0 if args.noise is None else args.noise,
+            max_steps=args.max_steps,
+            density_scale=args.density_scale,
+            response=args.response,
+        )
+    ]
+
+
+def evaluate(args, factories: dict, conditions: list) -> dict:
+    """The sweep's report (:func:`~mardpg_sim.evaluation.run_sweep`'s shape) with its ``meta``."""
+    from mardpg_core.spec import DEFAULT_SPEC
+    from mardpg_sim.evaluation import eval_seeds, run_sweep, sweep_meta
+
     seeds = eval_seeds(args.seed, args.episodes)
 
     def progress(done: int, total: int) -> None:
@@ -398,6 +414,14 @@ def evaluate_cli(args, names: list[str]) -> int:
             for label, f in factories.items()
         },
     )
+    return report
+
+
+def write_outputs(args, report: dict, factories: dict, conditions: list) -> None:
+    """The Markdown table on stdout; ``--json`` FILE and its .md; ``--plot`` PNGs."""
+    from mardpg_sim.evaluation import eval_seeds, evaluate_records
+    from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table
+
     cols = SWEEP_COLUMNS.get(args.sweep, ALL_COLUMNS) if args.sweep else ALL_COLUMNS
     md = markdown_table(report, cols)
     print(md)
@@ -417,6 +441,7 @@ def evaluate_cli(args, names: list[str]) -> int:
             print(
                 f"wrote {plots.plot_metrics_vs_density(report, pdir / 'fig9.png')}", file=sys.stderr
             )
+        seeds = eval_seeds(args.seed, args.episodes)
         k = min(args.plot_episodes, len(seeds))
         if k:
             cond = conditions[0]
@@ -432,4 +457,3 @@ def evaluate_cli(args, names: list[str]) -> int:
                     print(
                         f"wrote {plots.plot_trajectories(rec, pdir / name, title)}", file=sys.stderr
                     )
-    return 0

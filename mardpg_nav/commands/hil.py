@@ -178,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
         cloud_grid_deg=args.cloud_grid,
     )
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
-    o, h = rep["overall"], rep["hil"]
+    (o,) = rep["overall"].values()
+    h = rep["hil"]
     print(
         "hil "
         f"{rep['meta']['mode']}{'' if args.response == 'ideal' else ' ' + args.response}: "
