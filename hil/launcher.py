@@ -55,7 +55,8 @@ class HilConfig:
     base_port: int = 14540
     max_steps: int = 400
     arrival_radius_m: float = 2.0
-    noise: float = 0.0
+    range_sigma: float = 0.0
+    """Gaussian rangefinder noise σ, m, on the bridge's readings (``--range-sigma``)."""
     offboard_timeout_s: float | None = None
     """The mock's setpoint-loss timeout, s; None: the autopilot's default (PX4 COM_OF_LOSS_T 1 s,
     ArduCopter GUID_TIMEOUT 3 s)."""
@@ -100,8 +101,8 @@ class HilConfig:
             raise ValueError(f"--autopilot must be px4 or ardupilot, got {self.autopilot!r}")
         if not (math.isfinite(self.sensor_hz) and 1.0 <= self.sensor_hz <= 200.0):
             raise ValueError(f"--sensor-hz must be in [1, 200], got {self.sensor_hz}")
-        if not (math.isfinite(self.noise) and self.noise >= 0.0):
-            raise ValueError(f"--noise must be a sigma >= 0 in m, got {self.noise}")
+        if not (math.isfinite(self.range_sigma) and self.range_sigma >= 0.0):
+            raise ValueError(f"--range-sigma must be a sigma >= 0 in m, got {self.range_sigma}")
         if self.obstacles is None:
             from mardpg_sim.density import check_density
 
@@ -224,7 +225,7 @@ def _runtime_argv(
     if cfg.reengage:
         common.append("--reengage")
     if cfg.shield:
-        common += ["--shield", "--range-sigma", repr(float(cfg.noise))]  # the bridge's noise
+        common += ["--shield", "--range-sigma", repr(float(cfg.range_sigma))]  # the bridge's noise
     if geofence_ned is not None:  # the world box, for memplan / the shield
         common.append("--geofence=" + ",".join(repr(float(x)) for x in np.ravel(geofence_ned)))
     if cloud is not None:  # the bridge's PointCloud2 topic and its points per cloud
@@ -368,8 +369,8 @@ def _bridge_config(cfg: HilConfig, spec):
         scene="custom" if cfg.obstacles is not None else cfg.scene,
         density=float(cfg.density),
         density_scale=cfg.density_scale,
-        n_uavs=cfg.uavs,
-        noise_sigma=float(cfg.noise),
+        uavs=cfg.uavs,
+        range_sigma=float(cfg.range_sigma),
         max_steps=cfg.max_steps,
         arrival_radius_m=float(cfg.arrival_radius_m),
         spec=spec,
@@ -485,7 +486,7 @@ def _metrics_report(cfg: HilConfig, records) -> dict:
         scene=cfg.scene if cfg.obstacles is None else "custom",
         density=cfg.density,
         uavs=cfg.uavs,
-        noise=cfg.noise,
+        range_sigma=cfg.range_sigma,
         max_steps=cfg.max_steps,
         density_scale=cfg.density_scale,
     )

@@ -31,7 +31,7 @@ ahead; "never hit" is not "free", and a turn into such a gap is how the shield u
 into dead ends (docs/DEPLOY.md).
 
 With ``noise_band`` k > 0 (the shield: 3) and the rangefinders' noise σ known
-(:meth:`MemoryPlannerPolicy.set_range_sigma`; the simulator's ``noise_sigma`` at
+(:meth:`MemoryPlannerPolicy.set_range_sigma`; the simulator's ``range_sigma`` at
 :meth:`~MemoryPlannerPolicy.reset`, ``mardpg fly --range-sigma`` on board), a reading within
 k·σ of the maximum range is no return rather than a hit: noise leaves about half of the
 open-space rays just under the maximum.
@@ -119,7 +119,7 @@ class MemoryPlannerPolicy:
 
     def reset(self, sim) -> None:
         self._sim = sim
-        self.set_range_sigma(sim.config.noise_sigma)
+        self.set_range_sigma(sim.config.range_sigma)
         self.reset_n(sim.n_uavs, trail_steps=sim.config.max_steps + 1)
 
     def reset_n(self, n: int, trail_steps: int = 600) -> None:

@@ -43,7 +43,7 @@ class VecSim:
         self.env_offset = env_offset
         self.sims = [MultiUAVSim(config) for _ in range(n_envs)]
         self.episodes = np.zeros(n_envs, dtype=np.int64)
-        self.n_uavs = config.n_uavs
+        self.n_uavs = config.uavs
 
     def _reset_one(self, k: int) -> np.ndarray:
         s = episode_seed(self.seed, self.env_offset + k, int(self.episodes[k]))
@@ -105,7 +105,7 @@ class ProcVecSim:
             raise ValueError(f"n_workers must be in [1, n_envs={n_envs}], got {n_workers}")
         ctx = mp.get_context("spawn")
         split = np.array_split(np.arange(n_envs), n_workers)
-        self.n_envs, self.n_uavs, self.config = n_envs, config.n_uavs, config
+        self.n_envs, self.n_uavs, self.config = n_envs, config.uavs, config
         self._slices = [(int(s[0]), int(s[-1]) + 1) for s in split]
         self._conns, self._procs = [], []
         for lo, hi in self._slices:

@@ -87,8 +87,8 @@ class SimConfig:
     density_scale: str = "paper"
     """paper: the paper's density axis (calibrated on ORCA-3D) | volume: occupied volume
     fraction."""
-    n_uavs: int = 5
-    noise_sigma: float = 0.0
+    uavs: int = 5
+    range_sigma: float = 0.0
     """Gaussian rangefinder noise σ, m (clipped to the valid range)."""
     max_steps: int = 400
     """Time limit, steps (40 s at 10 Hz); UAVs still flying then are trapped."""
@@ -112,10 +112,10 @@ class SimConfig:
         if self.scene not in SCENES + ("all", "custom"):
             raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {self.scene!r}")
         check_density(self.density, self.density_scale)
-        if not isinstance(self.n_uavs, (int, np.integer)) or self.n_uavs < 1:
-            raise ValueError(f"n_uavs must be an integer >= 1, got {self.n_uavs!r}")
-        if not (np.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
-            raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma!r}")
+        if not isinstance(self.uavs, (int, np.integer)) or self.uavs < 1:
+            raise ValueError(f"uavs must be an integer >= 1, got {self.uavs!r}")
+        if not (np.isfinite(self.range_sigma) and self.range_sigma >= 0):
+            raise ValueError(f"range_sigma must be >= 0, got {self.range_sigma!r}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps!r}")
         if (self.obstacles is None) != (self.starts is None) or (self.starts is None) != (
@@ -138,10 +138,8 @@ class SimConfig:
             raise ValueError(
                 f"response_substeps must be an integer >= 1, got {self.response_substeps!r}"
             )
-        if self.starts is not None and len(self.starts) != self.n_uavs:
-            raise ValueError(
-                f"custom starts has {len(self.starts)} entries, n_uavs is {self.n_uavs}"
-            )
+        if self.starts is not None and len(self.starts) != self.uavs:
+            raise ValueError(f"custom starts has {len(self.starts)} entries, uavs is {self.uavs}")
 
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
@@ -158,7 +156,7 @@ class MultiUAVSim:
     def __init__(self, config: SimConfig = SimConfig()):
         self.config = config
         self.spec = config.spec
-        self.n_uavs = config.n_uavs
+        self.n_uavs = config.uavs
         self.world: World | None = None
         self._rng = np.random.default_rng(0)
         self._noise_rng = np.random.default_rng(0)
@@ -194,7 +192,7 @@ class MultiUAVSim:
         else:
             self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
-                self.scene, cfg.volume_fraction, cfg.n_uavs, rng, self.spec, cfg.world
+                self.scene, cfg.volume_fraction, cfg.uavs, rng, self.spec, cfg.world
             )
         n = self.n_uavs
         self.start = self.world.starts.copy()
@@ -312,7 +310,7 @@ class MultiUAVSim:
         return hits.reshape(k, r, n_sub).min(axis=-1)
 
     def _observe(self) -> np.ndarray:
-        ranges = add_range_noise(self.ranges_m, self.config.noise_sigma, self._noise_rng, self.spec)
+        ranges = add_range_noise(self.ranges_m, self.config.range_sigma, self._noise_rng, self.spec)
         # build_observation's arithmetic; its checks hold by construction (finite state from
         # validated actions, ranges from cast_rays or clipped noise)
         return observation_unchecked(

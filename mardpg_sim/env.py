@@ -28,7 +28,7 @@ class MultiUAVEnv(ParallelEnv):
         self.config = config
         self.sim = MultiUAVSim(config)
         self.spec: Spec = config.spec
-        self.possible_agents = [f"uav_{i}" for i in range(config.n_uavs)]
+        self.possible_agents = [f"uav_{i}" for i in range(config.uavs)]
         self.agents: list[str] = []
         self._seed = 0 if seed is None else int(seed)
         self._episode = 0
@@ -78,7 +78,7 @@ class MultiUAVEnv(ParallelEnv):
         )
 
     def step(self, actions: dict):
-        n = self.config.n_uavs
+        n = self.config.uavs
         act = np.zeros((n, 2), dtype=np.float64)
         for a, v in actions.items():
             try:
@@ -110,9 +110,9 @@ class MultiUAVEnv(ParallelEnv):
 def make_env(
     scene: str = "pillars",
     density: float = 0.2,
-    n_uavs: int = 5,
+    uavs: int = 5,
     seed: int | None = None,
-    noise_sigma: float = 0.0,
+    range_sigma: float = 0.0,
     max_steps: int = 400,
     spec: Spec = DEFAULT_SPEC,
     reward: RewardConfig = RewardConfig(),
@@ -127,8 +127,8 @@ def make_env(
         scene=scene,
         density=density,
         density_scale=density_scale,
-        n_uavs=n_uavs,
-        noise_sigma=noise_sigma,
+        uavs=uavs,
+        range_sigma=range_sigma,
         max_steps=max_steps,
         spec=spec,
         reward=reward,

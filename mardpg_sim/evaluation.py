@@ -60,7 +60,8 @@ class Condition:
     scene: str = "pillars"
     density: float = 0.2
     uavs: int = 5
-    noise: float = 0.0
+    range_sigma: float = 0.0
+    """Rangefinder noise σ, m (``SimConfig.range_sigma``)."""
     max_steps: int = 400
     density_scale: str = "paper"
     """paper | volume: the scale of ``density`` (:mod:`mardpg_sim.density`)."""
@@ -73,8 +74,8 @@ class Condition:
         kw = dict(
             scene=self.scene,
             density=float(self.density),
-            n_uavs=int(self.uavs),
-            noise_sigma=float(self.noise),
+            uavs=int(self.uavs),
+            range_sigma=float(self.range_sigma),
             max_steps=int(self.max_steps),
             density_scale=self.density_scale,
             response=self.response,
@@ -90,7 +91,7 @@ class Condition:
             "scene": self.scene,
             "density": float(self.density),
             "uavs": int(self.uavs),
-            "noise": float(self.noise),
+            "range_sigma": float(self.range_sigma),
             "density_scale": self.density_scale,
         }
         if self.response != "none":
@@ -102,8 +103,8 @@ class Condition:
         return cls(
             scene=config.scene,
             density=float(config.density),
-            uavs=int(config.n_uavs),
-            noise=float(config.noise_sigma),
+            uavs=int(config.uavs),
+            range_sigma=float(config.range_sigma),
             max_steps=int(config.max_steps),
             density_scale=config.density_scale,
             response=getattr(config, "response", "none"),
@@ -319,7 +320,7 @@ def run_sweep(
             for i, (c, nm) in enumerate(cells):
                 if nm == name:
                     ref_i = cells.index((c, ref_name))
-                    tag = f"{c.density:g}/{c.noise:g}/{c.uavs}/"
+                    tag = f"{c.density:g}/{c.range_sigma:g}/{c.uavs}/"
                     ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
                     oth_recs += [_tagged(r, tag) for r in per_cell[i]]
             overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}

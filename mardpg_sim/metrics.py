@@ -55,7 +55,7 @@ METRIC_KEYS = (
     "success_ci95",
     "collision_ci95",
 )
-CONDITION_KEYS = ("policy", "scene", "density", "uavs", "noise")
+CONDITION_KEYS = ("policy", "scene", "density", "uavs", "range_sigma")
 OPTIONAL_CONDITION_KEYS = ("density_scale",)
 """Written right after CONDITION_KEYS when the condition carries them."""
 

@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     try:
         check_density(a.density, a.density_scale, "--density")
         cfg = SimConfig(
-            scene=a.scene, density=a.density, density_scale=a.density_scale, n_uavs=a.uavs
+            scene=a.scene, density=a.density, density_scale=a.density_scale, uavs=a.uavs
         )
         ok, total = passable_pairs(cfg, eval_seeds(a.seed, a.episodes), a.cell, a.clearance)
     except ValueError as e:

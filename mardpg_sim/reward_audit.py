@@ -46,7 +46,7 @@ def _returns(rewards: list[float], gamma: float) -> tuple[float, float]:
 
 def _sim(reward: RewardConfig, obstacles: tuple, max_steps: int = 1000) -> MultiUAVSim:
     cfg = SimConfig(
-        n_uavs=1,
+        uavs=1,
         reward=reward,
         max_steps=max_steps,
         obstacles=obstacles,

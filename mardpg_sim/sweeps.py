@@ -31,7 +31,7 @@ def _table2(scale: str) -> list[Condition]:
 def _table4(scale: str) -> list[Condition]:
     # Table IV: Scene-I, sigma = 0.1, 6 UAVs, density 10 % / 50 %
     return [
-        Condition(scene="pillars", density=d, uavs=6, noise=0.1, density_scale=scale)
+        Condition(scene="pillars", density=d, uavs=6, range_sigma=0.1, density_scale=scale)
         for d in (0.1, 0.5)
     ]
 
@@ -39,7 +39,7 @@ def _table4(scale: str) -> list[Condition]:
 def _table5(scale: str) -> list[Condition]:
     # Table V: Scene-I, density 20 %, 6 UAVs, sigma = 0.1 / 0.5
     return [
-        Condition(scene="pillars", density=0.2, uavs=6, noise=s, density_scale=scale)
+        Condition(scene="pillars", density=0.2, uavs=6, range_sigma=s, density_scale=scale)
         for s in (0.1, 0.5)
     ]
 
@@ -150,7 +150,7 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
             r["scene"],
             f"{r['density']:g}",
             str(r["uavs"]),
-            f"{r['noise']:g}",
+            f"{r['range_sigma']:g}",
             r["policy"],
             str(r["episodes"]),
         ]
@@ -173,7 +173,8 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
             "|" + "---|" * 10,
         ]
         rows = [
-            (r["scene"], f"{r['density']:g}", str(r["uavs"]), f"{r['noise']:g}", r) for r in paired
+            (r["scene"], f"{r['density']:g}", str(r["uavs"]), f"{r['range_sigma']:g}", r)
+            for r in paired
         ]
         rows += [("**overall**", "", "", "", o) for o in per_policy if "vs" in o]
         for scene, dens, uavs, noise, r in rows:

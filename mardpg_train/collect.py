@@ -91,7 +91,7 @@ class CollectorCore:
         st = self.stages[stage]
         if stage == len(self.stages) - 1:  # the target: the run's own simulator config
             return self._make_sim(self._sim_config)
-        return self._make_sim(self._sim_config.replace(n_uavs=st.uavs, density=st.density))
+        return self._make_sim(self._sim_config.replace(uavs=st.uavs, density=st.density))
 
     def slots(self, i: int) -> np.ndarray:
         """The agent slots world ``i``'s open episode flies."""

@@ -35,6 +35,9 @@ RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter":
 # Fields whose default changed after runs were saved without them: the value those runs used.
 # (runs saved before the paper density axis trained on the volume fraction)
 PREDATED: dict[str, Any] = {"critic_layout": "joint", "density_scale": "volume"}
+# Fields saved under an older name (one name per concept across the CLI, configs and JSON):
+# old name -> current name.
+RENAMED: dict[str, str] = {"noise_sigma": "range_sigma"}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 # mardpg_sim.core.RESPONSE_CHOICES (stdlib-only module: repeated here, a test keeps them equal)
 RESPONSES = ("none", "random", "ideal", "px4", "arducopter", "lag03")
@@ -60,7 +63,7 @@ class TrainConfig:
         choices=("paper", "volume"),
     )
     max_steps: int = _f(400, "episode time limit, steps (remaining agents become trapped)")
-    noise_sigma: float = _f(0.0, "rangefinder noise sigma, m")
+    range_sigma: float = _f(0.0, "rangefinder noise sigma, m")
     response: str = _f(
         "none",
         "vehicle response (docs/SIMULATOR.md): none = equation (1); random = lags, acceleration, "
@@ -303,7 +306,7 @@ class TrainConfig:
         for name in (
             "noise_start",
             "noise_end",
-            "noise_sigma",
+            "range_sigma",
             "wall_minutes",
             "grad_clip",
             "action_reg",
@@ -331,7 +334,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        d = drop_retired(d, "train config")
+        d = drop_retired(renamed(d, "train config"), "train config")
         # configs saved before a field existed ran with its value of that time
         d = {**{k: v for k, v in PREDATED.items() if k not in d}, **d}
         names = {f.name for f in dataclasses.fields(cls)}
@@ -340,7 +343,7 @@ class TrainConfig:
             raise ValueError(f"train config has unknown fields {sorted(unknown)}")
         return cls(**d)
 
-    def sim_config(self, n_uavs: int | None = None):
+    def sim_config(self, uavs: int | None = None):
         """The simulator's SimConfig for this run (imports pybullet lazily)."""
         from mardpg_sim.core import RewardConfig, SimConfig
 
@@ -351,13 +354,22 @@ class TrainConfig:
             scene=self.scene,
             density=self.density,
             density_scale=self.density_scale,
-            n_uavs=self.uavs if n_uavs is None else n_uavs,
-            noise_sigma=self.noise_sigma,
+            uavs=self.uavs if uavs is None else uavs,
+            range_sigma=self.range_sigma,
             max_steps=self.max_steps,
             reward=reward,
             response=self.response,
             action_latency_s=self.action_latency_s,
         )
+
+
+def renamed(d: dict[str, Any], what: str) -> dict[str, Any]:
+    """``d`` with the :data:`RENAMED` fields under their current names (order kept); ValueError
+    when a config holds both the old and the new name."""
+    for old, new in RENAMED.items():
+        if old in d and new in d:
+            raise ValueError(f"{what} holds both {old!r} and its current name {new!r}")
+    return {RENAMED.get(k, k): v for k, v in d.items()}
 
 
 def drop_retired(d: dict[str, Any], what: str) -> dict[str, Any]:
@@ -375,6 +387,7 @@ def drop_retired(d: dict[str, Any], what: str) -> dict[str, Any]:
 def train_command(cfg: dict[str, Any]) -> str:
     """The ``mardpg train`` command line that reproduces a saved config (non-default fields)."""
     base = TrainConfig()
+    cfg = renamed(cfg, "train config")
     parts = ["mardpg train"]
     for f in dataclasses.fields(TrainConfig):
         if f.name == "run_dir" or f.name not in cfg:

@@ -201,8 +201,8 @@ class Trainer:
             scene=cfg.scene,
             density=cfg.density,
             density_scale=cfg.density_scale,
-            n_uavs=cfg.uavs,
-            noise_sigma=cfg.noise_sigma,
+            uavs=cfg.uavs,
+            range_sigma=cfg.range_sigma,
             max_steps=cfg.max_steps,
             spec=self.spec,
             response=cfg.response,
@@ -211,7 +211,7 @@ class Trainer:
         st = self.stages[self.stage]
         final = self.stage == len(self.stages) - 1
         if not final:  # a curriculum stage is evaluated on its own (held-out) worlds
-            sim_cfg = sim_cfg.replace(n_uavs=st.uavs, density=st.density)
+            sim_cfg = sim_cfg.replace(uavs=st.uavs, density=st.density)
         policy = TorchPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():

@@ -64,7 +64,7 @@ def test_old_seeds_give_the_same_worlds_on_the_volume_scale(scene, density, n, s
     pytest.importorskip("pybullet")
     from mardpg_sim.core import MultiUAVSim, SimConfig
 
-    sim = MultiUAVSim(SimConfig(scene=scene, density=density, density_scale="volume", n_uavs=n))
+    sim = MultiUAVSim(SimConfig(scene=scene, density=density, density_scale="volume", uavs=n))
     try:
         sim.reset(seed)
         assert len(sim.world.obstacles) == count
@@ -77,8 +77,8 @@ def test_a_paper_world_is_the_volume_world_at_the_mapped_fraction():
     pytest.importorskip("pybullet")
     from mardpg_sim.core import MultiUAVSim, SimConfig
 
-    paper = MultiUAVSim(SimConfig(density=0.3, n_uavs=3))
-    vol = MultiUAVSim(SimConfig(density=volume_fraction(0.3), density_scale="volume", n_uavs=3))
+    paper = MultiUAVSim(SimConfig(density=0.3, uavs=3))
+    vol = MultiUAVSim(SimConfig(density=volume_fraction(0.3), density_scale="volume", uavs=3))
     try:
         paper.reset(1000005)
         vol.reset(1000005)
@@ -95,11 +95,11 @@ def test_passability_at_paper_density_half_is_at_least_95_percent():
     from mardpg_sim.evaluation import eval_seeds
     from mardpg_sim.passability import passable_pairs
 
-    ok, total = passable_pairs(SimConfig(scene="pillars", density=0.5, n_uavs=10), eval_seeds(0, 3))
+    ok, total = passable_pairs(SimConfig(scene="pillars", density=0.5, uavs=10), eval_seeds(0, 3))
     assert total == 30 and ok / total >= 0.95, (ok, total)
     # the volume scale at 0.5 is the closed world it always was
     ok_v, _ = passable_pairs(
-        SimConfig(scene="pillars", density=0.5, density_scale="volume", n_uavs=10), eval_seeds(0, 1)
+        SimConfig(scene="pillars", density=0.5, density_scale="volume", uavs=10), eval_seeds(0, 1)
     )
     assert ok_v <= 5
 

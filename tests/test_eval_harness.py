@@ -22,7 +22,7 @@ from mardpg_sim.evaluation import (  # noqa: E402
 )
 from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
 
-CONDITION_KEYS = ["policy", "scene", "density", "uavs", "noise", "density_scale"] + list(
+CONDITION_KEYS = ["policy", "scene", "density", "uavs", "range_sigma", "density_scale"] + list(
     METRIC_KEYS
 )
 
@@ -35,9 +35,7 @@ def _check_metrics(m: dict) -> None:
 
 
 def test_greedy_succeeds_in_an_empty_world():
-    m = evaluate(
-        GreedyPolicy(), SimConfig(scene="pillars", density=0.0, n_uavs=5), eval_seeds(0, 3)
-    )
+    m = evaluate(GreedyPolicy(), SimConfig(scene="pillars", density=0.0, uavs=5), eval_seeds(0, 3))
     assert m["success_rate"] == 1.0 and m["collision_rate"] == 0.0
     assert set(CONDITION_KEYS) <= set(m)
     _check_metrics(m)
@@ -52,7 +50,7 @@ def test_greedy_collides_in_a_wall_world():
     }
     starts = tuple((20.0, 20.0 + 10 * i, 30.0) for i in range(3))
     goals = tuple((60.0, 20.0 + 10 * i, 30.0) for i in range(3))
-    cfg = SimConfig(scene="custom", n_uavs=3, obstacles=(wall,), starts=starts, goals=goals)
+    cfg = SimConfig(scene="custom", uavs=3, obstacles=(wall,), starts=starts, goals=goals)
     m = evaluate(GreedyPolicy(), cfg, [1])
     assert m["collision_rate"] == 1.0
 

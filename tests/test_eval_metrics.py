@@ -95,9 +95,9 @@ def test_unfinished_agent_and_empty_input_are_errors():
 
 def test_condition_result_shape_and_without_timing():
     rec = _episode([ARRIVED], [[0, 0, 0]], [[10, 0, 0]], [10], [20], [1.0])
-    cond = {"policy": "greedy", "scene": "pillars", "density": 0.1, "uavs": 1, "noise": 0.0}
+    cond = {"policy": "greedy", "scene": "pillars", "density": 0.1, "uavs": 1, "range_sigma": 0.0}
     r = condition_result(cond, [rec])
-    assert list(r)[:5] == ["policy", "scene", "density", "uavs", "noise"]
+    assert list(r)[:5] == ["policy", "scene", "density", "uavs", "range_sigma"]
     assert set(r["calc_time_ms"]) == {"median", "p99"}
     assert "calc_time_ms" not in without_timing({"conditions": [r], "overall": r})["overall"]
 

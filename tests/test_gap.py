@@ -23,7 +23,7 @@ def _wall_config():
     }
     return SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(wall,),
         starts=((20.0, 40.0, 30.0),),
         goals=((60.0, 40.0, 30.0),),
@@ -75,7 +75,7 @@ def test_vectorised_over_uavs_equals_one_at_a_time():
 
 
 def test_gap_beats_greedy_on_pillars():
-    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", n_uavs=3)
+    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", uavs=3)
     seeds = eval_seeds(3, 4)
     gap = evaluate(make_baseline("gap"), cfg, seeds)
     greedy = evaluate(make_baseline("greedy"), cfg, seeds)

@@ -16,7 +16,7 @@ def test_advance_reproduces_step():
     from hil.bridge import HilSim
     from mardpg_sim.core import MultiUAVSim, SimConfig
 
-    cfg = SimConfig(n_uavs=4, density=0.2, density_scale="volume", max_steps=60)
+    cfg = SimConfig(uavs=4, density=0.2, density_scale="volume", max_steps=60)
     a, b = MultiUAVSim(cfg), HilSim(cfg)
     rng = np.random.default_rng(0)
     try:

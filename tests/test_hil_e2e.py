@@ -132,7 +132,7 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
     )
     ref = evaluate_records(
         OnnxPolicy(path),
-        SimConfig(n_uavs=n, density=dens, density_scale="volume"),
+        SimConfig(uavs=n, density=dens, density_scale="volume"),
         eval_seeds(0, eps),
     )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
@@ -297,8 +297,8 @@ def test_cli_bad_input_one_line(goal_seeker, tmp_path):
 
     assert main(["hil", "--model", goal_seeker, "--drop", "2", "--log-dir", str(tmp_path)]) == 2
     assert main(["hil", "--model", str(tmp_path / "nope.onnx")]) == 2
-    with pytest.raises(ValueError, match="--noise must be a sigma >= 0 in m, got -0.5"):
-        HilConfig(model=goal_seeker, noise=-0.5, log_dir=str(tmp_path)).validate()
+    with pytest.raises(ValueError, match="--range-sigma must be a sigma >= 0 in m, got -0.5"):
+        HilConfig(model=goal_seeker, range_sigma=-0.5, log_dir=str(tmp_path)).validate()
 
 
 def test_busy_port_refused(goal_seeker, tmp_path):

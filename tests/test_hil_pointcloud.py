@@ -70,7 +70,7 @@ def test_lockstep_pointcloud_parity_with_eval(goal_seeker, tmp_path):
         )
     )
     ref = evaluate_records(
-        OnnxPolicy(goal_seeker), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps)
+        OnnxPolicy(goal_seeker), SimConfig(uavs=n, density=dens), eval_seeds(0, eps)
     )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
     ref_out = np.concatenate([r.outcome for r in ref])

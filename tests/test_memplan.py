@@ -16,11 +16,11 @@ from mardpg_sim.evaluation import eval_seeds, evaluate  # noqa: E402
 def _open_world(n=1, goal=(60.0, 40.0, 30.0)):
     starts = tuple((20.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
     goals = tuple((goal[0], goal[1] + 6.0 * i, goal[2]) for i in range(n))
-    return SimConfig(scene="custom", n_uavs=n, obstacles=(), starts=starts, goals=goals)
+    return SimConfig(scene="custom", uavs=n, obstacles=(), starts=starts, goals=goals)
 
 
 def test_remembered_hits_lie_on_the_obstacles():
-    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=3, density=0.2, density_scale="volume")
     sim, pol = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
     try:
         obs = sim.reset(5)
@@ -64,7 +64,7 @@ def test_a_remembered_wall_turns_it_and_an_empty_memory_flies_straight():
 
 
 def test_each_uav_acts_on_its_own_sensing_only():
-    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=3, density=0.2, density_scale="volume")
     sim = MultiUAVSim(cfg)
     try:
         obs = sim.reset(7)
@@ -96,7 +96,7 @@ def test_turning_circles_are_flyable():
 
 
 def test_it_flies_pillars_with_fewer_collisions_than_gap():
-    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=5, density=0.2, density_scale="volume")
     seeds = eval_seeds(2, 2)
     mem = evaluate(make_baseline("memplan"), cfg, seeds)
     gap = evaluate(make_baseline("gap"), cfg, seeds)
@@ -108,7 +108,7 @@ def test_it_still_flies_with_sigma_half_a_metre_noise():
     """Noisy readings scatter hits up to a metre in front of the surfaces, and every primitive
     can be blocked at once. The fallback must then steer away from the hits, not at the goal
     (with the old fallback, straight at the goal, it got 37 % at σ = 0.5, 6 UAVs, 10 worlds)."""
-    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2, density_scale="volume", noise_sigma=0.5)
+    cfg = SimConfig(scene="pillars", uavs=5, density=0.2, density_scale="volume", range_sigma=0.5)
     assert evaluate(make_baseline("memplan"), cfg, eval_seeds(2, 2))["success_rate"] >= 0.6
 
 

@@ -59,7 +59,7 @@ def test_oracle_goes_round_a_wall_that_greedy_hits():
     }
     cfg = SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(wall,),
         starts=((30.0, 40.0, 30.0),),
         goals=((50.0, 40.0, 30.0),),
@@ -74,7 +74,7 @@ def test_oracle_goes_round_a_wall_that_greedy_hits():
 def test_oracle_flies_dense_pillars_without_collisions():
     """The reference the learned actors imitate: measured 100 % on 50 flights (seed 2, 10
     episodes, pillars 0.2, 5 UAVs) where the ray-gap expert gets 88 %."""
-    cfg = SimConfig(scene="pillars", density=0.2, density_scale="volume", n_uavs=5)
+    cfg = SimConfig(scene="pillars", density=0.2, density_scale="volume", uavs=5)
     res = evaluate(make_baseline("oracle"), cfg, eval_seeds(2, 2))
     assert res["success_rate"] >= 0.9 and res["collision_rate"] == 0.0, res
 
@@ -96,7 +96,7 @@ def test_oracle_avoids_a_corner_outside_the_field_of_view_that_gap_turns_into():
     }
     cfg = SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(wall,),
         starts=((20.0, 22.0, 30.0),),
         goals=((20.0, 60.0, 30.0),),
@@ -151,7 +151,7 @@ def test_passability_sees_a_closed_wall_and_an_open_one():
         }
         return SimConfig(
             scene="custom",
-            n_uavs=1,
+            uavs=1,
             obstacles=(wall,),
             starts=((20.0, 40.0, 30.0),),
             goals=((60.0, 40.0, 30.0),),

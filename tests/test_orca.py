@@ -78,7 +78,7 @@ def _head_on_config():
     starts = ((20.0, 40.0, 30.0), (60.0, 40.2, 30.0))
     goals = ((60.0, 40.0, 30.0), (20.0, 40.2, 30.0))
     return SimConfig(
-        scene="custom", n_uavs=2, obstacles=(), starts=starts, goals=goals, max_steps=200
+        scene="custom", uavs=2, obstacles=(), starts=starts, goals=goals, max_steps=200
     )
 
 
@@ -106,7 +106,7 @@ def test_orca_avoids_a_wall_that_greedy_hits():
     }
     cfg = SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(wall,),
         starts=((20.0, 40.0, 30.0),),
         goals=((60.0, 40.0, 30.0),),
@@ -117,7 +117,7 @@ def test_orca_avoids_a_wall_that_greedy_hits():
 
 
 def test_rays_obstacle_source_runs_and_bad_source_is_rejected():
-    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", n_uavs=2, max_steps=30)
+    cfg = SimConfig(scene="pillars", density=0.1, density_scale="volume", uavs=2, max_steps=30)
     rec = evaluate_records(Orca3DPolicy(obstacle_source="rays"), cfg, [7])[0]
     assert rec.outcome.shape == (2,)
     with pytest.raises(ValueError, match="obstacle_source"):

@@ -40,7 +40,7 @@ def _wall_world(n=1):
     starts = tuple((20.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
     goals = tuple((62.0, 40.0 + 6.0 * i, 30.0) for i in range(n))
     return SimConfig(
-        scene="custom", n_uavs=n, obstacles=(wall,), starts=starts, goals=goals, max_steps=300
+        scene="custom", uavs=n, obstacles=(wall,), starts=starts, goals=goals, max_steps=300
     )
 
 
@@ -61,7 +61,7 @@ def test_deploy_planner_imports_without_pybullet():
 def test_onboard_planner_flies_as_the_simulators_memplan():
     """Fed each step's observation, position and goal (one UAV per runtime), the onboard
     planner gives the simulator policy's actions exactly."""
-    cfg = SimConfig(scene="pillars", n_uavs=3, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=3, density=0.2, density_scale="volume")
     sim, ref = MultiUAVSim(cfg), MemoryPlannerPolicy(cfg.spec)
     try:
         obs = sim.reset(11)
@@ -133,7 +133,7 @@ def test_shield_passes_a_proposal_that_arrives_before_the_wall():
     }
     cfg = SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(wall,),
         starts=((24.0, 40.0, 30.0),),
         goals=((35.5, 40.0, 30.0),),
@@ -211,7 +211,7 @@ def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
     assert np.flatnonzero(plain._valid[0, 0]).tolist() == [0, 1, 2]
     # the simulator's noise reaches the shield at reset; the onboard one takes --range-sigma
     sim = MultiUAVSim(
-        SimConfig(scene="pillars", n_uavs=1, density=0.1, density_scale="volume", noise_sigma=0.3)
+        SimConfig(scene="pillars", uavs=1, density=0.1, density_scale="volume", range_sigma=0.3)
     )
     try:
         sim.reset(3)
@@ -230,7 +230,7 @@ def test_shield_takes_readings_near_max_range_as_no_return_under_noise():
 def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
     """Pillars worlds where the hits-only shield flies a UAV into a dead end: with turning
     circles required in seen-free space (the shipped shield) no UAV collides."""
-    cfg = SimConfig(scene="pillars", n_uavs=5, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=5, density=0.2, density_scale="volume")
     seeds = [10**6 + k for k in (1, 6, 16)]  # Table I evaluation worlds
     collided = {}
     for name, kw in (("hits-only", {}), ("seen", SHIELD_PLANNER)):
@@ -240,7 +240,7 @@ def test_seen_space_shield_avoids_the_hits_only_shields_dead_ends():
 
 
 def test_onboard_shield_matches_the_simulator_shield():
-    cfg = SimConfig(scene="pillars", n_uavs=2, density=0.2, density_scale="volume")
+    cfg = SimConfig(scene="pillars", uavs=2, density=0.2, density_scale="volume")
     sim = MultiUAVSim(cfg)
     try:
         obs = sim.reset(4)

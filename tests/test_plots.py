@@ -21,7 +21,7 @@ LEGEND_LINE_PX = 84  # pixels of one outcome's line in the trajectory legend (me
 
 @pytest.mark.parametrize("scene", ["pillars", "rings", "forest"])
 def test_trajectory_plot(tmp_path, scene):
-    cfg = SimConfig(scene=scene, density=0.1, density_scale="volume", n_uavs=3, max_steps=40)
+    cfg = SimConfig(scene=scene, density=0.1, density_scale="volume", uavs=3, max_steps=40)
     rec = evaluate_records(GreedyPolicy(), cfg, eval_seeds(0, 1), keep_trajectories=True)[0]
     assert rec.trajectory_m.shape == (int(rec.steps.max()) + 1, 3, 3)
     img = read_png(plots.plot_trajectories(rec, tmp_path / f"{scene}.png"), (12, 5.5))
@@ -35,7 +35,7 @@ def test_trajectory_plot(tmp_path, scene):
 
 
 def test_trajectory_plot_needs_a_trajectory(tmp_path):
-    cfg = SimConfig(scene="pillars", density=0.0, n_uavs=1, max_steps=5)
+    cfg = SimConfig(scene="pillars", density=0.0, uavs=1, max_steps=5)
     rec = evaluate_records(GreedyPolicy(), cfg, [1])[0]
     with pytest.raises(ValueError, match="trajectory"):
         plots.plot_trajectories(rec, tmp_path / "x.png")

@@ -75,7 +75,7 @@ def test_pinned_figures_on_a_fixed_evaluation(name):
         scene=pin["scene"],
         density=pin["density"],
         density_scale=pin["density_scale"],
-        n_uavs=pin["uavs"],
+        uavs=pin["uavs"],
     )
     res = evaluate(OnnxPolicy(MODELS / name), cfg, eval_seeds(pin["seed"], pin["episodes"]))
     flights = pin["episodes"] * pin["uavs"]

@@ -24,7 +24,7 @@ POLE = {
 def _sim(spec: Spec) -> MultiUAVSim:
     cfg = SimConfig(
         scene="custom",
-        n_uavs=1,
+        uavs=1,
         obstacles=(POLE,),
         starts=((20.0, 20.0, 30.0),),
         goals=((60.0, 20.0, 30.0),),

@@ -59,7 +59,7 @@ def _custom(obstacles, starts, goals, **kw):
     n = len(starts)
     cfg = SimConfig(
         scene="custom",
-        n_uavs=n,
+        uavs=n,
         obstacles=tuple(obstacles),
         starts=tuple(map(tuple, starts)),
         goals=tuple(map(tuple, goals)),
@@ -205,8 +205,8 @@ def test_observation_builder_imports_without_pybullet():
         ({"scene": "desert"}, "scene"),
         ({"density": 0.7}, "density"),
         ({"density": -0.1}, "density"),
-        ({"n_uavs": 0}, "n_uavs"),
-        ({"noise_sigma": -1.0}, "noise_sigma"),
+        ({"uavs": 0}, "uavs"),
+        ({"range_sigma": -1.0}, "range_sigma"),
     ],
 )
 def test_bad_arguments_name_the_argument(kw, match):
@@ -215,7 +215,7 @@ def test_bad_arguments_name_the_argument(kw, match):
 
 
 def test_bad_actions_name_the_problem():
-    env = make_env(scene="pillars", density=0.1, n_uavs=2, seed=0)
+    env = make_env(scene="pillars", density=0.1, uavs=2, seed=0)
     env.reset(seed=0)
     with pytest.raises(ValueError, match="NaN"):
         env.step({"uav_0": np.array([np.nan, 0.0]), "uav_1": np.zeros(2)})
@@ -226,7 +226,7 @@ def test_bad_actions_name_the_problem():
 
 @pytest.mark.parametrize("scene", SCENES)
 def test_pettingzoo_parallel_api(scene):
-    env = make_env(scene=scene, density=0.1, n_uavs=3, seed=1, max_steps=40)
+    env = make_env(scene=scene, density=0.1, uavs=3, seed=1, max_steps=40)
     parallel_api_test(env, num_cycles=50)
     obs, infos = env.reset(seed=3)
     info = infos["uav_0"]
@@ -250,7 +250,7 @@ def test_pettingzoo_parallel_api(scene):
 def test_env_deterministic_per_seed():
     runs = []
     for _ in range(2):
-        env = make_env(scene="all", density=0.2, n_uavs=3, seed=0, max_steps=30)
+        env = make_env(scene="all", density=0.2, uavs=3, seed=0, max_steps=30)
         obs, _ = env.reset(seed=42)
         traj = [np.stack(list(obs.values()))]
         while env.agents:
@@ -264,7 +264,7 @@ def test_env_deterministic_per_seed():
 
 @pytest.mark.integration
 def test_vec_and_process_collectors_agree():
-    cfg = SimConfig(scene="pillars", density=0.1, n_uavs=3, max_steps=25)
+    cfg = SimConfig(scene="pillars", density=0.1, uavs=3, max_steps=25)
     v = VecSim(cfg, 3, seed=0)
     pv = ProcVecSim(cfg, 3, seed=0, n_workers=2)
     try:

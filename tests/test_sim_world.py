@@ -191,8 +191,8 @@ def test_starts_goals_far_apart_and_crossing():
 
 @pytest.mark.parametrize("scene", SCENES)
 def test_world_deterministic_per_seed(scene):
-    a = MultiUAVSim(SimConfig(scene=scene, density=0.2, n_uavs=3))
-    b = MultiUAVSim(SimConfig(scene=scene, density=0.2, n_uavs=3))
+    a = MultiUAVSim(SimConfig(scene=scene, density=0.2, uavs=3))
+    b = MultiUAVSim(SimConfig(scene=scene, density=0.2, uavs=3))
     oa, ob = a.reset(5), b.reset(5)
     assert a.world.obstacles == b.world.obstacles
     np.testing.assert_array_equal(oa, ob)

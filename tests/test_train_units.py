@@ -392,3 +392,28 @@ def test_retired_options_load_at_their_old_default_and_are_refused_otherwise():
     assert build_group(dict(meta, actor_base="none")).k == 2
     with pytest.raises(ValueError, match="checkpoint sets actor_base='gap'"):
         build_group(dict(meta, actor_base="gap"))
+
+
+def test_renamed_fields_load_under_their_current_name():
+    """Saved configs name the rangefinder noise ``noise_sigma``; it loads as ``range_sigma``
+    (also from the shipped checkpoints' train_config), and a config holding both is refused."""
+    from pathlib import Path
+
+    from mardpg_train.config import RENAMED, train_command
+
+    assert RENAMED == {"noise_sigma": "range_sigma"}
+    new = _cfg(range_sigma=0.5).to_dict()
+    old = {("noise_sigma" if k == "range_sigma" else k): v for k, v in new.items()}
+    assert "range_sigma" not in old
+    assert TrainConfig.from_dict(old) == TrainConfig.from_dict(new)
+    assert TrainConfig.from_dict(old).range_sigma == 0.5
+    assert "--range-sigma 0.5" in train_command(old) == train_command(new)
+    with pytest.raises(ValueError, match="both 'noise_sigma' and its current name 'range_sigma'"):
+        TrainConfig.from_dict(dict(new, noise_sigma=0.5))
+    root = Path(__file__).resolve().parents[1]
+    saved = sorted(root.glob("onnx_models/*/actors.pt")) + sorted(root.glob("docs/notes/data/*.pt"))
+    assert len(saved) == 4
+    for p in saved:
+        tc = torch.load(p, map_location="cpu", weights_only=False)["meta"]["train_config"]
+        assert "noise_sigma" in tc and "range_sigma" not in tc  # saved before the rename
+        assert TrainConfig.from_dict(tc).range_sigma == tc["noise_sigma"] == 0.0

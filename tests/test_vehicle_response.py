@@ -253,7 +253,7 @@ def test_mock_reports_the_vehicles_yaw_and_tilt_not_the_command():
 def _free_world(n=2):
     starts = tuple((5.0 + 3 * i, 5.0, 5.0) for i in range(n))
     goals = tuple((5.0 + 3 * i, 45.0, 5.0) for i in range(n))
-    return dict(scene="custom", obstacles=(), starts=starts, goals=goals, n_uavs=n, max_steps=60)
+    return dict(scene="custom", obstacles=(), starts=starts, goals=goals, uavs=n, max_steps=60)
 
 
 def _fly(cfg, actions, seed=0):

@@ -51,7 +51,7 @@ def _bench_one(
 
     # A long time limit and UAVs that circle in place keep every agent flying: steady-state load.
     sim = MultiUAVSim(
-        SimConfig(scene=scene, density=density, density_scale=scale, n_uavs=n, max_steps=10**9)
+        SimConfig(scene=scene, density=density, density_scale=scale, uavs=n, max_steps=10**9)
     )
     sim.reset(seed)
     rng = np.random.default_rng(seed)

@@ -61,11 +61,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
     c.add_argument(
         "--range-sigma",
-        "--noise",
-        dest="noise",
         type=float,
         default=None,
-        help="rangefinder noise σ, m (the name `mardpg fly` and `mardpg train` use too)",
+        metavar="SIGMA",
+        help="rangefinder noise σ, m (the name `mardpg fly`, `mardpg hil` and `mardpg train` use "
+        "too)",
     )
     c.add_argument(
         "--response",
@@ -203,13 +203,13 @@ def _policy_args(values: list[str] | None) -> list[str]:
 def _validate(args) -> None:
     single = {
         k: getattr(args, k)
-        for k in ("scene", "density", "uavs", "noise")
+        for k in ("scene", "density", "uavs", "range_sigma")
         if getattr(args, k) is not None
     }
     if args.sweep and single:
         raise ValueError(
             f"--sweep {args.sweep} fixes the conditions itself; drop "
-            f"{', '.join('--' + k for k in single)}"
+            f"{', '.join('--' + k.replace('_', '-') for k in single)}"
         )
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -219,8 +219,8 @@ def _validate(args) -> None:
         check_density(args.density, args.density_scale, "--density")
     if args.uavs is not None and args.uavs < 1:
         raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
-    if args.noise is not None and args.noise < 0:
-        raise ValueError(f"--range-sigma must be >= 0, got {args.noise}")
+    if args.range_sigma is not None and args.range_sigma < 0:
+        raise ValueError(f"--range-sigma must be >= 0, got {args.range_sigma}")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.ray is not None and args.workers is not None:
@@ -362,7 +362,7 @@ def build_conditions(args) -> list:
                 c.scene,
                 c.density,
                 c.uavs,
-                c.noise,
+                c.range_sigma,
                 args.max_steps,
                 density_scale=args.density_scale,
                 response=args.response,
@@ -374,7 +374,7 @@ def build_conditions(args) -> list:
             scene=args.scene or "pillars",
             density=0.2 if args.density is None else args.density,
             uavs=5 if args.uavs is None else args.uavs,
-            noise=0.0 if args.noise is None else args.noise,
+            range_sigma=0.0 if args.range_sigma is None else args.range_sigma,
             max_steps=args.max_steps,
             density_scale=args.density_scale,
             response=args.response,

@@ -37,8 +37,6 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
     p.add_argument(
         "--range-sigma",
-        "--noise",
-        dest="noise",
         type=float,
         default=0.0,
         metavar="SIGMA",
@@ -171,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         offboard_timeout_s=args.offboard_timeout,
         log_dir=args.log_dir,
         shield=args.shield,
-        noise=args.noise,
+        range_sigma=args.range_sigma,
         response=args.response,
         reengage=args.reengage,
         sensors=args.sensors,

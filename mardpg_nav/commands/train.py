@@ -11,10 +11,6 @@ import dataclasses
 import json
 import sys
 
-# one flag name per concept across the commands: the rangefinder noise is --range-sigma in
-# eval, hil, fly and train (the config field keeps its saved name, noise_sigma)
-FLAG_ALIASES = {"noise_sigma": "--range-sigma"}
-
 
 def _fields():
     # the config module imports nothing heavy at top level (stdlib only)
@@ -32,8 +28,6 @@ def add_config_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] 
             continue
         default = getattr(defaults, f.name)
         flags = ["--" + f.name.replace("_", "-")]
-        if f.name in FLAG_ALIASES:  # the name the other commands use goes first
-            flags.insert(0, FLAG_ALIASES[f.name])
         help_ = f"{help_of(f)} (default: {default!r})"
         kw: dict = {"dest": f.name, "default": argparse.SUPPRESS, "help": help_}
         if isinstance(default, bool):
@@ -53,7 +47,6 @@ def given(args: argparse.Namespace) -> dict:
 
 def configure(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    # --uavs is the field; accept the paper's wording too
     parser.add_argument(
         "--resume",
         metavar="RUN_DIR",

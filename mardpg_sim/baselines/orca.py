@@ -120,7 +120,7 @@ class Orca3DPolicy:
             (-120, 0),
             (180, 0),
         ),
-        noise_sigma_m: float | None = None,
+        range_sigma_m: float | None = None,
         seed: int = 0,
     ) -> None:
         if obstacle_source not in ("surface", "rays"):
@@ -138,7 +138,7 @@ class Orca3DPolicy:
         self.accept_speed_frac = float(accept_speed_frac)
         self.point_spacing_m = float(point_spacing_m)
         self.candidate_offsets_deg = tuple(tuple(map(float, c)) for c in candidate_offsets_deg)
-        self.noise_sigma_m = noise_sigma_m
+        self.range_sigma_m = range_sigma_m
         self.seed = int(seed)
         self._obstacles: SurfacePoints | None = None
         self._rng = np.random.default_rng(self.seed)
@@ -146,10 +146,10 @@ class Orca3DPolicy:
 
     def reset(self, sim) -> None:
         self._obstacles = SurfacePoints(sim.world.obstacles, getattr(sim.world, "bounds_m", None))
-        sigma = self.noise_sigma_m
+        sigma = self.range_sigma_m
         if sigma is None:
             cfg = getattr(sim, "config", None) or getattr(sim, "cfg", None)
-            sigma = float(getattr(cfg, "noise_sigma", 0.0) or 0.0)
+            sigma = float(getattr(cfg, "range_sigma", 0.0) or 0.0)
         self._sigma = float(sigma)
         # Per-episode stream derived from the episode's own start positions: deterministic for a
         # given world seed, independent of which process or in which order episodes run.
