@@ -28,6 +28,12 @@ range; a reading beyond the spec's range from a longer-range sensor is "nothing 
 the model's range" and reads the maximum range too; UINT16_MAX (unknown), below
 ``min_distance`` or ``signal_quality`` 1 within range holds, as does any covering
 sensor older than ``max_age_s``.
+
+``strict=True`` flies only the one-message-per-ray layout: ids ``0..n_rays-1``, each with
+orientation 100 and its own ray's quaternion (within :data:`LAYOUT_TOL_DEG`) and the spec's
+range exactly; any other orientation, direction or range is refused in one line, and an id
+beyond the rays is ignored. Pass ``Runtime(..., ranges=MavlinkRangeSource(spec, strict=True))``
+to refuse every other sensor set.
 """
 
 from __future__ import annotations
@@ -66,11 +72,19 @@ class MavlinkRangeSource:
     (:meth:`on_distance_sensor`).
 
     ``connect``: pymavlink URL of a second link carrying DISTANCE_SENSOR (drained at each
-    :meth:`poll`), or None. ``settle_s`` is in the runtime's clock.
+    :meth:`poll`), or None. ``settle_s`` is in the runtime's clock. ``strict``: only the
+    one-message-per-ray layout (module docstring).
     """
 
-    def __init__(self, spec: Spec, settle_s: float = 2.0, connect: str | None = None):
+    def __init__(
+        self,
+        spec: Spec,
+        settle_s: float = 2.0,
+        connect: str | None = None,
+        strict: bool = False,
+    ):
         self.spec = spec
+        self.strict = bool(strict)
         self.n_rays = spec.n_rays
         self.settle_s = float(settle_s)
         self.ray_dirs = ray_directions_frd(spec)
@@ -126,6 +140,27 @@ class MavlinkRangeSource:
         label = self._label(key)
         self.first_t = min(self.first_t, now)
         self.new_t = now
+        cover = self._strict_cover(label, m) if self.strict else self._cover(label, m)
+        if cover is None:
+            return None
+        row = len(self.labels)
+        self.keys[key] = row
+        self.labels.append(label)
+        self.cover = np.vstack([self.cover, cover[None, :]])
+        self.reading_m = np.append(self.reading_m, np.nan)
+        self.read_t = np.append(self.read_t, -np.inf)
+        self.bad.append(None)
+        self._uncovered = np.flatnonzero(~self.cover.any(axis=0))
+        self._unread += 1
+        return row
+
+    def _refuse(self, label: str, error: str | None, why: str) -> None:
+        if error is not None:
+            self._layout_errors.append(error)
+        self.ignored[label] = why
+
+    def _cover(self, label: str, m) -> np.ndarray | None:
+        """The rays the sensor of message ``m`` covers (None: ignored or refused)."""
         if int(m.orientation) == mio.MAV_SENSOR_ROTATION_CUSTOM:
             q = np.asarray(getattr(m, "quaternion", [0.0] * 4), dtype=np.float64)
             nq = float(np.linalg.norm(q))
@@ -154,16 +189,53 @@ class MavlinkRangeSource:
             )
             self.ignored[label] = "range does not cover the spec's"
             return None
-        row = len(self.labels)
-        self.keys[key] = row
-        self.labels.append(label)
-        self.cover = np.vstack([self.cover, cover[None, :]])
-        self.reading_m = np.append(self.reading_m, np.nan)
-        self.read_t = np.append(self.read_t, -np.inf)
-        self.bad.append(None)
-        self._uncovered = np.flatnonzero(~self.cover.any(axis=0))
-        self._unread += 1
-        return row
+        return cover
+
+    def _strict_cover(self, label: str, m) -> np.ndarray | None:
+        """``strict``: ray ``m.id`` when the sensor is exactly that ray's (None otherwise)."""
+        i = int(m.id)
+        if i >= self.n_rays:
+            self.ignored[label] = "id beyond the model's rays"
+            return None
+        o = int(m.orientation)
+        if o != mio.MAV_SENSOR_ROTATION_CUSTOM:
+            self._refuse(
+                label,
+                f"{label} has orientation {o}; the model needs "
+                f"{mio.MAV_SENSOR_ROTATION_CUSTOM} (custom) with the ray quaternion",
+                f"orientation {o}",
+            )
+            return None
+        q = np.asarray(getattr(m, "quaternion", [0.0] * 4), dtype=np.float64)
+        nq = float(np.linalg.norm(q))
+        if not np.all(np.isfinite(q)) or nq < 1e-6:
+            self._refuse(
+                label, f"{label} has no valid quaternion (got {q.tolist()})", "no valid quaternion"
+            )
+            return None
+        fwd = quat_forward_frd(q / nq)
+        ang = math.degrees(math.acos(float(np.clip(fwd @ self.ray_dirs[i], -1.0, 1.0))))
+        if ang > LAYOUT_TOL_DEG:
+            self._refuse(
+                label,
+                f"{label} points {ang:.1f} deg away from ray {i} of the model's spec "
+                f"{self.spec.hash()} (sensor layout mismatch)",
+                "sensor layout mismatch",
+            )
+            return None
+        dmin, dmax = int(m.min_distance), int(m.max_distance)
+        lo, hi = round(self.rmin * 100), round(self.rmax * 100)
+        if dmax != hi or dmin < lo:
+            self._refuse(
+                label,
+                f"{label} range [{dmin}, {dmax}] cm does not match the model's spec "
+                f"[{lo}, {hi}] cm",
+                "range does not match the spec's",
+            )
+            return None
+        cover = np.zeros(self.n_rays, dtype=bool)
+        cover[i] = True
+        return cover
 
     def _reading(self, row: int, m, now: float) -> None:
         cm, dmax, dmin = int(m.current_distance), int(m.max_distance), int(m.min_distance)

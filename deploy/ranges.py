@@ -47,9 +47,9 @@ simulator's in lock-step). The sources (``mardpg fly --sensors``, :func:`make_ra
 * ``pointcloud`` (:class:`deploy.dds.DdsPointCloudSource`): a ROS 2 ``sensor_msgs/PointCloud2``
   over DDS, each reading the nearest return inside its ray's cone (:mod:`deploy.pointcloud`).
 
-:class:`DistanceSensorSource` is the strict one-message-per-ray source (ids ``0..n_rays-1``,
-orientation 100 with the ray's own quaternion, anything else refused); pass it as
-``Runtime(..., ranges=DistanceSensorSource(spec))`` to fly only that layout.
+``MavlinkRangeSource(spec, strict=True)`` flies only the one-message-per-ray layout (ids
+``0..n_rays-1``, orientation 100 with the ray's own quaternion, anything else refused); pass it
+as ``Runtime(..., ranges=...)`` to fly only that layout.
 """
 
 from __future__ import annotations
@@ -61,12 +61,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from deploy import mavlink_io as mio
-from mardpg_core.frames import quat_forward_frd, ray_directions_frd
 from mardpg_core.spec import Spec
-
-_LAYOUT_TOL_RAD = math.radians(1.0)
-UINT16_MAX = 65535
 
 HOLD_KEYS = (
     "stale",
@@ -120,157 +115,6 @@ class RangeSource(Protocol):
     def read(self, now: float, max_age_s: float) -> RangeFrame: ...
 
     def stats(self) -> dict[str, int]: ...
-
-
-class DistanceSensorSource:
-    """``spec.n_rays`` DISTANCE_SENSOR streams (ids ``0..n_rays-1``, orientation 100 + quaternion).
-
-    A reading above its ``max_distance`` is no return within range, not a fault: ArduPilot's
-    rangefinder drivers report it as max + 1 m, and PX4 sends it flagged ``signal_quality``
-    1 (a reading outside the sensor's bounds with no quality of its own). It becomes the
-    maximum range, which is what the model was trained on for "nothing seen"; ArduPilot's
-    own obstacle database treats it the same way (the sector is cleared). A reading of
-    UINT16_MAX (unknown), below ``min_distance`` or flagged invalid within range is a hold.
-    """
-
-    def __init__(self, spec: Spec):
-        self.spec = spec
-        n = self.n_rays = spec.n_rays
-        self.ray_dirs_frd = ray_directions_frd(spec)
-        self.min_cm = int(round(spec.range_min_m * 100))
-        self.max_cm = int(round(spec.range_max_m * 100))
-        self.range_m = np.full(n, np.nan)
-        self.range_t = np.full(n, -np.inf)
-        self.range_bad: list[tuple[str, str] | None] = [None] * n
-        self.layout_checked = np.zeros(n, dtype=bool)
-        self.layout_error: str | None = None
-        self.last_range_t = -math.inf
-        self.ignored_ids: set[int] = set()
-        self.no_returns = 0  # readings above max_distance: nothing within range
-
-    # ------------------------------------------------------------------ the seam
-    def handlers(self) -> dict[str, Callable]:
-        return {"DISTANCE_SENSOR": self.on_distance_sensor}
-
-    def poll(self, now: float) -> None:
-        return None
-
-    def refusal(self) -> str | None:
-        return self.layout_error
-
-    def missing(self) -> str | None:
-        if self.layout_checked.all():
-            return None
-        ids = np.nonzero(~self.layout_checked)[0].tolist()
-        return f"DISTANCE_SENSOR ids {ids[:8]}{'…' if len(ids) > 8 else ''}"
-
-    def read(self, now: float, max_age_s: float) -> RangeFrame:
-        r = self.range_m
-        if self.layout_error is not None:
-            return RangeFrame(r, False, self.layout_error, "layout")
-        ages = now - self.range_t
-        worst = int(np.argmax(ages))
-        if ages[worst] > max_age_s:
-            return RangeFrame(
-                r,
-                False,
-                f"DISTANCE_SENSOR id {worst} stale "
-                f"({min(float(ages[worst]), 999.0):.2f} s > {max_age_s:.2f} s)",
-                "stale",
-            )
-        for b in self.range_bad:
-            if b is not None:
-                return RangeFrame(r, False, b[0], b[1])
-        if not np.all(np.isfinite(r)):
-            return RangeFrame(r, False, "DISTANCE_SENSOR reading is not finite", "non_finite")
-        lo, hi = self.spec.range_min_m, self.spec.range_max_m
-        if np.any(r < lo - 1e-9) or np.any(r > hi + 1e-9):
-            k = int(np.argmax((r < lo) | (r > hi)))
-            return RangeFrame(
-                r,
-                False,
-                f"DISTANCE_SENSOR id {k} reading {r[k]:.2f} m is outside the spec's [{lo}, {hi}] m",
-                "out_of_range",
-            )
-        return RangeFrame(r, True)
-
-    def stats(self) -> dict[str, int]:
-        return {"no_return_readings": int(self.no_returns)}
-
-    # ------------------------------------------------------------------ DISTANCE_SENSOR
-    @property
-    def layout_complete(self) -> bool:
-        return bool(self.layout_checked.all()) and self.layout_error is None
-
-    def on_distance_sensor(self, m, now: float) -> None:
-        self._on_distance(
-            int(m.id),
-            int(m.current_distance),
-            m.min_distance,
-            m.max_distance,
-            m.orientation,
-            m.quaternion,
-            getattr(m, "signal_quality", 0),
-            now,
-        )
-
-    def _on_distance(self, i, cm, dmin, dmax, orientation, quat, quality, now: float) -> None:
-        if i >= self.n_rays:
-            self.ignored_ids.add(i)
-            return
-        if not self.layout_checked[i] or self.layout_error is not None:
-            err = self._layout(i, orientation, quat, dmin, dmax)
-            if err is not None:
-                self.layout_error = err
-                return
-            self.layout_checked[i] = True
-        bad = None
-        if cm == UINT16_MAX:
-            bad = (f"DISTANCE_SENSOR id {i} reading is unknown ({UINT16_MAX})", "unknown")
-        elif cm > dmax:
-            # no return within range: ArduPilot drivers send max + 1 m, PX4 also flags it
-            # signal_quality 1. The model's "nothing seen" is the maximum range.
-            cm = dmax
-            self.no_returns += 1
-        elif quality == 1:
-            bad = (
-                f"DISTANCE_SENSOR id {i} reports an invalid reading (signal_quality 1)",
-                "invalid",
-            )
-        elif cm < dmin:
-            bad = (
-                f"DISTANCE_SENSOR id {i} reading {cm} cm is below its minimum {dmin} cm",
-                "below_min",
-            )
-        self.range_bad[i] = bad
-        self.range_m[i] = cm / 100.0
-        self.range_t[i] = now
-        self.last_range_t = now
-
-    def _layout(self, i, orientation, quat, dmin, dmax) -> str | None:
-        if orientation != mio.MAV_SENSOR_ROTATION_CUSTOM:
-            return (
-                f"DISTANCE_SENSOR id {i} has orientation {orientation}; the model needs "
-                f"{mio.MAV_SENSOR_ROTATION_CUSTOM} (custom) with the ray quaternion"
-            )
-        q = np.asarray(quat, dtype=np.float64)
-        nq = float(np.linalg.norm(q))
-        if not np.all(np.isfinite(q)) or nq < 1e-6:
-            return f"DISTANCE_SENSOR id {i} has no valid quaternion (got {q.tolist()})"
-        fwd = quat_forward_frd(q / nq)
-        ang = math.acos(float(np.clip(np.dot(fwd, self.ray_dirs_frd[i]), -1.0, 1.0)))
-        if ang > _LAYOUT_TOL_RAD:
-            return (
-                f"DISTANCE_SENSOR id {i} points {math.degrees(ang):.1f} deg away from ray "
-                f"{i} of the "
-                f"model's spec {self.spec.hash()} (sensor layout mismatch)"
-            )
-        if dmax != self.max_cm or dmin < self.min_cm:
-            return (
-                f"DISTANCE_SENSOR id {i} range [{dmin}, {dmax}] cm does not match "
-                f"the model's spec [{self.min_cm}, {self.max_cm}] cm"
-            )
-        return None
 
 
 SOURCES = ("mavlink", "pointcloud")

@@ -4,9 +4,9 @@ Every input keeps the time it arrived (the runtime's clock). :meth:`SensorState.
 at a control tick, why the inputs must not be fed to the policy (no HEARTBEAT, stale or
 non-finite pose, a range frame its :class:`deploy.ranges.RangeSource` marks invalid) or
 returns None when they are sound. The range readings themselves come from the range
-source (by default :class:`deploy.ranges.DistanceSensorSource`, DISTANCE_SENSOR on the
-autopilot link); the attributes ``range_m``, ``layout_error``, ... of that default source
-are reachable from here too.
+source :attr:`SensorState.ranges` (the runtime's default:
+:class:`deploy.distance_sensors.MavlinkRangeSource`, built by
+:func:`deploy.ranges.make_range_source`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from deploy import mavlink_io as mio
-from deploy.ranges import DistanceSensorSource, RangeSource
+from deploy.ranges import RangeSource
 from mardpg_core.spec import Spec
 
 
@@ -24,9 +24,9 @@ class SensorState:
     """Latest HEARTBEAT, ATTITUDE, LOCAL_POSITION_NED (or ODOMETRY), HOME_POSITION; the range
     source."""
 
-    def __init__(self, spec: Spec, ranges: RangeSource | None = None):
+    def __init__(self, spec: Spec, ranges: RangeSource):
         self.spec = spec
-        self.ranges = ranges if ranges is not None else DistanceSensorSource(spec)
+        self.ranges = ranges
         self.hb_t = -math.inf
         self.hb_autopilot: int | None = None
         self.base_mode = 0
@@ -41,24 +41,6 @@ class SensorState:
         self.home_ned = np.full(
             3, np.nan
         )  # HOME_POSITION x, y, z: home in the local (EKF origin) frame
-
-    # the default DISTANCE_SENSOR source's state, for callers that predate the range seam
-    def on_distance_sensor(self, m, now: float) -> None:
-        self.ranges.on_distance_sensor(m, now)
-
-    def __getattr__(self, name: str):
-        if name in (
-            "range_m",
-            "range_t",
-            "layout_checked",
-            "layout_error",
-            "layout_complete",
-            "ignored_ids",
-            "no_returns",
-            "last_range_t",
-        ):
-            return getattr(self.__dict__["ranges"], name)
-        raise AttributeError(name)
 
     @property
     def armed(self) -> bool:

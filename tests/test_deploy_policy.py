@@ -13,6 +13,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from deploy import mavlink_io as mio  # noqa: E402
+from deploy.distance_sensors import MavlinkRangeSource  # noqa: E402
 from deploy.sensors import SensorState  # noqa: E402
 from mardpg_core.frames import ray_quaternions_frd  # noqa: E402
 from mardpg_core.spec import DEFAULT_SPEC  # noqa: E402
@@ -46,9 +47,13 @@ class _Msg:
         self.__dict__.update(kw)
 
 
+_HEADER = _Msg(srcSystem=1, srcComponent=mio.MAV_COMP_ID_AUTOPILOT1)
+
+
 def _ds(i, cm=1000, q=None, orientation=100, mn=0, mx=1000, quality=0):
     q = ray_quaternions_frd(DEFAULT_SPEC)[i] if q is None else q
     return _Msg(
+        _header=_HEADER,
         id=i,
         current_distance=cm,
         min_distance=mn,
@@ -64,48 +69,58 @@ def _full(s: SensorState, now: float):
     s.on_attitude(_Msg(yaw=0.3), now)
     s.on_local_position(_Msg(x=1.0, y=2.0, z=-3.0, vx=0, vy=0, vz=0), now)
     for i in range(25):
-        s.on_distance_sensor(_ds(i), now)
+        s.ranges.on_distance_sensor(_ds(i), now)
+
+
+def _strict() -> SensorState:
+    return SensorState(DEFAULT_SPEC, MavlinkRangeSource(DEFAULT_SPEC, strict=True))
 
 
 def test_sensor_state_faults():
-    s = SensorState(DEFAULT_SPEC)
+    s = _strict()
     _full(s, 10.0)
-    assert s.layout_complete and s.armed and s.fault(10.05, 0.3, 3.0) is None
+    assert (
+        s.ranges.ready
+        and s.ranges.refusal() is None
+        and s.armed
+        and s.fault(10.05, 0.3, 3.0) is None
+    )
     assert "stale" in s.fault(10.31, 0.3, 3.0)
     assert "link lost" in s.fault(13.1, 100.0, 3.0)
     # above max_distance: no return within range (ArduPilot: max + 1 m; PX4: also quality 1)
     for quality in (0, 1):
-        s.on_distance_sensor(_ds(5, cm=1100, quality=quality), 10.1)
-        assert s.fault(10.1, 0.3, 3.0) is None and s.range_m[5] == 10.0
-    assert s.no_returns == 2
-    s.on_distance_sensor(_ds(5, cm=65535), 10.1)
+        s.ranges.on_distance_sensor(_ds(5, cm=1100, quality=quality), 10.1)
+        assert s.fault(10.1, 0.3, 3.0) is None and s.ranges.read(10.1, 0.3).range_m[5] == 10.0
+    # the 25 readings of _full at the maximum range (1000 cm) and the 2 above it: no return
+    assert s.ranges.stats() == {"no_return_readings": 25 + 2}
+    s.ranges.on_distance_sensor(_ds(5, cm=65535), 10.1)
     assert "id 5 reading is unknown (65535)" in s.fault(10.1, 0.3, 3.0)
-    s.on_distance_sensor(_ds(5, cm=30, mn=50), 10.1)
+    s.ranges.on_distance_sensor(_ds(5, cm=30, mn=50), 10.1)
     assert "id 5 reading 30 cm is below its minimum 50 cm" in s.fault(10.1, 0.3, 3.0)
-    s.on_distance_sensor(_ds(5, cm=400, quality=1), 10.1)
+    s.ranges.on_distance_sensor(_ds(5, cm=400, quality=1), 10.1)
     assert "invalid" in s.fault(10.1, 0.3, 3.0)
-    s.on_distance_sensor(_ds(5, cm=400), 10.1)
-    assert s.fault(10.1, 0.3, 3.0) is None and s.range_m[5] == 4.0
+    s.ranges.on_distance_sensor(_ds(5, cm=400), 10.1)
+    assert s.fault(10.1, 0.3, 3.0) is None and s.ranges.read(10.1, 0.3).range_m[5] == 4.0
     s.on_attitude(_Msg(yaw=float("nan")), 10.1)
     assert "not finite" in s.fault(10.1, 0.3, 3.0)
 
 
 def test_sensor_layout_checked():
-    s = SensorState(DEFAULT_SPEC)
-    s.on_distance_sensor(_ds(3, orientation=25), 0.0)
-    assert "orientation 25" in s.layout_error
-    s = SensorState(DEFAULT_SPEC)
-    s.on_distance_sensor(_ds(3, q=ray_quaternions_frd(DEFAULT_SPEC)[4]), 0.0)
-    assert "sensor layout mismatch" in s.layout_error
-    s = SensorState(DEFAULT_SPEC)
-    s.on_distance_sensor(_ds(3, mx=1200), 0.0)
-    assert "does not match" in s.layout_error
-    s = SensorState(DEFAULT_SPEC)
-    s.on_distance_sensor(
+    s = _strict()
+    s.ranges.on_distance_sensor(_ds(3, orientation=25), 0.0)
+    assert "orientation 25" in s.ranges.refusal()
+    s = _strict()
+    s.ranges.on_distance_sensor(_ds(3, q=ray_quaternions_frd(DEFAULT_SPEC)[4]), 0.0)
+    assert "sensor layout mismatch" in s.ranges.refusal()
+    s = _strict()
+    s.ranges.on_distance_sensor(_ds(3, mx=1200), 0.0)
+    assert "does not match" in s.ranges.refusal()
+    s = _strict()
+    s.ranges.on_distance_sensor(
         _ds(3, q=-np.asarray(ray_quaternions_frd(DEFAULT_SPEC)[3])), 0.0
     )  # same rotation
-    s.on_distance_sensor(_ds(30, q=[1.0, 0.0, 0.0, 0.0]), 0.0)  # not one of ours: ignored
-    assert s.layout_error is None and s.ignored_ids == {30}
+    s.ranges.on_distance_sensor(_ds(30, q=[1.0, 0.0, 0.0, 0.0]), 0.0)  # not one of ours: ignored
+    assert s.ranges.refusal() is None and s.ranges.ignored_ids == {"DISTANCE_SENSOR id 30"}
 
 
 @pytest.mark.integration

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
@@ -15,7 +16,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from deploy import mavlink_io as mio  # noqa: E402
 from deploy.commands import RETRY_S, TRIES, CommandSender  # noqa: E402
-from deploy.ranges import HOLD_KEYS, DistanceSensorSource, RangeSource  # noqa: E402
+from deploy.distance_sensors import MavlinkRangeSource  # noqa: E402
+from deploy.ranges import HOLD_KEYS, RangeSource  # noqa: E402
 from deploy.states import (  # noqa: E402
     TERMINAL,
     TRANSITIONS,
@@ -99,6 +101,8 @@ def test_command_sender_retries_three_times_half_a_second_apart():
 
 
 class Ds:
+    _header = NS(srcSystem=1, srcComponent=mio.MAV_COMP_ID_AUTOPILOT1)
+
     def __init__(self, i, cm=500, quality=100, q=None):
         self.id, self.current_distance, self.min_distance, self.max_distance = i, cm, 0, 1000
         self.orientation = mio.MAV_SENSOR_ROTATION_CUSTOM
@@ -106,13 +110,13 @@ class Ds:
         self.signal_quality = quality
 
 
-def test_distance_sensor_source_frames_and_counted_reasons():
-    src = DistanceSensorSource(DEFAULT_SPEC)
+def test_strict_distance_sensor_source_frames_and_counted_reasons():
+    src = MavlinkRangeSource(DEFAULT_SPEC, strict=True)
     assert isinstance(src, RangeSource) and src.n_rays == 25
     assert set(src.handlers()) == {"DISTANCE_SENSOR"}
-    assert src.missing().startswith("DISTANCE_SENSOR ids [0, 1, 2")
+    assert src.missing() == "DISTANCE_SENSOR for rays [0, 1, 2, 3, 4, 5, 6, 7]…"
     f = src.read(0.0, 0.3)
-    assert not f.valid and f.key == "stale" and f.stale
+    assert not f.valid and f.key == "not_ready" and f.reason.startswith("no DISTANCE_SENSOR")
     for i in range(25):
         src.on_distance_sensor(Ds(i, cm=300 + i), 1.0)
     assert src.missing() is None and src.refusal() is None
@@ -127,16 +131,13 @@ def test_distance_sensor_source_frames_and_counted_reasons():
         assert not f.valid and f.key == key and "id 4" in f.reason and key in HOLD_KEYS
     assert src.read(1.35, 0.3).key == "stale"  # every other ray is 0.35 s old now
     src.on_distance_sensor(Ds(30, q=[1.0, 0.0, 0.0, 0.0]), 1.3)  # not one of ours: ignored
-    assert src.ignored_ids == {30}
-    src = DistanceSensorSource(DEFAULT_SPEC)  # a sensor pointing along another ray: refused
+    assert src.ignored_ids == {"DISTANCE_SENSOR id 30"}
+    src = MavlinkRangeSource(DEFAULT_SPEC, strict=True)  # pointing along another ray: refused
     src.on_distance_sensor(Ds(3, q=ray_quaternions_frd(DEFAULT_SPEC)[4]), 1.3)
     assert "sensor layout mismatch" in src.refusal() and src.read(1.3, 0.3).key == "layout"
 
 
 def test_one_range_seam_every_source_and_the_default():
-    from types import SimpleNamespace as NS
-
-    from deploy.distance_sensors import MavlinkRangeSource
     from deploy.pointcloud import PointCloudSource
     from deploy.ranges import make_range_source
 
