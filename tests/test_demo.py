@@ -56,9 +56,27 @@ def test_demo_flies_a_model_through_hil(tmp_path, capsys):
     report = json.loads((out / "demo.json").read_text())
     (overall,) = report["overall"].values()  # one policy
     assert overall["success_rate"] == pytest.approx(1.0)  # free space: both arrive
-    assert report["hil"]["runtime_ticks"] > 0
+    _check_lockstep_ticks(report, overall)
     img = read_png(out / "demo_trajectories.png", (12, 5.5))
     assert pixels_of(img, "tab:green") > 200  # both paths drawn as arrived, not just the legend
+
+
+def _check_lockstep_ticks(report: dict, overall: dict) -> list[dict]:
+    """Lock-step HIL: every runtime ticks on every simulator step until the episode ends (no
+    missed period), and a UAV that arrived decided one policy step per step it flew (its
+    flight time). Returns the episode's runtime summaries."""
+    h = report["hil"]
+    (ep,) = h["episodes"]
+    runtimes = ep["runtimes"]
+    ticks = [rt["counts"]["ticks"] for rt in runtimes]
+    assert len(set(ticks)) == 1 and h["runtime_ticks"] == sum(ticks)
+    assert h["runtime_missed_periods"] == 0
+    arrived = [rt["policy_ticks"] for rt, o in zip(runtimes, ep["outcome"], strict=True) if o == 1]
+    assert arrived, ep["outcome"]
+    assert max(arrived) < ticks[0]  # set-up ticks come first
+    assert sum(arrived) == round(overall["flight_time_s"] / 0.1 * len(arrived))
+    assert h["policy_ticks"] == sum(rt["policy_ticks"] for rt in runtimes)
+    return runtimes
 
 
 def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
@@ -89,8 +107,11 @@ def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
     (overall,) = report["overall"].values()  # one policy
     assert overall["policy"] == "hil:actor.onnx+shield"
     assert overall["success_rate"] == pytest.approx(1.0)
-    runtimes = report["hil"]["episodes"][0]["runtimes"]
-    assert all(rt["counts"]["shield_decisions"] > 0 for rt in runtimes)
+    runtimes = _check_lockstep_ticks(report, overall)
+    # the shield decides every policy step; lock-step is deterministic: its vetoes are exact
+    assert [rt["counts"]["shield_decisions"] for rt in runtimes] == [121, 123]
+    assert [rt["policy_ticks"] for rt in runtimes] == [121, 123]
+    assert [rt["counts"]["shield_vetoes"] for rt in runtimes] == [81, 83]
     assert main(["demo", "--baselines", "--shield", "--out", str(out)]) == 2
     assert "--shield needs a model" in capsys.readouterr().err
 
@@ -149,4 +170,5 @@ def test_demo_default_flies_the_shipped_mardpg(tmp_path, capsys):
     assert "hil:" in capsys.readouterr().out
     report = json.loads((out / "demo.json").read_text())
     (overall,) = report["overall"].values()  # one policy
-    assert report["hil"]["runtime_ticks"] > 0 and overall["episodes"] == 1
+    assert overall["episodes"] == 1
+    _check_lockstep_ticks(report, overall)

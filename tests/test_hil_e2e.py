@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -166,12 +167,21 @@ def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
     )
     ep = rep["hil"]["episodes"][0]
     fc = [link["faults"] for link in ep["links"]]
-    if faults.drop:
-        assert all(f["up_dropped"] > 0 and f["down_dropped"] > 0 for f in fc)
-    if faults.sensor_dropout:
-        assert all(f["sensor_dropped"] > 0 for f in fc)
-    if faults.delay_ms:
-        assert all(f["down_delivered"] > 0 for f in fc)
+    for f in fc:
+        for d in ("up", "down"):
+            sent, lost = f[f"{d}_sent"], f[f"{d}_dropped"]
+            # each message is lost with probability `drop` (a binomial count: within 5 sigma)
+            assert sent > 100 and abs(lost - faults.drop * sent) <= 5 * math.sqrt(
+                faults.drop * (1 - faults.drop) * sent
+            ), (d, lost, sent)
+            # nothing else is lost; what was not dropped arrives (a delayed few may be in flight)
+            assert f[f"{d}_outage"] == 0
+            kept = sent - lost - (f["sensor_dropped"] if d == "down" else 0)
+            assert 0 <= kept - f[f"{d}_delivered"] <= (150 if faults.delay_ms else 30)
+        # DISTANCE_SENSOR (25 of the about 28 messages a tick) only: 0.05 of 25/28 of downlink
+        frac = f["sensor_dropped"] / f["down_sent"]
+        want = faults.sensor_dropout * 25 / 28
+        assert abs(frac - want) <= max(0.3 * want, 5 * math.sqrt(want / f["down_sent"])), frac
     assert all(Path(rt["log"]).is_file() for rt in ep["runtimes"])  # flight logs survive
     (overall,) = rep["overall"].values()  # one policy
     assert overall["success_rate"] == 1.0  # free space: the team still arrives
