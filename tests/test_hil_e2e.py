@@ -91,8 +91,10 @@ def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
     for i, (link, rt) in enumerate(zip(ep["links"], ep["runtimes"], strict=True)):
         # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR +
         # beacon
-        assert link["packets_sent"] > 28 * 100 and link["bytes_received"] > 0
-        assert link["setpoints_received"] > 100, f"UAV {i} sent too few setpoints"
+        assert link["packets_sent"] > 28 * 100
+        # every policy step reached the autopilot as a setpoint; lock-step misses no period
+        assert link["setpoints_received"] >= rt["policy_ticks"] > 100, f"UAV {i}"
+        assert rt["counts"]["missed_periods"] == 0
         assert rt["final_state"] == "ARRIVED"
         assert rt["counts"]["received"] > 25 * 100 and rt["counts"]["foreign_sysid"] == 0
         assert Path(rt["log"]).is_file() and Path(rt["log"]).with_suffix(".csv").is_file()
@@ -226,7 +228,12 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
             "REENGAGE" in rt["states"] and "STANDBY" not in rt["states"] for rt in ep["runtimes"]
         )
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
-    assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
+    for link in ep["links"]:
+        f = link["faults"]
+        # the 2 s outage at the lock-step 10 Hz: at least the 25 DISTANCE_SENSOR messages of
+        # each of its 20 ticks lost (and the pose), and the runtime's setpoints of those ticks
+        assert 2.0 * 10 * 25 <= f["down_outage"] <= 2.0 * 10 * 40, f
+        assert 2.0 * 10 <= f["up_outage"] <= 2.0 * 10 * 3, f
     (overall,) = rep["overall"].values()  # one policy
     assert overall["success_rate"] == 1.0
 

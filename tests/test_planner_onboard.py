@@ -320,7 +320,11 @@ def test_hil_flies_memplan_and_the_shield_over_mavlink(tmp_path, model, shield, 
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     if shield:
         assert overall["policy"].endswith("+shield")
-        assert sum(rt["counts"]["shield_vetoes"] for rt in ep["runtimes"]) > 0
+        # lock-step is deterministic: the shield decides every policy step and its vetoes
+        # (flying at the wall) are exact
+        for rt in ep["runtimes"]:
+            assert rt["counts"]["shield_decisions"] == rt["policy_ticks"]
+        assert [rt["counts"]["shield_vetoes"] for rt in ep["runtimes"]] == [46, 39]
 
 
 def test_eval_cli_shields_the_learned_policies_only(tmp_path):
