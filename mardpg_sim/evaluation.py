@@ -60,7 +60,8 @@ class Condition:
     scene: str = "pillars"
     density: float = 0.2
     uavs: int = 5
-    noise: float = 0.0
+    range_sigma: float = 0.0
+    """Rangefinder noise σ, m (``SimConfig.range_sigma``)."""
     max_steps: int = 400
     density_scale: str = "paper"
     """paper | volume: the scale of ``density`` (:mod:`mardpg_sim.density`)."""
@@ -73,8 +74,8 @@ class Condition:
         kw = dict(
             scene=self.scene,
             density=float(self.density),
-            n_uavs=int(self.uavs),
-            noise_sigma=float(self.noise),
+            uavs=int(self.uavs),
+            range_sigma=float(self.range_sigma),
             max_steps=int(self.max_steps),
             density_scale=self.density_scale,
             response=self.response,
@@ -90,7 +91,7 @@ class Condition:
             "scene": self.scene,
             "density": float(self.density),
             "uavs": int(self.uavs),
-            "noise": float(self.noise),
+            "range_sigma": float(self.range_sigma),
             "density_scale": self.density_scale,
         }
         if self.response != "none":
@@ -102,8 +103,8 @@ class Condition:
         return cls(
             scene=config.scene,
             density=float(config.density),
-            uavs=int(config.n_uavs),
-            noise=float(config.noise_sigma),
+            uavs=int(config.uavs),
+            range_sigma=float(config.range_sigma),
             max_steps=int(config.max_steps),
             density_scale=config.density_scale,
             response=getattr(config, "response", "none"),
@@ -241,13 +242,13 @@ def run_sweep(
 ) -> dict:
     """Evaluate every policy on every condition with the same ``seeds``.
 
-    Returns ``{"conditions": [...], "overall": {...}}`` where ``conditions`` holds one entry per
-    (condition, policy) in condition-major order and ``overall`` pools all of a policy's
-    episodes: a metrics dict (with ``"policy"``) for one policy, or ``{name: metrics}`` for
-    several. Work is split into (policy, condition, seed chunk) tasks and run in ``workers``
-    local processes (``workers=1``: in this process), or as Ray tasks when ``ray_address`` is
-    given (``"local"`` starts a local Ray instance). Results do not depend on how the work was
-    split or where it ran (except ``calc_time_ms``).
+    Returns ``{"conditions": [...], "overall": {name: metrics}}`` whatever the number of
+    policies: ``conditions`` holds one entry per (condition, policy) in condition-major order and
+    ``overall`` pools all of a policy's episodes (a metrics dict with ``"policy"``), keyed by the
+    policy's name in the order of ``policies``. Work is split into (policy, condition, seed
+    chunk) tasks and run in ``workers`` local processes (``workers=1``: in this process), or as
+    Ray tasks when ``ray_address`` is given (``"local"`` starts a local Ray instance). Results do
+    not depend on how the work was split or where it ran (except ``calc_time_ms``).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -319,14 +320,11 @@ def run_sweep(
             for i, (c, nm) in enumerate(cells):
                 if nm == name:
                     ref_i = cells.index((c, ref_name))
-                    tag = f"{c.density:g}/{c.noise:g}/{c.uavs}/"
+                    tag = f"{c.density:g}/{c.range_sigma:g}/{c.uavs}/"
                     ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
                     oth_recs += [_tagged(r, tag) for r in per_cell[i]]
             overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}
-    return {
-        "conditions": out_conditions,
-        "overall": overall[next(iter(policies))] if len(policies) == 1 else overall,
-    }
+    return {"conditions": out_conditions, "overall": overall}
 
 
 def _tagged(rec: EpisodeRecord, tag: str) -> EpisodeRecord:

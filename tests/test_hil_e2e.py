@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -84,19 +85,22 @@ def test_lockstep_team_arrives_over_sockets(goal_seeker, tmp_path):
             log_dir=str(tmp_path),
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     for i, (link, rt) in enumerate(zip(ep["links"], ep["runtimes"], strict=True)):
         # every tick: HEARTBEAT-rate extras + ATTITUDE + LOCAL_POSITION_NED + 25 DISTANCE_SENSOR +
         # beacon
-        assert link["packets_sent"] > 28 * 100 and link["bytes_received"] > 0
-        assert link["setpoints_received"] > 100, f"UAV {i} sent too few setpoints"
+        assert link["packets_sent"] > 28 * 100
+        # every policy step reached the autopilot as a setpoint; lock-step misses no period
+        assert link["setpoints_received"] >= rt["policy_ticks"] > 100, f"UAV {i}"
+        assert rt["counts"]["missed_periods"] == 0
         assert rt["final_state"] == "ARRIVED"
         assert rt["counts"]["received"] > 25 * 100 and rt["counts"]["foreign_sysid"] == 0
         assert Path(rt["log"]).is_file() and Path(rt["log"]).with_suffix(".csv").is_file()
     assert all(c == 0 for c in ep["exit_codes"])
     assert all(not _procs_on_port(port + i) for i in range(n))
-    assert set(rep["overall"]) >= {
+    assert set(overall) >= {
         "success_rate",
         "collision_rate",
         "trapped_rate",
@@ -131,7 +135,7 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
     )
     ref = evaluate_records(
         OnnxPolicy(path),
-        SimConfig(n_uavs=n, density=dens, density_scale="volume"),
+        SimConfig(uavs=n, density=dens, density_scale="volume"),
         eval_seeds(0, eps),
     )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
@@ -165,14 +169,24 @@ def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
     )
     ep = rep["hil"]["episodes"][0]
     fc = [link["faults"] for link in ep["links"]]
-    if faults.drop:
-        assert all(f["up_dropped"] > 0 and f["down_dropped"] > 0 for f in fc)
-    if faults.sensor_dropout:
-        assert all(f["sensor_dropped"] > 0 for f in fc)
-    if faults.delay_ms:
-        assert all(f["down_delivered"] > 0 for f in fc)
+    for f in fc:
+        for d in ("up", "down"):
+            sent, lost = f[f"{d}_sent"], f[f"{d}_dropped"]
+            # each message is lost with probability `drop` (a binomial count: within 5 sigma)
+            assert sent > 100 and abs(lost - faults.drop * sent) <= 5 * math.sqrt(
+                faults.drop * (1 - faults.drop) * sent
+            ), (d, lost, sent)
+            # nothing else is lost; what was not dropped arrives (a delayed few may be in flight)
+            assert f[f"{d}_outage"] == 0
+            kept = sent - lost - (f["sensor_dropped"] if d == "down" else 0)
+            assert 0 <= kept - f[f"{d}_delivered"] <= (150 if faults.delay_ms else 30)
+        # DISTANCE_SENSOR (25 of the about 28 messages a tick) only: 0.05 of 25/28 of downlink
+        frac = f["sensor_dropped"] / f["down_sent"]
+        want = faults.sensor_dropout * 25 / 28
+        assert abs(frac - want) <= max(0.3 * want, 5 * math.sqrt(want / f["down_sent"])), frac
     assert all(Path(rt["log"]).is_file() for rt in ep["runtimes"])  # flight logs survive
-    assert rep["overall"]["success_rate"] == 1.0  # free space: the team still arrives
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0  # free space: the team still arrives
 
 
 @pytest.mark.parametrize("autopilot,offset", [("ardupilot", 60), ("px4", 100)])
@@ -214,8 +228,14 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
             "REENGAGE" in rt["states"] and "STANDBY" not in rt["states"] for rt in ep["runtimes"]
         )
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
-    assert all(link["faults"]["down_outage"] > 0 for link in ep["links"])
-    assert rep["overall"]["success_rate"] == 1.0
+    for link in ep["links"]:
+        f = link["faults"]
+        # the 2 s outage at the lock-step 10 Hz: at least the 25 DISTANCE_SENSOR messages of
+        # each of its 20 ticks lost (and the pose), and the runtime's setpoints of those ticks
+        assert 2.0 * 10 * 25 <= f["down_outage"] <= 2.0 * 10 * 40, f
+        assert 2.0 * 10 <= f["up_outage"] <= 2.0 * 10 * 3, f
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
 
 
 def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
@@ -232,7 +252,8 @@ def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
             log_dir=str(tmp_path),
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
     assert all(rt["final_state"] == "ARRIVED" for rt in ep["runtimes"])
     assert all(link["setpoints_received"] > 50 for link in ep["links"])
@@ -293,8 +314,8 @@ def test_cli_bad_input_one_line(goal_seeker, tmp_path):
 
     assert main(["hil", "--model", goal_seeker, "--drop", "2", "--log-dir", str(tmp_path)]) == 2
     assert main(["hil", "--model", str(tmp_path / "nope.onnx")]) == 2
-    with pytest.raises(ValueError, match="--noise must be a sigma >= 0 in m, got -0.5"):
-        HilConfig(model=goal_seeker, noise=-0.5, log_dir=str(tmp_path)).validate()
+    with pytest.raises(ValueError, match="--range-sigma must be a sigma >= 0 in m, got -0.5"):
+        HilConfig(model=goal_seeker, range_sigma=-0.5, log_dir=str(tmp_path)).validate()
 
 
 def test_busy_port_refused(goal_seeker, tmp_path):
@@ -331,5 +352,6 @@ def test_relative_model_and_log_paths_from_another_folder(goal_seeker, tmp_path,
             log_dir="logs",
         )
     )
-    assert rep["overall"]["success_rate"] == 1.0
+    (overall,) = rep["overall"].values()  # one policy
+    assert overall["success_rate"] == 1.0
     assert list((tmp_path / "logs" / "flight_logs").glob("*.json"))

@@ -16,7 +16,7 @@ pytest.importorskip("cyclonedds")
 
 from hil.bridge import cloud_grid  # noqa: E402
 from hil.launcher import HilConfig, run_hil  # noqa: E402
-from mardpg_sim.spec import DEFAULT_SPEC, Spec, ray_directions_body  # noqa: E402
+from mardpg_core.spec import DEFAULT_SPEC, Spec, ray_directions_body  # noqa: E402
 
 
 def _port(offset: int) -> int:
@@ -70,7 +70,7 @@ def test_lockstep_pointcloud_parity_with_eval(goal_seeker, tmp_path):
         )
     )
     ref = evaluate_records(
-        OnnxPolicy(goal_seeker), SimConfig(n_uavs=n, density=dens), eval_seeds(0, eps)
+        OnnxPolicy(goal_seeker), SimConfig(uavs=n, density=dens), eval_seeds(0, eps)
     )
     hil_out = np.concatenate([r.outcome for r in rep["_records"]])
     ref_out = np.concatenate([r.outcome for r in ref])

@@ -11,7 +11,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mardpg_sim.spec import wrap_angle  # noqa: E402
+from mardpg_core.spec import wrap_angle  # noqa: E402
 from mardpg_sim.vehicle import (  # noqa: E402
     ARDUCOPTER_PARAMS,
     G_M_S2,
@@ -253,7 +253,7 @@ def test_mock_reports_the_vehicles_yaw_and_tilt_not_the_command():
 def _free_world(n=2):
     starts = tuple((5.0 + 3 * i, 5.0, 5.0) for i in range(n))
     goals = tuple((5.0 + 3 * i, 45.0, 5.0) for i in range(n))
-    return dict(scene="custom", obstacles=(), starts=starts, goals=goals, n_uavs=n, max_steps=60)
+    return dict(scene="custom", obstacles=(), starts=starts, goals=goals, uavs=n, max_steps=60)
 
 
 def _fly(cfg, actions, seed=0):
@@ -376,7 +376,8 @@ def test_hil_lockstep_with_a_slow_vehicle_flies_its_response(tmp_path):
                 **w,
             )
         )
-        assert rep["overall"]["success_rate"] == 1.0 and rep["meta"]["response"] == resp
+        (overall,) = rep["overall"].values()  # one policy
+        assert overall["success_rate"] == 1.0 and rep["meta"]["response"] == resp
         steps[resp] = int(rep["_records"][0].steps[0])
     assert steps["ideal"] == math.ceil(
         (25.0 - 2.0) / 0.5

@@ -61,11 +61,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--uavs", type=int, default=None, help="number of UAVs")
     c.add_argument(
         "--range-sigma",
-        "--noise",
-        dest="noise",
         type=float,
         default=None,
-        help="rangefinder noise σ, m (the name `mardpg fly` and `mardpg train` use too)",
+        metavar="SIGMA",
+        help="rangefinder noise σ, m (the name `mardpg fly`, `mardpg hil` and `mardpg train` use "
+        "too)",
     )
     c.add_argument(
         "--response",
@@ -203,13 +203,13 @@ def _policy_args(values: list[str] | None) -> list[str]:
 def _validate(args) -> None:
     single = {
         k: getattr(args, k)
-        for k in ("scene", "density", "uavs", "noise")
+        for k in ("scene", "density", "uavs", "range_sigma")
         if getattr(args, k) is not None
     }
     if args.sweep and single:
         raise ValueError(
             f"--sweep {args.sweep} fixes the conditions itself; drop "
-            f"{', '.join('--' + k for k in single)}"
+            f"{', '.join('--' + k.replace('_', '-') for k in single)}"
         )
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
@@ -219,8 +219,8 @@ def _validate(args) -> None:
         check_density(args.density, args.density_scale, "--density")
     if args.uavs is not None and args.uavs < 1:
         raise ValueError(f"--uavs must be >= 1, got {args.uavs}")
-    if args.noise is not None and args.noise < 0:
-        raise ValueError(f"--range-sigma must be >= 0, got {args.noise}")
+    if args.range_sigma is not None and args.range_sigma < 0:
+        raise ValueError(f"--range-sigma must be >= 0, got {args.range_sigma}")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {args.workers}")
     if args.ray is not None and args.workers is not None:
@@ -305,18 +305,21 @@ def run(args) -> int:
 
 
 def evaluate_cli(args, names: list[str]) -> int:
+    """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0."""
+    factories = build_policies(args, names)
+    conditions = build_conditions(args)
+    report = evaluate(args, factories, conditions)
+    write_outputs(args, report, factories, conditions)
+    return 0
+
+
+def build_policies(args, names: list[str]) -> dict:
+    """``--policy`` values (and ``--shield``) -> ``{label: factory}``, each factory built once
+    here so that a bad file or a spec mismatch fails in this process."""
     import functools
 
     from mardpg_core.spec import DEFAULT_SPEC
-    from mardpg_sim.evaluation import (
-        Condition,
-        check_policy_spec,
-        eval_seeds,
-        evaluate_records,
-        run_sweep,
-        sweep_meta,
-    )
-    from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table, sweep_conditions
+    from mardpg_sim.evaluation import check_policy_spec
 
     factories = {}
     suffix = "+shield"
@@ -345,32 +348,45 @@ def evaluate_cli(args, names: list[str]) -> int:
         check_policy_spec(probe, DEFAULT_SPEC)
         del probe
         factories[label] = factory
+    return factories
+
+
+def build_conditions(args) -> list:
+    """The conditions to fly: the ``--sweep`` table's, or the one single condition."""
+    from mardpg_sim.evaluation import Condition
+    from mardpg_sim.sweeps import sweep_conditions
 
     if args.sweep:
-        conditions = [
+        return [
             Condition(
                 c.scene,
                 c.density,
                 c.uavs,
-                c.noise,
+                c.range_sigma,
                 args.max_steps,
                 density_scale=args.density_scale,
                 response=args.response,
             )
             for c in sweep_conditions(args.sweep, args.density_scale)
         ]
-    else:
-        conditions = [
-            Condition(
-                scene=args.scene or "pillars",
-                density=0.2 if args.density is None else args.density,
-                uavs=5 if args.uavs is None else args.uavs,
-                noise=0.0 if args.noise is None else args.noise,
-                max_steps=args.max_steps,
-                density_scale=args.density_scale,
-                response=args.response,
-            )
-        ]
+    return [
+        Condition(
+            scene=args.scene or "pillars",
+            density=0.2 if args.density is None else args.density,
+            uavs=5 if args.uavs is None else args.uavs,
+            range_sigma=0.0 if args.range_sigma is None else args.range_sigma,
+            max_steps=args.max_steps,
+            density_scale=args.density_scale,
+            response=args.response,
+        )
+    ]
+
+
+def evaluate(args, factories: dict, conditions: list) -> dict:
+    """The sweep's report (:func:`~mardpg_sim.evaluation.run_sweep`'s shape) with its ``meta``."""
+    from mardpg_core.spec import DEFAULT_SPEC
+    from mardpg_sim.evaluation import eval_seeds, run_sweep, sweep_meta
+
     seeds = eval_seeds(args.seed, args.episodes)
 
     def progress(done: int, total: int) -> None:
@@ -398,6 +414,14 @@ def evaluate_cli(args, names: list[str]) -> int:
             for label, f in factories.items()
         },
     )
+    return report
+
+
+def write_outputs(args, report: dict, factories: dict, conditions: list) -> None:
+    """The Markdown table on stdout; ``--json`` FILE and its .md; ``--plot`` PNGs."""
+    from mardpg_sim.evaluation import eval_seeds, evaluate_records
+    from mardpg_sim.sweeps import ALL_COLUMNS, SWEEP_COLUMNS, markdown_table
+
     cols = SWEEP_COLUMNS.get(args.sweep, ALL_COLUMNS) if args.sweep else ALL_COLUMNS
     md = markdown_table(report, cols)
     print(md)
@@ -417,6 +441,7 @@ def evaluate_cli(args, names: list[str]) -> int:
             print(
                 f"wrote {plots.plot_metrics_vs_density(report, pdir / 'fig9.png')}", file=sys.stderr
             )
+        seeds = eval_seeds(args.seed, args.episodes)
         k = min(args.plot_episodes, len(seeds))
         if k:
             cond = conditions[0]
@@ -432,4 +457,3 @@ def evaluate_cli(args, names: list[str]) -> int:
                     print(
                         f"wrote {plots.plot_trajectories(rec, pdir / name, title)}", file=sys.stderr
                     )
-    return 0

@@ -37,8 +37,6 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
     p.add_argument(
         "--range-sigma",
-        "--noise",
-        dest="noise",
         type=float,
         default=0.0,
         metavar="SIGMA",
@@ -171,14 +169,15 @@ def run(args: argparse.Namespace) -> int:
         offboard_timeout_s=args.offboard_timeout,
         log_dir=args.log_dir,
         shield=args.shield,
-        noise=args.noise,
+        range_sigma=args.range_sigma,
         response=args.response,
         reengage=args.reengage,
         sensors=args.sensors,
         cloud_grid_deg=args.cloud_grid,
     )
     rep = run_hil(cfg, progress=lambda s: print(s, file=sys.stderr, flush=True))
-    o, h = rep["overall"], rep["hil"]
+    (o,) = rep["overall"].values()
+    h = rep["hil"]
     print(
         "hil "
         f"{rep['meta']['mode']}{'' if args.response == 'ideal' else ' ' + args.response}: "
