@@ -88,13 +88,13 @@ def generated_digest(
 ) -> str:
     """sha256 over a 160-step rollout in generated worlds (volume scale: the generator's own
     axis), with a vehicle response or cone beams where asked: the step's other code paths."""
-    from mardpg_sim.spec import Spec
+    from mardpg_core.spec import Spec
 
     cfg = SimConfig(
         scene=scene,
         density=0.1,
         density_scale="volume",
-        n_uavs=n,
+        uavs=n,
         max_steps=90,
         response=response,
         spec=Spec(ray_cone_half_angle_deg=cone_deg),
@@ -120,7 +120,7 @@ def env_digest(scene: str, n: int, seed: int) -> str:
     """sha256 over a PettingZoo rollout: observations, rewards, flags and infos per agent."""
     from mardpg_sim.env import make_env
 
-    env = make_env(scene=scene, density=0.1, density_scale="volume", n_uavs=n, max_steps=60)
+    env = make_env(scene=scene, density=0.1, density_scale="volume", uavs=n, max_steps=60)
     rng = np.random.default_rng(seed)
     h = hashlib.sha256()
     obs, infos = env.reset(seed=seed)
