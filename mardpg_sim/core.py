@@ -179,8 +179,8 @@ class MultiUAVSim:
         cfg = self.config
         rng = np.random.default_rng(seed)
         self._noise_rng = np.random.default_rng([seed, 1])
-        if self.world is not None:
-            self.world.close()
+        # the next world reuses this one's Bullet client (emptied): no disconnect + connect
+        client = self.world.release_client() if self.world is not None else None
         if cfg.obstacles is not None:
             self.scene = "custom"
             self.world = World(
@@ -190,11 +190,12 @@ class MultiUAVSim:
                 scene="custom",
                 spec=self.spec,
                 cfg=cfg.world,
+                client=client,
             )
         else:
             self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
-                self.scene, cfg.volume_fraction, cfg.n_uavs, rng, self.spec, cfg.world
+                self.scene, cfg.volume_fraction, cfg.n_uavs, rng, self.spec, cfg.world, client
             )
         n = self.n_uavs
         self.start = self.world.starts.copy()

@@ -162,16 +162,27 @@ def box_mesh(half_extents) -> tuple[list, list]:
 def cylinder_mesh(radius: float, height: float, n: int = 64) -> tuple[list, list]:
     """Capped n-gon prism circumscribing the cylinder (error ≤ r·(1/cos(π/n) − 1), 5 mm at r = 4
     m)."""
-    a = np.arange(n) * 2 * np.pi / n
+    cos_a, sin_a, idx = _ngon(n)
     rr = radius / np.cos(np.pi / n)
-    ring = np.stack([rr * np.cos(a), rr * np.sin(a)], axis=-1)
     h = height / 2
-    v = [[x, y, -h] for x, y in ring] + [[x, y, h] for x, y in ring] + [[0, 0, -h], [0, 0, h]]
+    v = np.empty((2 * n + 2, 3))
+    v[:n, 0] = v[n : 2 * n, 0] = rr * cos_a
+    v[:n, 1] = v[n : 2 * n, 1] = rr * sin_a
+    v[:n, 2], v[n : 2 * n, 2] = -h, h
+    v[2 * n :] = [[0.0, 0.0, -h], [0.0, 0.0, h]]
+    return v.tolist(), list(idx)
+
+
+@functools.lru_cache(maxsize=8)
+def _ngon(n: int) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """cos and sin of the n-gon's vertex angles and the prism's triangle indices (they do not
+    depend on the size)."""
+    a = np.arange(n) * 2 * np.pi / n
     idx = []
     for i in range(n):
         j = (i + 1) % n
         idx += [i, j, n + j, i, n + j, n + i, 2 * n, j, i, 2 * n + 1, n + i, n + j]
-    return v, idx
+    return np.cos(a), np.sin(a), tuple(idx)
 
 
 def sample_starts_goals(
@@ -276,7 +287,10 @@ class World:
         density_measured: float = 0.0,
         spec: Spec = DEFAULT_SPEC,
         cfg: WorldConfig = WorldConfig(),
+        client: bullet_client.BulletClient | None = None,
     ):
+        """``client``: a Bullet client to reuse (another world's :meth:`release_client`); it is
+        emptied (``resetSimulation``) and this world owns it. None: a new DIRECT client."""
         self.spec = spec
         self.cfg = cfg
         self.scene = scene
@@ -291,7 +305,11 @@ class World:
         self.obstacle_set = ObstacleSet(obstacles)
         self.obstacle_set.prepare(CLEARANCE_CUTOFF_M)  # the step's clearance grid, built once
         self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
-        self.client = _quiet_client()
+        if client is None:
+            client = _quiet_client()
+        else:
+            client.resetSimulation()  # a fresh dynamics world: body ids restart at 0
+        self.client = client
         self._build()
 
     @classmethod
@@ -303,6 +321,7 @@ class World:
         rng: np.random.Generator,
         spec: Spec = DEFAULT_SPEC,
         cfg: WorldConfig = WorldConfig(),
+        client: bullet_client.BulletClient | None = None,
     ) -> World:
         starts, goals = sample_starts_goals(n_uavs, rng, cfg)
         obstacles, measured = generate_obstacles(
@@ -317,6 +336,7 @@ class World:
             density_measured=measured,
             spec=spec,
             cfg=cfg,
+            client=client,
         )
 
     # -- PyBullet -----------------------------------------------------------------
@@ -505,6 +525,12 @@ class World:
 
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
         return in_box(points, self._bounds_arrays)
+
+    def release_client(self) -> bullet_client.BulletClient | None:
+        """Hand this world's Bullet client over (for the next world, ``World(client=...)``,
+        which empties it): this world can cast no more rays; None if closed."""
+        c, self.client = self.client, None
+        return c
 
     def close(self) -> None:
         if self.client is not None:

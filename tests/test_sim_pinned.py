@@ -211,3 +211,36 @@ def test_generated_rollout_bit_identical(key):
 @pytest.mark.parametrize("key", sorted(PINNED_ENV))
 def test_env_rollout_bit_identical(key):
     assert env_digest(*key) == PINNED_ENV[key]
+
+
+def _episode_trace(sim: MultiUAVSim, seed: int, steps: int = 12) -> list[bytes]:
+    """Everything a reset and the first ``steps`` steps return, as bytes."""
+    obs = sim.reset(seed)
+    w = sim.world
+    out = [sim.scene.encode(), repr(w.obstacles).encode(), w.starts.tobytes(), w.goals.tobytes()]
+    out.append(obs.tobytes())
+    rng = np.random.default_rng(seed)
+    for _t in range(steps):
+        a = np.clip(
+            3.0 * obs[:, -2:].astype(np.float64) + rng.normal(0, 0.3, (sim.n_uavs, 2)), -1, 1
+        )
+        obs, reward, event, done = sim.step(a)
+        for arr in (obs, reward, event, done, sim.ranges_m, sim.pos, sim.clearance()):
+            out.append(np.ascontiguousarray(arr).tobytes())
+    return out
+
+
+def test_consecutive_resets_of_one_sim_match_fresh_sims():
+    """One sim reset again and again (its Bullet client reused, families switching under
+    scene 'all') gives exactly what a fresh sim gives for each seed."""
+    cfg = SimConfig(scene="all", density=0.3, n_uavs=5, max_steps=50)
+    reused = MultiUAVSim(cfg)
+    scenes = set()
+    for seed in (3, 11, 1, 4, 0, 9):  # rings, pillars, cylinders, forest, rings, cylinders
+        got = _episode_trace(reused, seed)
+        scenes.add(reused.scene)
+        fresh = MultiUAVSim(cfg)
+        assert got == _episode_trace(fresh, seed), seed
+        fresh.close()
+    reused.close()
+    assert scenes == {"pillars", "cylinders", "forest", "rings"}  # every family, switching
