@@ -26,6 +26,14 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    if q.ndim == 1:  # one quaternion: the same arithmetic on scalars, without the stacking
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     return np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
@@ -219,15 +227,19 @@ class ObstacleSet:
         return _torus(local, g["R0"][k], g["r"][k])
 
 
-def obstacle_sdf(obstacle: dict, points: np.ndarray) -> np.ndarray:
-    """Signed distance from (m, 3) points to one obstacle."""
+def obstacle_sdf(obstacle: dict, points: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    """Signed distance from (m, 3) points to one obstacle (``R``: its rotation matrix, if the
+    caller has it)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     d = p - np.asarray(obstacle["position"], dtype=np.float64)
     shape = obstacle["shape"]
     if shape == "sphere":
         return np.linalg.norm(d, axis=-1) - obstacle["radius"]
     q = obstacle["orientation"]
-    local = d if q[3] == 1.0 else d @ quat_xyzw_to_matrix(np.asarray(q))
+    if q[3] == 1.0:
+        local = d
+    else:
+        local = d @ (quat_xyzw_to_matrix(np.asarray(q)) if R is None else R)
     if shape == "box":
         return _box(local, np.asarray(obstacle["half_extents"]))
     if shape == "cylinder":
@@ -237,10 +249,12 @@ def obstacle_sdf(obstacle: dict, points: np.ndarray) -> np.ndarray:
     raise ValueError(f"obstacle shape must be one of {SHAPES}, got {shape!r}")
 
 
-def obstacle_aabb(obstacle: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Conservative axis-aligned bounds (lo, hi) of one obstacle."""
+def obstacle_aabb(obstacle: dict, R: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Conservative axis-aligned bounds (lo, hi) of one obstacle (``R``: its rotation matrix, if
+    the caller has it)."""
     c = np.asarray(obstacle["position"], dtype=np.float64)
-    R = quat_xyzw_to_matrix(np.asarray(obstacle["orientation"]))
+    if R is None:
+        R = quat_xyzw_to_matrix(np.asarray(obstacle["orientation"]))
     shape = obstacle["shape"]
     if shape == "box":
         ext = np.abs(R) @ np.asarray(obstacle["half_extents"], dtype=np.float64)

@@ -44,7 +44,7 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
-from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
+from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf, quat_xyzw_to_matrix
 from .primitives import in_box
 from .spec import DEFAULT_SPEC, Spec
 from .torus import TorusSet
@@ -234,17 +234,20 @@ def generate_obstacles(
         if attempts > 200_000:
             raise RuntimeError(f"could not reach density {density} in scene {scene!r}")
         unit = _sample_obstacle(scene, rng, cfg)
-        if any((obstacle_sdf(o, keep_clear) < cfg.clear_radius_m).any() for o in unit):
+        rots = [quat_xyzw_to_matrix(np.asarray(o["orientation"])) for o in unit]
+        if any(
+            (obstacle_sdf(o, keep_clear, R) < cfg.clear_radius_m).any() for o, R in zip(unit, rots)
+        ):
             continue
-        for o in unit:
-            lo, hi = obstacle_aabb(o)
+        for o, R in zip(unit, rots):
+            lo, hi = obstacle_aabb(o, R)
             i0 = np.clip(np.floor(lo / vx).astype(int), 0, [nx, ny, nz])
             i1 = np.clip(np.ceil(hi / vx).astype(int), 0, [nx, ny, nz])
             if np.any(i1 <= i0):
                 continue
             gx, gy, gz = ((np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3))
             pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
-            inside = (obstacle_sdf(o, pts.reshape(-1, 3)) < 0.0).reshape(pts.shape[:3])
+            inside = (obstacle_sdf(o, pts.reshape(-1, 3), R) < 0.0).reshape(pts.shape[:3])
             sub = occ[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
             filled += int(np.count_nonzero(inside & ~sub))
             sub |= inside
