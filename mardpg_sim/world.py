@@ -246,7 +246,10 @@ def generate_obstacles(
             if np.any(i1 <= i0):
                 continue
             gx, gy, gz = ((np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3))
-            pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
+            pts = np.empty((gx.size, gy.size, gz.size, 3))  # the voxel centres, ij-indexed
+            pts[..., 0] = gx[:, None, None]
+            pts[..., 1] = gy[None, :, None]
+            pts[..., 2] = gz
             inside = (obstacle_sdf(o, pts.reshape(-1, 3), R) < 0.0).reshape(pts.shape[:3])
             sub = occ[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
             filled += int(np.count_nonzero(inside & ~sub))
@@ -274,6 +277,13 @@ def _quiet_client() -> bullet_client.BulletClient:
         os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)
+
+
+def _bodies(c: bullet_client.BulletClient, shape: int, positions: list) -> list[int]:
+    """Static bodies of one collision shape at ``positions`` (identity orientation), made in one
+    ``createMultiBody`` call; their ids in order."""
+    ids = c.createMultiBody(0, shape, batchPositions=positions)
+    return [ids] if isinstance(ids, int) else list(ids)
 
 
 class World:
@@ -349,8 +359,10 @@ class World:
         big = [cfg.size_x_m * 2, cfg.size_y_m * 2, 0.5]
         slab = c.createCollisionShape(p.GEOM_BOX, halfExtents=big)
         mid = [cfg.size_x_m / 2, cfg.size_y_m / 2]
-        self.floor_id = c.createMultiBody(0, slab, basePosition=[*mid, -0.5])
-        self.ceiling_id = c.createMultiBody(0, slab, basePosition=[*mid, cfg.height_m + 0.5])
+        # bodies sharing a shape are made in one call (each createMultiBody call costs ~0.3 ms)
+        self.floor_id, self.ceiling_id = _bodies(
+            c, slab, [[*mid, -0.5], [*mid, cfg.height_m + 0.5]]
+        )
         concave = p.GEOM_FORCE_CONCAVE_TRIMESH
         self.obstacle_ids = []  # Bullet bodies of the non-torus obstacles, in list order
         for o in self.obstacles:
@@ -377,9 +389,7 @@ class World:
         uav_shape = c.createCollisionShape(p.GEOM_SPHERE, radius=self.spec.uav_radius_m)
         self._park_pos = np.zeros((self.n_uavs, 3))
         self._park_pos[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
-        self.uav_ids = np.array(
-            [c.createMultiBody(0, uav_shape, basePosition=p.tolist()) for p in self._park_pos]
-        )
+        self.uav_ids = np.array(_bodies(c, uav_shape, self._park_pos.tolist()))
         self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
