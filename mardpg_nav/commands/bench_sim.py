@@ -29,6 +29,13 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--steps", type=int, default=300, help="timed steps per condition")
     p.add_argument("--seed", type=int, default=0, help="world seed")
+    p.add_argument(
+        "--resets",
+        type=int,
+        default=0,
+        help="also time this many MultiUAVSim.reset calls per condition (one sim, seeds "
+        "seed+1, seed+2, ...)",
+    )
     p.add_argument("--json", default=None, help="write the results JSON here")
     p.add_argument(
         "--clock",
@@ -107,6 +114,30 @@ REPLAYS = 3
 """Each step's rays are cast this many times in the replay (the mean is kept)."""
 
 
+def _bench_reset(
+    scene: str, n: int, density: float, resets: int, seed: int, clock, scale: str
+) -> dict:
+    """Mean time of ``resets`` resets of one sim (a world built, its first observation), after
+    one untimed reset: a collector's episode boundary."""
+    from mardpg_sim.core import MultiUAVSim, SimConfig
+
+    sim = MultiUAVSim(SimConfig(scene=scene, density=density, density_scale=scale, n_uavs=n))
+    sim.reset(seed)
+    t = 0.0
+    for k in range(1, resets + 1):
+        t0 = clock()
+        sim.reset(seed + k)
+        t += clock() - t0
+    sim.close()
+    return {
+        "scene": scene,
+        "uavs": n,
+        "density": density,
+        "resets": resets,
+        "reset_us": 1e6 * t / resets,
+    }
+
+
 def _replay(sim, record: list, clock, bare_t: float, cast_t: float) -> tuple[float, float]:
     """Replay the recorded steps of the current world: each step's bodies put back, then one
     bare rayTestBatch of that step's rays and one World.cast_groups of them (mean of
@@ -147,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
 
     for d in dens:
         check_density(d, args.density_scale, "--densities")
+    if args.resets < 0:
+        raise ValueError(f"--resets must be >= 0, got {args.resets}")
     results = []
     print(
         f"{args.clock} clock, one thread, {args.steps} steps per row, density on the "
@@ -173,12 +206,24 @@ def run(args: argparse.Namespace) -> int:
                     f"{100 * r['bullet_ray_share']:8.0f}",
                     flush=True,
                 )
+    resets = []
+    for sc in scenes if args.resets else ():
+        for d in dens:
+            for n in uavs:
+                r = _bench_reset(sc, n, d, args.resets, args.seed, clock, args.density_scale)
+                resets.append(r)
+                print(
+                    f"reset {sc:10s} {n:4d} {d:5.2f} {r['reset_us']:9.0f} µs per MultiUAVSim.reset "
+                    f"({args.resets} seeds, one sim)",
+                    flush=True,
+                )
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(
                 {
                     "results": results,
+                    "resets": resets,
                     "threads": 1,
                     "clock": args.clock,
                     "note": "one core, numThreads=1",
