@@ -47,7 +47,7 @@ from pybullet_utils import bullet_client
 from mardpg_core.primitives import in_box
 from mardpg_core.spec import DEFAULT_SPEC, Spec
 
-from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf
+from .geometry import ObstacleSet, obstacle_aabb, obstacle_sdf, quat_xyzw_to_matrix
 from .torus import TorusSet
 
 SCENES = ("pillars", "cylinders", "forest", "rings")
@@ -163,16 +163,27 @@ def box_mesh(half_extents) -> tuple[list, list]:
 def cylinder_mesh(radius: float, height: float, n: int = 64) -> tuple[list, list]:
     """Capped n-gon prism circumscribing the cylinder (error ≤ r·(1/cos(π/n) − 1), 5 mm at r = 4
     m)."""
-    a = np.arange(n) * 2 * np.pi / n
+    cos_a, sin_a, idx = _ngon(n)
     rr = radius / np.cos(np.pi / n)
-    ring = np.stack([rr * np.cos(a), rr * np.sin(a)], axis=-1)
     h = height / 2
-    v = [[x, y, -h] for x, y in ring] + [[x, y, h] for x, y in ring] + [[0, 0, -h], [0, 0, h]]
+    v = np.empty((2 * n + 2, 3))
+    v[:n, 0] = v[n : 2 * n, 0] = rr * cos_a
+    v[:n, 1] = v[n : 2 * n, 1] = rr * sin_a
+    v[:n, 2], v[n : 2 * n, 2] = -h, h
+    v[2 * n :] = [[0.0, 0.0, -h], [0.0, 0.0, h]]
+    return v.tolist(), list(idx)
+
+
+@functools.lru_cache(maxsize=8)
+def _ngon(n: int) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """cos and sin of the n-gon's vertex angles and the prism's triangle indices (they do not
+    depend on the size)."""
+    a = np.arange(n) * 2 * np.pi / n
     idx = []
     for i in range(n):
         j = (i + 1) % n
         idx += [i, j, n + j, i, n + j, n + i, 2 * n, j, i, 2 * n + 1, n + i, n + j]
-    return v, idx
+    return np.cos(a), np.sin(a), tuple(idx)
 
 
 def sample_starts_goals(
@@ -224,17 +235,23 @@ def generate_obstacles(
         if attempts > 200_000:
             raise RuntimeError(f"could not reach density {density} in scene {scene!r}")
         unit = _sample_obstacle(scene, rng, cfg)
-        if any((obstacle_sdf(o, keep_clear) < cfg.clear_radius_m).any() for o in unit):
+        rots = [quat_xyzw_to_matrix(np.asarray(o["orientation"])) for o in unit]
+        if any(
+            (obstacle_sdf(o, keep_clear, R) < cfg.clear_radius_m).any() for o, R in zip(unit, rots)
+        ):
             continue
-        for o in unit:
-            lo, hi = obstacle_aabb(o)
+        for o, R in zip(unit, rots):
+            lo, hi = obstacle_aabb(o, R)
             i0 = np.clip(np.floor(lo / vx).astype(int), 0, [nx, ny, nz])
             i1 = np.clip(np.ceil(hi / vx).astype(int), 0, [nx, ny, nz])
             if np.any(i1 <= i0):
                 continue
             gx, gy, gz = ((np.arange(i0[k], i1[k]) + 0.5) * vx for k in range(3))
-            pts = np.stack(np.meshgrid(gx, gy, gz, indexing="ij"), axis=-1)
-            inside = (obstacle_sdf(o, pts.reshape(-1, 3)) < 0.0).reshape(pts.shape[:3])
+            pts = np.empty((gx.size, gy.size, gz.size, 3))  # the voxel centres, ij-indexed
+            pts[..., 0] = gx[:, None, None]
+            pts[..., 1] = gy[None, :, None]
+            pts[..., 2] = gz
+            inside = (obstacle_sdf(o, pts.reshape(-1, 3), R) < 0.0).reshape(pts.shape[:3])
             sub = occ[i0[0] : i1[0], i0[1] : i1[1], i0[2] : i1[2]]
             filled += int(np.count_nonzero(inside & ~sub))
             sub |= inside
@@ -263,6 +280,13 @@ def _quiet_client() -> bullet_client.BulletClient:
         os.close(devnull)
 
 
+def _bodies(c: bullet_client.BulletClient, shape: int, positions: list) -> list[int]:
+    """Static bodies of one collision shape at ``positions`` (identity orientation), made in one
+    ``createMultiBody`` call; their ids in order."""
+    ids = c.createMultiBody(0, shape, batchPositions=positions)
+    return [ids] if isinstance(ids, int) else list(ids)
+
+
 class World:
     """One PyBullet world: static obstacles + floor/ceiling + one sphere body per UAV."""
 
@@ -277,7 +301,10 @@ class World:
         density_measured: float = 0.0,
         spec: Spec = DEFAULT_SPEC,
         cfg: WorldConfig = WorldConfig(),
+        client: bullet_client.BulletClient | None = None,
     ):
+        """``client``: a Bullet client to reuse (another world's :meth:`release_client`); it is
+        emptied (``resetSimulation``) and this world owns it. None: a new DIRECT client."""
         self.spec = spec
         self.cfg = cfg
         self.scene = scene
@@ -292,7 +319,11 @@ class World:
         self.obstacle_set = ObstacleSet(obstacles)
         self.obstacle_set.prepare(CLEARANCE_CUTOFF_M)  # the step's clearance grid, built once
         self.tori = TorusSet([o for o in obstacles if o["shape"] == "torus"])
-        self.client = _quiet_client()
+        if client is None:
+            client = _quiet_client()
+        else:
+            client.resetSimulation()  # a fresh dynamics world: body ids restart at 0
+        self.client = client
         self._build()
 
     @classmethod
@@ -304,6 +335,7 @@ class World:
         rng: np.random.Generator,
         spec: Spec = DEFAULT_SPEC,
         cfg: WorldConfig = WorldConfig(),
+        client: bullet_client.BulletClient | None = None,
     ) -> World:
         starts, goals = sample_starts_goals(n_uavs, rng, cfg)
         obstacles, measured = generate_obstacles(
@@ -318,6 +350,7 @@ class World:
             density_measured=measured,
             spec=spec,
             cfg=cfg,
+            client=client,
         )
 
     # -- PyBullet -----------------------------------------------------------------
@@ -327,8 +360,10 @@ class World:
         big = [cfg.size_x_m * 2, cfg.size_y_m * 2, 0.5]
         slab = c.createCollisionShape(p.GEOM_BOX, halfExtents=big)
         mid = [cfg.size_x_m / 2, cfg.size_y_m / 2]
-        self.floor_id = c.createMultiBody(0, slab, basePosition=[*mid, -0.5])
-        self.ceiling_id = c.createMultiBody(0, slab, basePosition=[*mid, cfg.height_m + 0.5])
+        # bodies sharing a shape are made in one call (each createMultiBody call costs ~0.3 ms)
+        self.floor_id, self.ceiling_id = _bodies(
+            c, slab, [[*mid, -0.5], [*mid, cfg.height_m + 0.5]]
+        )
         concave = p.GEOM_FORCE_CONCAVE_TRIMESH
         self.obstacle_ids = []  # Bullet bodies of the non-torus obstacles, in list order
         for o in self.obstacles:
@@ -355,9 +390,7 @@ class World:
         uav_shape = c.createCollisionShape(p.GEOM_SPHERE, radius=self.spec.uav_radius_m)
         self._park_pos = np.zeros((self.n_uavs, 3))
         self._park_pos[:, 2] = PARK_Z - 10.0 * np.arange(self.n_uavs)
-        self.uav_ids = np.array(
-            [c.createMultiBody(0, uav_shape, basePosition=p.tolist()) for p in self._park_pos]
-        )
+        self.uav_ids = np.array(_bodies(c, uav_shape, self._park_pos.tolist()))
         self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
@@ -506,6 +539,12 @@ class World:
 
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
         return in_box(points, self._bounds_arrays)
+
+    def release_client(self) -> bullet_client.BulletClient | None:
+        """Hand this world's Bullet client over (for the next world, ``World(client=...)``,
+        which empties it): this world can cast no more rays; None if closed."""
+        c, self.client = self.client, None
+        return c
 
     def close(self) -> None:
         if self.client is not None:
