@@ -285,7 +285,15 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
         "--log-dir",
         str(tmp_path),
     ]
-    p = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    # its own process group: a launcher killed after a failed check takes its runtimes along,
+    # so they do not hold the ports of the next test
+    p = subprocess.Popen(
+        cmd,
+        cwd=REPO_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     try:
         t_end = time.monotonic() + 60
         up = False
@@ -298,8 +306,8 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
         p.send_signal(sig)
         out, _ = p.communicate(timeout=30)
     finally:
-        if p.poll() is None:
-            p.kill()
+        if p.poll() is None:  # a failed check: the launcher and its runtimes go
+            os.killpg(p.pid, signal.SIGKILL)
             p.wait()
     assert p.returncode == code, out.decode(errors="replace")[-2000:]
     assert not _procs_on_port(port) and not _procs_on_port(port + 1)
