@@ -12,6 +12,8 @@ import argparse
 import json
 import sys
 
+from mardpg_nav.commands import add_density_scale
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
@@ -24,13 +26,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--density", type=float, default=0.05, help="obstacle density on --density-scale"
     )
-    parser.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
-        "volume fraction",
-    )
+    add_density_scale(parser)
     parser.add_argument("--episodes", type=int, default=16, help="episodes per setting (>= n_envs)")
     parser.add_argument("--json", metavar="FILE", default=None, help="also write the figures here")
 

@@ -13,6 +13,8 @@ import json
 import os
 import time
 
+from mardpg_nav.commands import add_density_scale
+
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -20,13 +22,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--uavs", default="1,5,10,20,50", help="comma-separated UAV counts")
     p.add_argument("--densities", default="0.1,0.3,0.5", help="comma-separated obstacle densities")
-    p.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
-        "volume fraction",
-    )
+    add_density_scale(p)
     p.add_argument("--steps", type=int, default=300, help="timed steps per condition")
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.add_argument(

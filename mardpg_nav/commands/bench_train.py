@@ -20,6 +20,8 @@ import json
 import sys
 import time
 
+from mardpg_nav.commands import add_density_scale
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="FILE", default=None, help="also write the figures here")
@@ -30,13 +32,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--density", type=float, default=0.2, help="obstacle density of the collection figure"
     )
-    parser.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
-        "volume fraction",
-    )
+    add_density_scale(parser)
     parser.add_argument("--skip-paper-size", action="store_true", help="only the default sizes")
     parser.add_argument(
         "--profile",

@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from mardpg_nav.commands import add_density_scale
+
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "onnx_models" / "mardpg"
 
 
@@ -46,13 +48,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=0.2,
         help="obstacle density in [0, 0.5] on --density-scale (0.2: the training density)",
     )
-    parser.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
-        "volume fraction",
-    )
+    add_density_scale(parser)
     parser.add_argument(
         "--scene", default="pillars", choices=("pillars", "cylinders", "forest", "rings")
     )

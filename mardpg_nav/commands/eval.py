@@ -16,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from mardpg_nav.commands import add_density_scale
+
 BASELINE_NAMES = ("orca3d", "greedy", "gap", "memplan", "oracle")
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
@@ -73,13 +75,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         choices=("none", "random", "ideal", "px4", "arducopter", "lag03"),
         help="simulated vehicle response (docs/SIMULATOR.md; none = equation (1))",
     )
-    parser.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis, calibrated on ORCA-3D (docs/SIMULATOR.md); "
-        "volume: the literal occupied volume fraction (applies to --sweep too)",
-    )
+    add_density_scale(parser, " (applies to --sweep too)")
     r = parser.add_argument_group("episodes and execution")
     r.add_argument("--episodes", type=int, default=250, help="episodes per condition (paper: 250)")
     r.add_argument(

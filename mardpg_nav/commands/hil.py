@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from mardpg_nav.commands import add_density_scale
+
 
 def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -27,13 +29,7 @@ def configure(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--density", type=float, default=0.2, help="obstacle density in [0, 0.5] on --density-scale"
     )
-    p.add_argument(
-        "--density-scale",
-        choices=("paper", "volume"),
-        default="paper",
-        help="paper: the paper's density axis (docs/SIMULATOR.md); volume: occupied "
-        "volume fraction",
-    )
+    add_density_scale(p)
     p.add_argument("--episodes", type=int, default=1, help="episodes (worlds) to fly")
     p.add_argument(
         "--range-sigma",
