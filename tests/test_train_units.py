@@ -412,7 +412,7 @@ def test_renamed_fields_load_under_their_current_name():
         TrainConfig.from_dict(dict(new, noise_sigma=0.5))
     root = Path(__file__).resolve().parents[1]
     saved = sorted(root.glob("onnx_models/*/actors.pt")) + sorted(root.glob("docs/notes/data/*.pt"))
-    assert len(saved) == 4
+    assert len(saved) == 5  # the shipped actors and the checkpoints kept in docs/notes/data
     for p in saved:
         tc = torch.load(p, map_location="cpu", weights_only=False)["meta"]["train_config"]
         assert "noise_sigma" in tc and "range_sigma" not in tc  # saved before the rename
