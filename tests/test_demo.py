@@ -28,28 +28,30 @@ def _free_port_block(n: int) -> int:
     raise RuntimeError("no free port block")
 
 
-def test_demo_flies_a_model_through_hil(tmp_path, capsys):
-    from fixture_models import export_goal_seeker
-
-    model = export_goal_seeker(tmp_path / "actor.onnx")
-    out = tmp_path / "out"
-    rc = main(
+def _hil_demo(out, *extra: str) -> int:
+    """`mardpg demo` through HIL with 2 UAVs for 1 episode on free ports, plus ``extra``."""
+    return main(
         [
             "demo",
-            "--model",
-            str(model),
+            *extra,
             "--uavs",
             "2",
             "--episodes",
             "1",
-            "--density",
-            "0.0",
             "--out",
             str(out),
             "--base-port",
             str(_free_port_block(2)),
         ]
     )
+
+
+def test_demo_flies_a_model_through_hil(tmp_path, capsys):
+    from fixture_models import export_goal_seeker
+
+    model = export_goal_seeker(tmp_path / "actor.onnx")
+    out = tmp_path / "out"
+    rc = _hil_demo(out, "--model", str(model), "--density", "0.0")
     assert rc == 0
     table = capsys.readouterr().out
     assert "| pillars | 0 | 2 |" in table and "hil:" in table
@@ -84,24 +86,7 @@ def test_demo_flies_the_model_under_the_shield(tmp_path, capsys):
 
     model = export_goal_seeker(tmp_path / "actor.onnx")
     out = tmp_path / "out"
-    rc = main(
-        [
-            "demo",
-            "--model",
-            str(model),
-            "--shield",
-            "--uavs",
-            "2",
-            "--episodes",
-            "1",
-            "--density",
-            "0.0",
-            "--out",
-            str(out),
-            "--base-port",
-            str(_free_port_block(2)),
-        ]
-    )
+    rc = _hil_demo(out, "--model", str(model), "--shield", "--density", "0.0")
     assert rc == 0
     report = json.loads((out / "demo.json").read_text())
     (overall,) = report["overall"].values()  # one policy
@@ -153,19 +138,7 @@ def test_demo_default_flies_the_shipped_mardpg(tmp_path, capsys):
 
     assert any(DEFAULT_MODEL.glob("actor*.onnx")), f"no shipped model in {DEFAULT_MODEL}"
     out = tmp_path / "out"
-    rc = main(
-        [
-            "demo",
-            "--uavs",
-            "2",
-            "--episodes",
-            "1",
-            "--out",
-            str(out),
-            "--base-port",
-            str(_free_port_block(2)),
-        ]
-    )
+    rc = _hil_demo(out)
     assert rc == 0
     assert "hil:" in capsys.readouterr().out
     report = json.loads((out / "demo.json").read_text())
