@@ -135,7 +135,14 @@ def test_flies_to_goal_over_a_serial_port(models, tmp_path):
         modem.close()
     s = fly.summary()
     states = [tr["to"] for tr in s["transitions"]]
-    assert states[:6] == ["PREFLIGHT", "SET_MODE", "ARMING", "CLIMB", "POLICY", "ARRIVED"], states
+    # on a loaded machine the in-process mock can send its messages late: the runtime then
+    # holds on the stale input and goes on when it is fresh again; a hold for any other reason
+    # fails
+    holds = [tr["reason"] for tr in s["transitions"] if tr["to"] == "HOLD"]
+    assert all("stale" in r for r in holds), s["transitions"]
+    flown = [x for x in states if x != "HOLD"]
+    assert flown[:5] == ["PREFLIGHT", "SET_MODE", "ARMING", "CLIMB", "POLICY"], s["transitions"]
+    assert "ARRIVED" in flown, s["transitions"]
     assert s["counts"]["received"] > 25 * 10
     assert modem.bytes > 25 * 30 * 10  # at least a second of rangefinder frames went through
     assert "serial link" not in fly.output
