@@ -317,8 +317,32 @@ def plot_training_curves(
     return _save(plt, fig, path, ax)
 
 
+STAGE_LINE_COLOUR = "tab:purple"  # the dashed line where a curriculum run enters its next stage
+
+
+def curriculum_stages(run_dir: str | os.PathLike) -> dict[int, int]:
+    """``{updates: stage index}`` of each evaluation of a curriculum run, from the
+    ``curriculum/stage`` rows of its ``metrics.csv`` (the stage the evaluation was made on;
+    empty for a run without a curriculum)."""
+    f = Path(run_dir) / "metrics.csv"
+    if not f.exists():
+        return {}
+    with open(f, newline="") as fh:
+        return {
+            int(r["updates"]): int(float(r["value"]))
+            for r in csv.DictReader(fh)
+            if r.get("tag") == "curriculum/stage"
+        }
+
+
 def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike) -> Path:
-    """Held-out eval success and collision rate vs wall-clock minutes, from each run's eval.csv."""
+    """Held-out eval success and collision rate vs wall-clock minutes, from each run's eval.csv.
+
+    In a curriculum run the evaluations before the last stage fly that stage's (easier) worlds:
+    they are drawn with open markers, and a dashed line labelled with the stage marks each
+    advance."""
+    import json
+
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     n = 0
@@ -330,14 +354,25 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
         if not rows:
             continue
         t = np.array([float(r["wall_s"]) for r in rows]) / 60.0
+        stage_of = curriculum_stages(run)
+        stage = np.array([stage_of.get(int(float(r["updates"])), -1) for r in rows])
+        final = stage == stage.max()  # every row when the run has no curriculum
         for key, style in (("success_rate", "-"), ("collision_rate", ":")):
-            ax.plot(
-                t,
-                [float(r[key]) for r in rows],
-                style,
-                marker=".",
-                label=f"{Path(run).name}: {key.replace('_rate', '')}",
-            )
+            y = np.array([float(r[key]) for r in rows])
+            (line,) = ax.plot(t, y, style, label=f"{Path(run).name}: {key.replace('_rate', '')}")
+            ax.plot(t[final], y[final], ".", color=line.get_color())
+            if not final.all():
+                ax.plot(t[~final], y[~final], "o", mfc="none", ms=4, color=line.get_color())
+        if stage.max() > 0:
+            cfg = Path(run) / "config.json"
+            spec = json.loads(cfg.read_text()).get("curriculum", "") if cfg.exists() else ""
+            names = [s.strip() for s in spec.split(",")] if spec else []
+            for k in np.flatnonzero(np.diff(stage) > 0) + 1:  # first evaluation of a new stage
+                x = 0.5 * (t[k - 1] + t[k])
+                ax.axvline(x, color=STAGE_LINE_COLOUR, ls="--", lw=1.5)
+                s = int(stage[k])
+                label = f"stage {s + 1}" + (f" ({names[s]})" if s < len(names) else "")
+                ax.text(x, 1.0, label, rotation=90, va="top", ha="right", fontsize=7)
         n += 1
     if n == 0:
         plt.close(fig)

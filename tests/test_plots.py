@@ -109,6 +109,37 @@ def test_eval_curves_from_eval_csv(tmp_path):
         plots.plot_eval_curves([tmp_path / "missing"], tmp_path / "none.png")
 
 
+def test_eval_curves_mark_curriculum_stages(tmp_path):
+    import json
+
+    header = (
+        "wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+        "path_efficiency,mean_reward"
+    )
+    rows = [f"{60 * i},{i},{300 * i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)]
+    stages = [0, 0, 1, 1, 2, 2, 2]  # two advances: after the 2nd and the 4th evaluation
+    imgs = {}
+    for name, curriculum in (("flat", ""), ("curriculum", "1:0,5:0.1,5:0.3")):
+        run = tmp_path / name
+        run.mkdir()
+        (run / "eval.csv").write_text("\n".join([header, *rows]) + "\n")
+        (run / "config.json").write_text(json.dumps({"curriculum": curriculum}))
+        metrics = ["wall_s,env_steps,updates,tag,value"]
+        metrics += [f"{60 * i},{i},{300 * i},train/critic_loss,1.0" for i in range(1, 8)]
+        if curriculum:
+            metrics += [
+                f"{60 * i},{i},{300 * i},curriculum/stage,{s}" for i, s in zip(range(1, 8), stages)
+            ]
+        (run / "metrics.csv").write_text("\n".join(metrics) + "\n")
+        imgs[name] = read_png(plots.plot_eval_curves([run], tmp_path / f"{name}.png"), (8, 4.5))
+    assert plots.curriculum_stages(tmp_path / "curriculum") == dict(
+        zip(range(300, 2101, 300), stages)
+    )
+    assert plots.curriculum_stages(tmp_path / "flat") == {}
+    lines = {k: pixels_of(img, plots.STAGE_LINE_COLOUR) for k, img in imgs.items()}
+    assert lines["flat"] == 0 and lines["curriculum"] > 600, lines  # two dashed lines, axes high
+
+
 def _fake_run(root, name, algo, uavs, succ, rewards):
     import json
 
