@@ -317,9 +317,6 @@ def plot_training_curves(
     return _save(plt, fig, path, ax)
 
 
-STAGE_LINE_COLOUR = "tab:purple"  # the dashed line where a curriculum run enters its next stage
-
-
 def curriculum_stages(run_dir: str | os.PathLike) -> dict[int, int]:
     """``{updates: stage index}`` of each evaluation of a curriculum run, from the
     ``curriculum/stage`` rows of its ``metrics.csv`` (the stage the evaluation was made on;
@@ -339,8 +336,8 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
     """Held-out eval success and collision rate vs wall-clock minutes, from each run's eval.csv.
 
     In a curriculum run the evaluations before the last stage fly that stage's (easier) worlds:
-    they are drawn with open markers, and a dashed line labelled with the stage marks each
-    advance."""
+    they are drawn with open markers, and a dashed line in the run's success colour, labelled
+    with the stage, marks each advance."""
     import json
 
     plt = _plt()
@@ -357,9 +354,11 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
         stage_of = curriculum_stages(run)
         stage = np.array([stage_of.get(int(float(r["updates"])), -1) for r in rows])
         final = stage == stage.max()  # every row when the run has no curriculum
+        colour = None  # the run's success colour: its stage lines are drawn in it
         for key, style in (("success_rate", "-"), ("collision_rate", ":")):
             y = np.array([float(r[key]) for r in rows])
             (line,) = ax.plot(t, y, style, label=f"{Path(run).name}: {key.replace('_rate', '')}")
+            colour = colour or line.get_color()
             ax.plot(t[final], y[final], ".", color=line.get_color())
             if not final.all():
                 ax.plot(t[~final], y[~final], "o", mfc="none", ms=4, color=line.get_color())
@@ -369,7 +368,7 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
             names = [s.strip() for s in spec.split(",")] if spec else []
             for k in np.flatnonzero(np.diff(stage) > 0) + 1:  # first evaluation of a new stage
                 x = 0.5 * (t[k - 1] + t[k])
-                ax.axvline(x, color=STAGE_LINE_COLOUR, ls="--", lw=1.5)
+                ax.axvline(x, color=colour, ls="--", lw=1.5)
                 s = int(stage[k])
                 label = f"stage {s + 1}" + (f" ({names[s]})" if s < len(names) else "")
                 ax.text(x, 1.0, label, rotation=90, va="top", ha="right", fontsize=7)

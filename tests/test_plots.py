@@ -136,8 +136,9 @@ def test_eval_curves_mark_curriculum_stages(tmp_path):
         zip(range(300, 2101, 300), stages)
     )
     assert plots.curriculum_stages(tmp_path / "flat") == {}
-    lines = {k: pixels_of(img, plots.STAGE_LINE_COLOUR) for k, img in imgs.items()}
-    assert lines["flat"] == 0 and lines["curriculum"] > 600, lines  # two dashed lines, axes high
+    # two dashed lines, the axes' height, in the success line's colour (C0)
+    c0 = {k: pixels_of(img, "C0") for k, img in imgs.items()}
+    assert c0["curriculum"] - c0["flat"] > 600, c0
 
 
 def _fake_run(root, name, algo, uavs, succ, rewards):

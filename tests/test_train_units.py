@@ -412,8 +412,14 @@ def test_renamed_fields_load_under_their_current_name():
         TrainConfig.from_dict(dict(new, noise_sigma=0.5))
     root = Path(__file__).resolve().parents[1]
     saved = sorted(root.glob("onnx_models/*/actors.pt")) + sorted(root.glob("docs/notes/data/*.pt"))
-    assert len(saved) == 5  # the shipped actors and the checkpoints kept in docs/notes/data
-    for p in saved:
-        tc = torch.load(p, map_location="cpu", weights_only=False)["meta"]["train_config"]
-        assert "noise_sigma" in tc and "range_sigma" not in tc  # saved before the rename
-        assert TrainConfig.from_dict(tc).range_sigma == tc["noise_sigma"] == 0.0
+    configs = {
+        str(p.relative_to(root)): torch.load(p, map_location="cpu", weights_only=False)["meta"][
+            "train_config"
+        ]
+        for p in saved
+    }
+    before = [n for n, tc in configs.items() if "noise_sigma" in tc]
+    assert len(saved) == 8 and len(before) == 5, sorted(configs)  # 3 saved after the rename
+    for name, tc in configs.items():
+        assert ("noise_sigma" in tc) != ("range_sigma" in tc), name
+        assert TrainConfig.from_dict(tc).range_sigma == tc.get("noise_sigma", tc.get("range_sigma"))
