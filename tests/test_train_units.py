@@ -422,4 +422,8 @@ def test_renamed_fields_load_under_their_current_name():
     assert len(saved) == 8 and len(before) == 5, sorted(configs)  # 3 saved after the rename
     for name, tc in configs.items():
         assert ("noise_sigma" in tc) != ("range_sigma" in tc), name
-        assert TrainConfig.from_dict(tc).range_sigma == tc.get("noise_sigma", tc.get("range_sigma"))
+        assert (
+            TrainConfig.from_dict(tc).range_sigma
+            == tc.get("noise_sigma", tc.get("range_sigma"))
+            == 0.0
+        )
