@@ -141,6 +141,19 @@ class TrainConfig:
     )
     bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
     bc_decay_updates: int = _f(10_000, "learner updates of the linear bc_weight decay")
+    lr_actor_end: float = _f(
+        0.0, "actor learning rate after the linear decay of --lr-decay-updates (0 = no decay)"
+    )
+    lr_decay_updates: int = _f(
+        0, "learner updates of the linear actor learning-rate decay to --lr-actor-end"
+    )
+    actor_avg: float = _f(
+        0.0,
+        "actor weight averaging (not in the paper; 0 = off): decay of an exponential moving "
+        "average of the actors' weights, updated after every actor step and restarted from the "
+        "online weights at each curriculum advance. Evaluation, best.pt, checkpoints' actors and "
+        "export use the average; collection flies the online actors (see TRAINING.md)",
+    )
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(
         0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"
@@ -286,6 +299,7 @@ class TrainConfig:
             "eval_every",
             "n_workers",
             "bc_decay_updates",
+            "lr_decay_updates",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -296,6 +310,13 @@ class TrainConfig:
             raise ValueError(f"gamma and tau must lie in (0, 1], got {self.gamma}, {self.tau}")
         if self.lr_actor <= 0 or self.lr_critic <= 0:
             raise ValueError("learning rates must be > 0")
+        if self.lr_decay_updates > 0 and self.lr_actor_end <= 0:
+            raise ValueError(
+                f"--lr-decay-updates {self.lr_decay_updates} needs --lr-actor-end > 0, "
+                f"got {self.lr_actor_end}"
+            )
+        if not 0.0 <= self.actor_avg < 1.0:
+            raise ValueError(f"actor_avg is an averaging decay in [0, 1), got {self.actor_avg}")
         if self.buffer_capacity < self.max_steps:
             raise ValueError(
                 f"buffer_capacity={self.buffer_capacity} must hold at least one episode "

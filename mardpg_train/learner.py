@@ -129,6 +129,10 @@ class Learner:
         self.critic.to(self.device)
         self.actors_targ = copy.deepcopy(self.actors).requires_grad_(False)
         self.critic_targ = copy.deepcopy(self.critic).requires_grad_(False)
+        # the policy that is evaluated and exported when --actor-avg is on: an EMA of the actors
+        self.actors_avg = (
+            copy.deepcopy(self.actors).requires_grad_(False) if cfg.actor_avg > 0 else None
+        )
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
@@ -153,6 +157,24 @@ class Learner:
             return 0.0
         f = min(1.0, self.n_updates / cfg.bc_decay_updates) if cfg.bc_decay_updates else 1.0
         return cfg.bc_weight + f * (cfg.bc_weight_end - cfg.bc_weight)
+
+    def lr_actor(self) -> float:
+        """The actor learning rate at the current update (linear decay, or constant)."""
+        cfg = self.cfg
+        if cfg.lr_decay_updates <= 0:
+            return cfg.lr_actor
+        f = min(1.0, self.n_updates / cfg.lr_decay_updates)
+        return cfg.lr_actor + f * (cfg.lr_actor_end - cfg.lr_actor)
+
+    def reset_average(self) -> None:
+        """Restart the actor average from the online weights (a curriculum advance)."""
+        if self.actors_avg is not None:
+            self.actors_avg.load_state_dict(self.actors.state_dict())
+
+    @property
+    def policy(self) -> ActorGroup:
+        """The actors that are evaluated and exported: the average when on, else the online."""
+        return self.actors if self.actors_avg is None else self.actors_avg
 
     def expert_labels(self, obs: torch.Tensor) -> torch.Tensor:
         """Expert actions (..., 2) for observations (..., obs_dim), no gradient."""
@@ -253,9 +275,14 @@ class Learner:
         with record_function("update/actor_step"):
             if cfg.grad_clip > 0:
                 nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
+            lr = self.lr_actor()
+            for group in self.actor_opt.param_groups:
+                group["lr"] = lr
             self.actor_opt.step()
         with record_function("update/soft_update"):
             soft_update(self.actors_targ, self.actors, cfg.tau)
+            if self.actors_avg is not None:
+                soft_update(self.actors_avg, self.actors, 1.0 - cfg.actor_avg)
         with torch.no_grad():
             return {
                 "actor_loss": float(actor_loss.detach()),
@@ -269,15 +296,15 @@ class Learner:
 
     # ------------------------------------------------------------------ persistence
     def actor_state_cpu(self) -> dict[str, torch.Tensor]:
-        """The actors' weights as CPU tensors (collector snapshots, best.pt, ONNX export)."""
-        return {k: v.detach().to("cpu", copy=True) for k, v in self.actors.state_dict().items()}
+        """The policy's weights (:attr:`policy`) as CPU tensors (best.pt, ONNX export)."""
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()}
 
     def actors_cpu(self) -> ActorGroup:
-        """The actors on the CPU for evaluation: the modules themselves when the learner is on
-        the CPU, else a copy."""
+        """The policy (:attr:`policy`) on the CPU for evaluation: the modules themselves when
+        the learner is on the CPU, else a copy."""
         if self.device.type == "cpu":
-            return self.actors
-        return copy.deepcopy(self.actors).cpu()
+            return self.policy
+        return copy.deepcopy(self.policy).cpu()
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -290,6 +317,7 @@ class Learner:
             "rng": self.rng.bit_generator.state,
             "n_updates": self.n_updates,
             "actor_stats": dict(self._actor_stats),
+            **({} if self.actors_avg is None else {"actors_avg": self.actors_avg.state_dict()}),
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -299,6 +327,8 @@ class Learner:
         self.actors_targ.load_state_dict(d["actors_targ"])
         self.critic_targ.load_state_dict(d["critic_targ"])
         self.actor_opt.load_state_dict(d["actor_opt"])
+        if self.actors_avg is not None:
+            self.actors_avg.load_state_dict(d["actors_avg"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.rng.bit_generator.state = d["rng"]
         self.n_updates = int(d["n_updates"])

@@ -258,6 +258,7 @@ class Trainer:
                 flush=True,
             )
             self.stage = nxt
+            self.learner.reset_average()
         return row
 
     def _write_best(self) -> None:
@@ -285,6 +286,8 @@ class Trainer:
             self._log("episode/collision_rate", float(np.mean(out == 2)))
             self._log("episode/trapped_rate", float(np.mean(out == 3)))
         self._log("train/exploration_sigma", self.sigma())
+        if self.cfg.lr_decay_updates > 0:
+            self._log("train/lr_actor", self.learner.lr_actor())
         for k, v in rates.items():
             self._log(f"perf/{k}", v)
         self._loss_window, self._ep_window = [], []
@@ -382,6 +385,7 @@ class Trainer:
             )
         self.learner.actors.load_state_dict(d["actors"])
         self.learner.actors_targ.load_state_dict(d["actors"])
+        self.learner.reset_average()
 
     def _apply_checkpoint(self, ckpt: dict) -> None:
         self.learner.load_state_dict(ckpt["learner"])

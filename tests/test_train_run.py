@@ -73,6 +73,41 @@ def test_best_is_chosen_among_rl_only_evaluations_of_a_warm_start(tmp_path):
     assert res["best"] is None and not (tmp_path / "g" / "best.pt").exists()
 
 
+def test_actor_average_is_evaluated_saved_and_restarted_at_a_stage_advance(tmp_path, monkeypatch):
+    import mardpg_train.trainer as trainer_mod
+    from mardpg_train.learner import Learner
+
+    seen = []  # (updates, the evaluated modules, their weights) per evaluation
+
+    def fake_eval(policy, sim_cfg, seeds):
+        state = [{k: v.clone() for k, v in a.state_dict().items()} for a in policy.actors]
+        seen.append((sim_cfg.uavs, list(policy.actors), state))
+        return {"success_rate": 1.0, "mean_reward": 0.0}
+
+    resets = []
+    reset = Learner.reset_average
+
+    def checked_reset(self):
+        reset(self)
+        resets.append(self.n_updates)
+        for a, o in zip(self.actors_avg.parameters(), self.actors.parameters(), strict=True):
+            assert torch.equal(a, o)
+
+    monkeypatch.setattr(trainer_mod, "evaluate_policy", fake_eval)
+    monkeypatch.setattr(Learner, "reset_average", checked_reset)
+    cfg = _tiny(eval_every=2, eval_episodes=1, actor_avg=0.5, curriculum="1:0.0,2:0.0")
+    res, _, _, tr = train_tiny(cfg, tmp_path / "avg")
+    assert [s[0] for s in seen][:2] == [1, 2]  # stage 1 (1 UAV) advanced at once
+    assert resets == [2]
+    avg = tr.learner.actors_avg.actors
+    assert all(m is a for _, mods, _ in seen for m, a in zip(mods, avg, strict=True))
+    best = torch.load(tmp_path / "avg" / "best.pt", weights_only=False)["actors"]
+    assert res["best"]["updates"] == 4  # the first evaluation on the target
+    for k, v in best.items():  # ActorGroup keys: actors.J.<name>
+        j, name = int(k.split(".")[1]), k.split(".", 2)[2]
+        assert torch.equal(v, seen[1][2][j][name])
+
+
 def test_checkpoint_files_and_loaders(tmp_path):
     run = tmp_path / "r"
     res, _, _ = _train(_tiny(eval_every=4, eval_episodes=1), run)

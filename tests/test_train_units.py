@@ -427,3 +427,47 @@ def test_renamed_fields_load_under_their_current_name():
             == tc.get("noise_sigma", tc.get("range_sigma"))
             == 0.0
         )
+
+
+def test_actor_average_follows_the_online_actors_and_is_the_policy():
+    """--actor-avg d: after each actor step avg <- d * avg + (1 - d) * online; the average is
+    what evaluation and export read, it survives a state round trip, and a reset restarts it."""
+    d = 0.9
+    cfg = _cfg(actor_avg=d, lr_actor=1e-2)
+    rp = _replay(cfg, np.random.default_rng(2))
+    ln = Learner(cfg)
+    off = Learner(_cfg())
+    assert off.actors_avg is None and off.policy is off.actors
+    avg0 = [p.detach().clone() for p in ln.actors_avg.parameters()]
+    ln.update(rp.sample(8, 6, 3, ln.rng))
+    online = [p.detach().clone() for p in ln.actors.parameters()]
+    for a0, a1, o in zip(avg0, ln.actors_avg.parameters(), online, strict=True):
+        torch.testing.assert_close(a1, d * a0 + (1 - d) * o)
+    assert any(not torch.equal(a, o) for a, o in zip(ln.actors_avg.parameters(), online))
+    assert ln.policy is ln.actors_avg and ln.actors_cpu() is ln.actors_avg
+    state = ln.actor_state_cpu()
+    for k, v in ln.actors_avg.state_dict().items():
+        assert torch.equal(state[k], v)
+    other = Learner(cfg, seed=7)
+    other.load_state_dict(ln.state_dict())
+    for a, b in zip(other.actors_avg.parameters(), ln.actors_avg.parameters(), strict=True):
+        assert torch.equal(a, b)
+    ln.reset_average()
+    for a, o in zip(ln.actors_avg.parameters(), ln.actors.parameters(), strict=True):
+        assert torch.equal(a, o)
+
+
+def test_actor_learning_rate_decays_linearly_and_holds():
+    cfg = _cfg(lr_actor=1e-3, lr_actor_end=1e-4, lr_decay_updates=4)
+    rp = _replay(cfg, np.random.default_rng(3))
+    ln = Learner(cfg)
+    seen = []
+    for _ in range(6):
+        ln.update(rp.sample(8, 6, 3, ln.rng))
+        seen.append(ln.actor_opt.param_groups[0]["lr"])
+    np.testing.assert_allclose(seen, [1e-3, 7.75e-4, 5.5e-4, 3.25e-4, 1e-4, 1e-4], rtol=1e-12)
+    assert Learner(_cfg()).lr_actor() == 1e-3  # off by default: constant
+    with pytest.raises(ValueError, match="--lr-decay-updates 4 needs --lr-actor-end > 0"):
+        _cfg(lr_decay_updates=4).validate()
+    with pytest.raises(ValueError, match=r"actor_avg is an averaging decay in \[0, 1\)"):
+        _cfg(actor_avg=1.0).validate()
