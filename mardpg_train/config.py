@@ -150,9 +150,10 @@ class TrainConfig:
     actor_avg: float = _f(
         0.0,
         "actor weight averaging (not in the paper; 0 = off): decay of an exponential moving "
-        "average of the actors' weights, updated after every actor step and restarted from the "
-        "online weights at each curriculum advance. Evaluation, best.pt, checkpoints' actors and "
-        "export use the average; collection flies the online actors (see TRAINING.md)",
+        "average of the actors' weights, updated after every actor step (warmed up as "
+        "TensorFlow's EMA: decay min(d, (1+t)/(10+t)) t steps after a restart) and restarted "
+        "from the online weights at each curriculum advance. Evaluation, best.pt, checkpoints' "
+        "actors and export use the average; collection flies the online actors (TRAINING.md)",
     )
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(

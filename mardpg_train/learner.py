@@ -133,6 +133,7 @@ class Learner:
         self.actors_avg = (
             copy.deepcopy(self.actors).requires_grad_(False) if cfg.actor_avg > 0 else None
         )
+        self.avg_steps = 0  # average steps since the last restart (its warm-up)
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
@@ -166,10 +167,18 @@ class Learner:
         f = min(1.0, self.n_updates / cfg.lr_decay_updates)
         return cfg.lr_actor + f * (cfg.lr_actor_end - cfg.lr_actor)
 
+    def avg_decay(self) -> float:
+        """The decay of the next average step: ``actor_avg``, warmed up as TensorFlow's
+        ``ExponentialMovingAverage(num_updates=...)`` does, min(d, (1 + t) / (10 + t)) after t
+        steps since the last restart, so the average does not lag far behind a young actor."""
+        t = self.avg_steps
+        return min(self.cfg.actor_avg, (1.0 + t) / (10.0 + t))
+
     def reset_average(self) -> None:
         """Restart the actor average from the online weights (a curriculum advance)."""
         if self.actors_avg is not None:
             self.actors_avg.load_state_dict(self.actors.state_dict())
+            self.avg_steps = 0
 
     @property
     def policy(self) -> ActorGroup:
@@ -282,7 +291,8 @@ class Learner:
         with record_function("update/soft_update"):
             soft_update(self.actors_targ, self.actors, cfg.tau)
             if self.actors_avg is not None:
-                soft_update(self.actors_avg, self.actors, 1.0 - cfg.actor_avg)
+                soft_update(self.actors_avg, self.actors, 1.0 - self.avg_decay())
+                self.avg_steps += 1
         with torch.no_grad():
             return {
                 "actor_loss": float(actor_loss.detach()),
@@ -317,7 +327,11 @@ class Learner:
             "rng": self.rng.bit_generator.state,
             "n_updates": self.n_updates,
             "actor_stats": dict(self._actor_stats),
-            **({} if self.actors_avg is None else {"actors_avg": self.actors_avg.state_dict()}),
+            **(
+                {}
+                if self.actors_avg is None
+                else {"actors_avg": self.actors_avg.state_dict(), "avg_steps": self.avg_steps}
+            ),
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -329,6 +343,7 @@ class Learner:
         self.actor_opt.load_state_dict(d["actor_opt"])
         if self.actors_avg is not None:
             self.actors_avg.load_state_dict(d["actors_avg"])
+            self.avg_steps = int(d["avg_steps"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.rng.bit_generator.state = d["rng"]
         self.n_updates = int(d["n_updates"])

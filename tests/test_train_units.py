@@ -430,19 +430,21 @@ def test_renamed_fields_load_under_their_current_name():
 
 
 def test_actor_average_follows_the_online_actors_and_is_the_policy():
-    """--actor-avg d: after each actor step avg <- d * avg + (1 - d) * online; the average is
-    what evaluation and export read, it survives a state round trip, and a reset restarts it."""
-    d = 0.9
-    cfg = _cfg(actor_avg=d, lr_actor=1e-2)
+    """--actor-avg: after each actor step avg <- d_t * avg + (1 - d_t) * online with the
+    warmed-up decay d_t = min(actor_avg, (1 + t) / (10 + t)); the average is what evaluation and
+    export read, it survives a state round trip, and a reset restarts it."""
+    cfg = _cfg(actor_avg=0.3, lr_actor=1e-2)
     rp = _replay(cfg, np.random.default_rng(2))
     ln = Learner(cfg)
     off = Learner(_cfg())
     assert off.actors_avg is None and off.policy is off.actors
-    avg0 = [p.detach().clone() for p in ln.actors_avg.parameters()]
-    ln.update(rp.sample(8, 6, 3, ln.rng))
-    online = [p.detach().clone() for p in ln.actors.parameters()]
-    for a0, a1, o in zip(avg0, ln.actors_avg.parameters(), online, strict=True):
-        torch.testing.assert_close(a1, d * a0 + (1 - d) * o)
+    for d in [0.1, 2 / 11, 0.25, 0.3, 0.3, 0.3]:  # (1 + t) / (10 + t) up to 0.3
+        avg0 = [p.detach().clone() for p in ln.actors_avg.parameters()]
+        assert ln.avg_decay() == pytest.approx(d)
+        ln.update(rp.sample(8, 6, 3, ln.rng))
+        online = [p.detach().clone() for p in ln.actors.parameters()]
+        for a0, a1, o in zip(avg0, ln.actors_avg.parameters(), online, strict=True):
+            torch.testing.assert_close(a1, d * a0 + (1 - d) * o)
     assert any(not torch.equal(a, o) for a, o in zip(ln.actors_avg.parameters(), online))
     assert ln.policy is ln.actors_avg and ln.actors_cpu() is ln.actors_avg
     state = ln.actor_state_cpu()
@@ -452,7 +454,9 @@ def test_actor_average_follows_the_online_actors_and_is_the_policy():
     other.load_state_dict(ln.state_dict())
     for a, b in zip(other.actors_avg.parameters(), ln.actors_avg.parameters(), strict=True):
         assert torch.equal(a, b)
+    assert other.avg_steps == ln.avg_steps == 6
     ln.reset_average()
+    assert ln.avg_steps == 0
     for a, o in zip(ln.actors_avg.parameters(), ln.actors.parameters(), strict=True):
         assert torch.equal(a, o)
 
