@@ -229,17 +229,32 @@ def connect(
 
 
 def drain(conn: mavutil.mavfile, limit: int = 10000) -> Iterator[mavlink.MAVLink_message]:
-    """Yield every message already received on ``conn`` without blocking (BAD_DATA skipped)."""
+    """Yield every message already received on ``conn`` without blocking (BAD_DATA skipped).
+
+    Reads with the link's own ``recv`` (which keeps a UDP server's client address) and parses
+    each read with pymavlink's ``parse_buffer`` (CRC, signing, decoding), but skips
+    ``mavutil``'s ``recv_msg`` bookkeeping (``post_message``: per-system message copies, loss
+    counts, parameter and mode tracking), which nothing here reads and which costs about as
+    much as decoding (docs/DEPLOY.md, "bench deploy").
+    """
+    mav = conn.mav
     for _ in range(limit):
         try:
-            msg = conn.recv_msg()
-        except (OSError, mavlink.MAVError):
+            data = conn.recv()
+        except OSError:
             continue
-        if msg is None:
+        if data and conn.first_byte:
+            conn.auto_mavlink_version(data)
+        try:
+            # an empty read still parses what an earlier read left in the buffer
+            msgs = mav.parse_buffer(data or b"")
+        except mavlink.MAVError:
+            msgs = None
+        for msg in msgs or ():
+            if msg.get_type() != "BAD_DATA":
+                yield msg
+        if not data and not msgs:
             return
-        if msg.get_type() == "BAD_DATA":
-            continue
-        yield msg
 
 
 def wait_readable(conns: list, timeout_s: float) -> None:
