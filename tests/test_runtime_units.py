@@ -289,3 +289,28 @@ def test_runtime_observes_the_measured_attitude_and_holds_on_a_large_yaw_error(m
 
     summary = json.loads((tmp_path / "u.json").read_text())
     assert summary["counts"]["hold_reasons"] == {"yaw_error": 1}
+
+
+def test_drain_yields_every_message_of_each_read_in_order_and_skips_bad_data():
+    """``mio.drain`` on a real UDP link: several messages in one datagram, a message split over
+    two datagrams, and corrupt bytes between messages (BAD_DATA, skipped)."""
+    import socket
+    import time
+
+    rx = mio.connect("udpin:127.0.0.1:0", source_system=255, source_component=190)
+    port = rx.port.getsockname()[1]
+    tx = mio.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    msgs = [tx.attitude_encode(k, 0.1 * k, 0, 0, 0, 0, 0).pack(tx) for k in range(5)]
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        out.sendto(msgs[0] + msgs[1] + b"\x00\x11garbage" + msgs[2], ("127.0.0.1", port))
+        out.sendto(msgs[3][:7], ("127.0.0.1", port))
+        out.sendto(msgs[3][7:] + msgs[4], ("127.0.0.1", port))
+        mio.wait_readable([rx], 1.0)
+        time.sleep(0.05)  # all three datagrams queued
+        got = [m.time_boot_ms for m in mio.drain(rx) if m.get_type() == "ATTITUDE"]
+        assert got == [0, 1, 2, 3, 4]
+        assert list(mio.drain(rx)) == []  # nothing left, no blocking
+    finally:
+        out.close()
+        rx.close()
