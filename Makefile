@@ -27,6 +27,9 @@ lint: install
 	$(BIN)/ruff format --check .
 
 # Test tiers (tests/conftest.py): unit, integration (subprocesses, UDP, wall clock), slow.
+# The pinned simulator digests depend on numpy's SIMD math kernels: every machine runs the
+# tests on the AVX2 (X86_V3) kernels, whatever wider ones its CPU has.
+export NPY_DISABLE_CPU_FEATURES := X86_V4 AVX512_ICL AVX512_SPR
 test: install lint
 	$(BIN)/python -m pytest -n 2 -m "(unit or integration) and not slow" tests
 

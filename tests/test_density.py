@@ -42,12 +42,13 @@ def test_crossing_is_where_the_monotone_curve_falls_to_the_target():
 
 
 # sha256 (first 16 hex) of each world's obstacles, starts and goals, measured on the generator
-# before the paper axis existed (same seeds, same arguments, density as a volume fraction)
+# before the paper axis existed (same seeds, same arguments, density as a volume fraction); the
+# rings digest on numpy's AVX2 kernels (Makefile: NPY_DISABLE_CPU_FEATURES)
 OLD_WORLDS = [
     ("pillars", 0.2, 5, 1000000, 92, "d921b25a893ac2bc"),
     ("cylinders", 0.1, 3, 1000001, 39, "f8d7b8757572b373"),
     ("forest", 0.3, 5, 1000002, 858, "267942a515c380dc"),
-    ("rings", 0.2, 4, 7, 551, "e9a90507098ddde2"),
+    ("rings", 0.2, 4, 7, 551, "b09c48afbf734854"),
 ]
 
 

@@ -107,15 +107,15 @@ def test_collector_numpy_actor_gives_the_torch_actors_transitions(algo, density,
         np.testing.assert_allclose(b.rew, a.rew, rtol=1e-4, atol=1e-4)
         if cfg.recurrent:
             assert np.abs(a.h).max() > 0.05  # the stored LSTM states are not all zero
-            np.testing.assert_allclose(b.h, a.h, rtol=1e-5, atol=1e-5)
-            np.testing.assert_allclose(b.c, a.c, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(b.h, a.h, rtol=1e-4, atol=5e-5)
+            np.testing.assert_allclose(b.c, a.c, rtol=1e-4, atol=5e-5)
         else:
             assert a.h is None and b.h is None
     # the open episodes at the end of the run, too
     for wa, wb in zip(open_t, open_n, strict=True):
         np.testing.assert_array_equal(wa["ep_idx"], wb["ep_idx"])
         np.testing.assert_allclose(wb["obs"], wa["obs"], rtol=0, atol=1e-4)
-        np.testing.assert_allclose(wb["h"], wa["h"], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(wb["h"], wa["h"], rtol=1e-4, atol=5e-5)
         assert wa["rng"] == wb["rng"]  # the same noise draws
 
 

@@ -6,7 +6,9 @@ observation) independently of the world generator. The digests of the pillars, c
 and forest worlds were computed with the simulator as it stood before its per-step cost was
 reduced and before ring rays became analytic, the rings digest with the analytic ring rays
 before the per-step cost was reduced: any change to what such a world returns, a reordered
-floating-point operation included, changes them.
+floating-point operation included, changes them. numpy's SIMD math kernels differ in the last
+bit between CPUs: the digests are those of its AVX2 (X86_V3) kernels, which the Makefile
+selects on every machine (NPY_DISABLE_CPU_FEATURES).
 """
 
 import hashlib
@@ -61,20 +63,20 @@ PINNED = {
         "pillars-10-2-0.1",
         2,
         0.0,
-    ): "c82dbe5bbe720090062b163fe3a4e1b7830712cf92069da4748c7accf734ec42",
+    ): "05047c73cacb6891354c23fec3f8dd65de0d599ffa8336936a7a04bfbe915c27",
     (
         "pillars-10-6-0.3",
         6,
         0.0,
-    ): "8ff397d2b467abe5e1cc9af5b0d913e34fc65cb6243141764d06d96603dd9a5c",
+    ): "bd5527171c1400b76430a3e42db755a55e512ec873364dcdc248b2e9b01a6e63",
     (
         "cylinders-5-3-0.05",
         3,
         0.0,
-    ): "9a2bc95fd92107ce5563855906745981726f5fe3203ec9cd89d6ae7a41bba71f",
+    ): "d4c7f406033e255cf940064d8262b632a362ce08234c11a481fb22e96c5d2a5a",
     ("forest-10-4-0.1", 4, 0.1): "ec92a257a3ff46876eb05e64fb70530d47ea80521f2179942416f3d12d59580b",
     # rings: pinned once ring rays were analytic (the mesh gave other readings)
-    ("rings-5-5-0.1", 5, 0.0): "b5607788c0436f73edc78accf8216c76b09686dfdeac53ff48c722f5538ce846",
+    ("rings-5-5-0.1", 5, 0.0): "548e04d6cadb5bc4670eaa001c218af73993a74eeadd01993c311c1722233ffe",
 }
 
 
@@ -153,7 +155,7 @@ PINNED_GENERATED = {
         11,
         "none",
         0.0,
-    ): "8b2820a2cab66b467218d7dd674d5391824a95aaea1d7cb45d5ffcc94e09f43d",
+    ): "324dde89d3d37fb2db48853d79d527c1295d7cf5e866666fd3d7bb640c4d9e85",
     (
         "cylinders",
         10,
@@ -167,39 +169,39 @@ PINNED_GENERATED = {
         13,
         "none",
         0.0,
-    ): "a4fd8afd3d4b7e3e344b9721686ca60439ff12a1fbf23528f36dc597ac138cf5",
+    ): "536d425e58f587f5e3837f5d32562c0a16eb68be44f3733744bff6f0ecccf479",
     (
         "rings",
         10,
         14,
         "none",
         0.0,
-    ): "40ea87afd1dc89c82ba920f71fe2a03b984a623bc0fbf58e601ca7831b555ce1",
+    ): "6ecf213a305bfb0760c4ba174596f21d2f53ad5d6aa4077201848072b0cd1772",
     (
         "rings",
         5,
         15,
         "none",
         3.0,
-    ): "0c6842a835bd3c1eddbd0170f5bc402a8adeea8b82be670be694c45ca9d3a45c",
+    ): "031add28c93c81580c5fcf2e7da0ea98b94c1ab7a4a126c1e0dfd7eaffdec220",
     (
         "pillars",
         5,
         16,
         "random",
         0.0,
-    ): "7fce0d0ecf21361f78d76f309fd9dab25f7a6293734eaf093cea4b75c5389d57",
+    ): "905c9201fef5044abbe6ce04a750dabb56e5c5c31c5f5255ca7ef650d09c7b9f",
     (
         "rings",
         5,
         17,
         "px4",
         0.0,
-    ): "82940dfe2506567722a04a822e5f6be53f1e9e3b4616f59de06198e0f8d55430",
+    ): "b2171005709586cc220bb21a9204dd27116ac38fd9ff1dafc9ffc0fc8ea1f2f5",
 }
 PINNED_ENV = {
-    ("pillars", 5, 21): "0e908b3fd303233bb4e55079c2dd6d00fb85e5edfe4b8e6050e6284c7c05f3c0",
-    ("rings", 5, 22): "921f8a25b3cef5355801db684e5e32b626b7de497e12ebb3cb99909f38478db6",
+    ("pillars", 5, 21): "8af580c601c63b86d94bca7f9dd8385a851a3dfd7552f294fc61bad2a8160b4d",
+    ("rings", 5, 22): "6a7f32aa5114aac58a064d441d2352636940f67c831a441600dc3a938366903d",
 }
 
 
