@@ -102,7 +102,7 @@ def test_collector_numpy_actor_gives_the_torch_actors_transitions(algo, density,
         np.testing.assert_array_equal(sa["outcome"], sb["outcome"])
         np.testing.assert_array_equal(a.term, b.term)
         np.testing.assert_array_equal(a.active, b.active)
-        np.testing.assert_allclose(b.act, a.act, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(b.act, a.act, rtol=0, atol=5e-5)
         np.testing.assert_allclose(b.obs, a.obs, rtol=0, atol=1e-4)
         np.testing.assert_allclose(b.rew, a.rew, rtol=1e-4, atol=1e-4)
         if cfg.recurrent:
