@@ -142,7 +142,7 @@ class TrainConfig:
     bc_weight_end: float = _f(0.0, "bc_weight after the linear decay")
     bc_decay_updates: int = _f(10_000, "learner updates of the linear bc_weight decay")
     lr_actor_end: float = _f(
-        0.0, "actor learning rate after the linear decay of --lr-decay-updates (0 = no decay)"
+        0.0, "actor learning rate at the end of --lr-decay-updates (> 0 when a decay is set)"
     )
     lr_decay_updates: int = _f(
         0, "learner updates of the linear actor learning-rate decay to --lr-actor-end"

@@ -65,6 +65,13 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * mask).sum() / mask.sum().clamp_min(1.0)
 
 
+def linear_schedule(start: float, end: float, step: float, span: float) -> float:
+    """``start`` moving linearly to ``end`` over ``span`` steps, then held (``end`` at once when
+    ``span`` <= 0): exploration sigma, the demonstration weight, the actor learning rate."""
+    f = min(1.0, step / span) if span > 0 else 1.0
+    return start + f * (end - start)
+
+
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for pt, ps in zip(target.parameters(), source.parameters(), strict=True):
@@ -156,16 +163,16 @@ class Learner:
         cfg = self.cfg
         if not cfg.guided:
             return 0.0
-        f = min(1.0, self.n_updates / cfg.bc_decay_updates) if cfg.bc_decay_updates else 1.0
-        return cfg.bc_weight + f * (cfg.bc_weight_end - cfg.bc_weight)
+        return linear_schedule(
+            cfg.bc_weight, cfg.bc_weight_end, self.n_updates, cfg.bc_decay_updates
+        )
 
     def lr_actor(self) -> float:
         """The actor learning rate at the current update (linear decay, or constant)."""
         cfg = self.cfg
         if cfg.lr_decay_updates <= 0:
             return cfg.lr_actor
-        f = min(1.0, self.n_updates / cfg.lr_decay_updates)
-        return cfg.lr_actor + f * (cfg.lr_actor_end - cfg.lr_actor)
+        return linear_schedule(cfg.lr_actor, cfg.lr_actor_end, self.n_updates, cfg.lr_decay_updates)
 
     def avg_decay(self) -> float:
         """The decay of the next average step: ``actor_avg``, warmed up as TensorFlow's
@@ -284,9 +291,10 @@ class Learner:
         with record_function("update/actor_step"):
             if cfg.grad_clip > 0:
                 nn.utils.clip_grad_norm_(self.actors.parameters(), cfg.grad_clip)
-            lr = self.lr_actor()
-            for group in self.actor_opt.param_groups:
-                group["lr"] = lr
+            if cfg.lr_decay_updates > 0:
+                lr = self.lr_actor()
+                for group in self.actor_opt.param_groups:
+                    group["lr"] = lr
             self.actor_opt.step()
         with record_function("update/soft_update"):
             soft_update(self.actors_targ, self.actors, cfg.tau)

@@ -33,7 +33,7 @@ from .checkpoint import FORMAT, actors_meta, atomic_torch_save
 from .collect import Collector
 from .config import TrainConfig
 from .curriculum import next_stage, parse_schedule
-from .learner import Learner
+from .learner import Learner, linear_schedule
 from .policy import TorchPolicy
 from .replay import EpisodeReplay
 
@@ -157,10 +157,7 @@ class Trainer:
     # ------------------------------------------------------------------ schedule
     def sigma(self) -> float:
         c = self.cfg
-        if c.noise_decay_steps <= 0:
-            return c.noise_end
-        f = min(1.0, self.env_steps / c.noise_decay_steps)
-        return c.noise_start + f * (c.noise_end - c.noise_start)
+        return linear_schedule(c.noise_start, c.noise_end, self.env_steps, c.noise_decay_steps)
 
     def _budget_left(self) -> bool:
         c = self.cfg
