@@ -12,6 +12,11 @@ learner sees it, not a re-derivation of it:
 Each trajectory gets its undiscounted return and its return discounted from the start with γ
 (what the critic is asked to value). ``python -m mardpg_sim.reward_audit`` prints the table for
 the paper's constants and for the training default (arrival and collision extras).
+
+The **break-even risk** is what the discounted objective makes of a shortcut: flying straight,
+with probability p of the crash at step k, is worth as much as the clean detour when
+p = (V_straight − V_detour) / (V_straight − V_crash_k), all discounted from the start. A policy
+that maximises the discounted return takes any shortcut riskier than the detour up to that p.
 """
 
 from __future__ import annotations
@@ -122,20 +127,37 @@ def detour_arrive(offset_m: float, reward: RewardConfig, gamma: float) -> Trajec
     )
 
 
+def break_even_risk(straight: Trajectory, detour: Trajectory, crash: Trajectory) -> float:
+    """Crash probability at which the risky straight flight and the clean detour are worth the
+    same discounted return (module docstring)."""
+    return (straight.ret_discounted - detour.ret_discounted) / (
+        straight.ret_discounted - crash.ret_discounted
+    )
+
+
 def audit(
     reward: RewardConfig, gamma: float, ks=(10, 30, 60, 90, 110), offsets=(0.0, 10.0, 20.0, 30.0)
 ) -> dict:
-    """Trajectories and the verdict: the best crash return against the worst arrival return."""
+    """Trajectories, the verdict (the best crash return against the worst arrival return) and
+    the break-even risk of each detour against a crash at each step k."""
     crashes = [crash_after(k, reward, gamma) for k in ks]
     detours = [detour_arrive(o, reward, gamma) for o in offsets]
     best_crash = max(t.ret for t in crashes)
     worst_arrival = min(t.ret for t in detours if t.outcome == "arrived")
+    straight = detours[0]
+    risk = {
+        (k, o): break_even_risk(straight, d, c)
+        for k, c in zip(ks, crashes, strict=True)
+        for o, d in zip(offsets, detours, strict=True)
+        if o > 0
+    }
     return {
         "crashes": crashes,
         "detours": detours,
         "best_crash_return": best_crash,
         "worst_arrival_return": worst_arrival,
         "crash_pays_less": best_crash < worst_arrival,
+        "break_even_risk": risk,
     }
 
 
@@ -144,11 +166,21 @@ def main(argv: list[str] | None = None) -> None:
         prog="python -m mardpg_sim.reward_audit", description=__doc__.split("\n")[0]
     )
     ap.add_argument("--gamma", type=float, default=0.9, help="discount of the discounted return")
+    ap.add_argument(
+        "--collision-penalty",
+        type=float,
+        default=-10.0,
+        help="collision extra of the training setup (train's --collision-penalty)",
+    )
     args = ap.parse_args(argv)
+    if not 0.0 < args.gamma <= 1.0:
+        ap.error(f"--gamma must lie in (0, 1], got {args.gamma}")
+    if not (math.isfinite(args.collision_penalty) and args.collision_penalty <= 0.0):
+        ap.error(f"--collision-penalty must be a finite value <= 0, got {args.collision_penalty}")
     setups = {
         "paper (no extras)": RewardConfig(),
-        "training default (arrival +10, collision -10)": RewardConfig(
-            arrival_bonus=10.0, collision_penalty=-10.0
+        f"training (arrival +10, collision {args.collision_penalty:g})": RewardConfig(
+            arrival_bonus=10.0, collision_penalty=args.collision_penalty
         ),
     }
     for name, rc in setups.items():
@@ -163,6 +195,19 @@ def main(argv: list[str] | None = None) -> None:
             f"best crash {res['best_crash_return']:.2f} < worst arrival "
             f"{res['worst_arrival_return']:.2f}: {verdict}"
         )
+        risk = res["break_even_risk"]
+        offsets = sorted({o for _, o in risk})
+        print(
+            "\nbreak-even crash probability of the straight flight against a clean detour "
+            "(> 100 %: a sure crash pays more than the detour)"
+        )
+        print("| crash at step | " + " | ".join(f"detour {o:g} m" for o in offsets) + " |")
+        print("|---|" + "---|" * len(offsets))
+        for k in sorted({k for k, _ in risk}):
+            cells = " | ".join(
+                f"{100 * risk[(k, o)]:.1f} %" if risk[(k, o)] <= 1.0 else "> 100 %" for o in offsets
+            )
+            print(f"| {k} | {cells} |")
 
 
 if __name__ == "__main__":
