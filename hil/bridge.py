@@ -500,6 +500,7 @@ class Bridge:
             obstacles=list(sim.world.obstacles),
             bounds_m=sim.world.bounds_m,
             volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
+            hit=sim.hit.copy(),
             extra={
                 "setup_s": float(t_start),
                 "wall_s": time.monotonic() - wall0,

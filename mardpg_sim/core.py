@@ -54,6 +54,10 @@ RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
 
 EVENT_NONE, EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED = 0, 1, 2, 3
 EVENT_NAMES = (None, "arrived", "collided", "trapped")
+HIT_NONE, HIT_OBSTACLE, HIT_UAV, HIT_BOUNDS = 0, 1, 2, 3
+HIT_NAMES = (None, "obstacle", "uav", "bounds")
+"""What a collided UAV hit (``MultiUAVSim.hit``): an obstacle (the floor and ceiling included),
+another UAV, or the world box's side (it left the world)."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +209,7 @@ class MultiUAVSim:
         self.climb = np.zeros(n)
         self.active = np.ones(n, dtype=bool)
         self.outcome = np.zeros(n, dtype=np.int8)
+        self.hit = np.zeros(n, dtype=np.int8)
         self.path_length_m = np.zeros(n)
         self.t = 0
         self.dist_goal = np.linalg.norm(self.goal - self.pos, axis=1)
@@ -442,7 +447,8 @@ class MultiUAVSim:
         dmin, nearest_uav = self._clearance()
         to_goal = self.goal - self.pos
         new_dist = np.sqrt(np.add.reduce(to_goal * to_goal, axis=1))
-        collided = (dmin < 0.0) | ~self.world.in_bounds(self.pos)
+        inside = self.world.in_bounds(self.pos)
+        collided = (dmin < 0.0) | ~inside
         arrived = new_dist <= cfg.arrival_radius_m
         if not everyone:
             collided &= was
@@ -468,6 +474,10 @@ class MultiUAVSim:
 
         finished = event != EVENT_NONE
         self.outcome[finished] = event[finished]
+        if collided.any():  # rare: classify what each collided UAV hit
+            uav = nearest_uav - 2.0 * self.spec.uav_radius_m < 0.0
+            kind = np.where(~inside, HIT_BOUNDS, np.where(uav, HIT_UAV, HIT_OBSTACLE))
+            self.hit[collided] = kind[collided]
         self.active = was & ~finished
         # finished bodies are parked by the next call's set_uav_positions; until then only
         # clearance() reads positions, and it ignores inactive UAVs.

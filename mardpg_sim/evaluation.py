@@ -165,6 +165,7 @@ def run_episode(sim, policy, seed: int, keep_trajectory: bool = False) -> Episod
         calc_ms=np.concatenate(calc) if calc else np.zeros(0),
         step_dt_s=float(sim.spec.step_dt_s),
         volume_fraction=None if sim.scene == "custom" else float(sim.world.density_measured),
+        hit=sim.hit.copy(),
     )
     if keep_trajectory:
         rec.trajectory_m = np.stack(traj).astype(np.float32)

@@ -9,6 +9,8 @@ key                 definition
 =================== =========================================================================
 success_rate        agents that arrived / all agents
 collision_rate      agents that hit an obstacle, the floor/ceiling or another UAV / all agents
+uav_collision_rate  agents whose collision was with another UAV / all agents (part of
+                    collision_rate; ``None`` when a record does not say what its UAVs hit)
 trapped_rate        agents that neither arrived nor collided by the time limit / all agents
 path_efficiency     Σ‖goal − start‖ / Σ flown path length, over *all* agents (paper VI.C e)
 mean_reward         mean over agents of the episode return (sum of that agent's step rewards)
@@ -40,6 +42,7 @@ import numpy as np
 # Same values as mardpg_sim.core.EVENT_* (checked by a test); repeated here so this module
 # stays importable without pybullet.
 ARRIVED, COLLIDED, TRAPPED = 1, 2, 3
+HIT_UAV = 2  # mardpg_sim.core.HIT_UAV: a collision with another UAV
 
 METRIC_KEYS = (
     "episodes",
@@ -54,6 +57,7 @@ METRIC_KEYS = (
     "volume_fraction",
     "success_ci95",
     "collision_ci95",
+    "uav_collision_rate",
 )
 CONDITION_KEYS = ("policy", "scene", "density", "uavs", "range_sigma")
 OPTIONAL_CONDITION_KEYS = ("density_scale",)
@@ -88,6 +92,9 @@ class EpisodeRecord:
     extra: dict = field(default_factory=dict)
     volume_fraction: float | None = None
     """Measured occupied volume fraction of the episode's world (``None``: not measured)."""
+    hit: np.ndarray | None = None
+    """(n,) int8 what each collided agent hit (``mardpg_sim.core.HIT_*``; 0 for the others),
+    ``None`` when the source does not say."""
 
     @property
     def n_uavs(self) -> int:
@@ -107,6 +114,7 @@ class EpisodeRecord:
             self.calc_ms,
             self.step_dt_s,
             volume_fraction=self.volume_fraction,
+            hit=self.hit,
         )
 
 
@@ -229,6 +237,11 @@ def compute_metrics(records: Iterable[EpisodeRecord]) -> dict:
         "volume_fraction": float(np.mean(vols)) if vols else None,
         "success_ci95": bootstrap_ci95(_episode_counts(records, ARRIVED), n_agents, strata),
         "collision_ci95": bootstrap_ci95(_episode_counts(records, COLLIDED), n_agents, strata),
+        "uav_collision_rate": (
+            None
+            if any(r.hit is None for r in records)
+            else float(sum(int((np.asarray(r.hit) == HIT_UAV).sum()) for r in records) / n)
+        ),
     }
 
 

@@ -63,7 +63,14 @@ SWEEPS = {
 
 # the metrics each sweep's Markdown table shows (the paper's columns), in order
 SWEEP_COLUMNS = {
-    "table1": ("success_rate", "success_ci95", "collision_rate", "collision_ci95", "trapped_rate"),
+    "table1": (
+        "success_rate",
+        "success_ci95",
+        "collision_rate",
+        "collision_ci95",
+        "uav_collision_rate",
+        "trapped_rate",
+    ),
     "table2": (
         "success_rate",
         "success_ci95",
@@ -94,6 +101,7 @@ ALL_COLUMNS = (
     "success_ci95",
     "collision_rate",
     "collision_ci95",
+    "uav_collision_rate",
     "trapped_rate",
     "path_efficiency",
     "mean_reward",
@@ -129,6 +137,7 @@ def _fmt(key: str, v) -> str:
 HEADERS = {
     "success_rate": "success",
     "collision_rate": "collision",
+    "uav_collision_rate": "of which UAV–UAV",
     "trapped_rate": "trapped",
     "path_efficiency": "path eff.",
     "mean_reward": "reward",

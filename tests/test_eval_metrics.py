@@ -10,6 +10,7 @@ import pytest
 from mardpg_sim.metrics import (
     ARRIVED,
     COLLIDED,
+    HIT_UAV,
     METRIC_KEYS,
     TRAPPED,
     EpisodeRecord,
@@ -102,6 +103,25 @@ def test_condition_result_shape_and_without_timing():
     assert "calc_time_ms" not in without_timing({"conditions": [r], "overall": r})["overall"]
 
 
+def test_uav_collision_rate_counts_the_collisions_with_another_uav():
+    kw = dict(
+        start=[[0, 0, 0]] * 4,
+        goal=[[10, 0, 0]] * 4,
+        path=[10.0] * 4,
+        steps=[20] * 4,
+        ret=[0.0] * 4,
+    )
+    a = _episode([ARRIVED, COLLIDED, COLLIDED, COLLIDED], **kw)
+    a.hit = np.array([0, 1, HIT_UAV, HIT_UAV], dtype=np.int8)  # one obstacle, two UAV-UAV
+    b = _episode([ARRIVED, ARRIVED, COLLIDED, TRAPPED], **kw)
+    b.hit = np.array([0, 0, 3, 0], dtype=np.int8)  # left the world
+    m = compute_metrics([a, b])
+    assert m["collision_rate"] == 4 / 8 and m["uav_collision_rate"] == 2 / 8
+    assert compute_metrics([a.light(), b.light()])["uav_collision_rate"] == 2 / 8
+    b.hit = None  # a source that does not say what its UAVs hit
+    assert compute_metrics([a, b])["uav_collision_rate"] is None
+
+
 def test_event_codes_match_the_simulator():
     core = pytest.importorskip("mardpg_sim.core")
     assert (core.EVENT_ARRIVED, core.EVENT_COLLIDED, core.EVENT_TRAPPED) == (
@@ -109,6 +129,7 @@ def test_event_codes_match_the_simulator():
         COLLIDED,
         TRAPPED,
     )
+    assert core.HIT_UAV == HIT_UAV
 
 
 def _outcomes(n_arrived: int, n: int = 5):

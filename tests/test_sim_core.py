@@ -15,6 +15,10 @@ from mardpg_sim.core import (
     EVENT_ARRIVED,
     EVENT_COLLIDED,
     EVENT_TRAPPED,
+    HIT_BOUNDS,
+    HIT_NONE,
+    HIT_OBSTACLE,
+    HIT_UAV,
     MultiUAVSim,
     RewardConfig,
     SimConfig,
@@ -143,6 +147,7 @@ def test_events_arrive_collide_trap():
     assert events[2][0] == EVENT_TRAPPED and events[2][1] == 12
     assert sim.path_length_m[2] == pytest.approx(12 * 0.5)
     np.testing.assert_array_equal(sim.outcome, [EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED])
+    np.testing.assert_array_equal(sim.hit, [HIT_NONE, HIT_OBSTACLE, HIT_NONE])
 
 
 def test_uav_uav_collision_and_out_of_bounds():
@@ -152,10 +157,13 @@ def test_uav_uav_collision_and_out_of_bounds():
     sim.heading[:] = [0.0, math.pi]  # head-on, 1.4 m apart: after one step 0.4 m < 2R
     _, _, ev, _ = sim.step(np.zeros((2, 2)))
     assert (ev == EVENT_COLLIDED).all()
+    np.testing.assert_array_equal(sim.hit, [HIT_UAV, HIT_UAV])
     sim = _custom([], [[0.3, 20.0, 20.0]], [[60.0, 20.0, 20.0]])
     sim.heading[:] = math.pi
     _, _, ev, _ = sim.step(np.zeros((1, 2)))
-    assert ev[0] == EVENT_COLLIDED
+    assert ev[0] == EVENT_COLLIDED and sim.hit[0] == HIT_BOUNDS
+    sim.reset(0)
+    assert sim.hit[0] == HIT_NONE
 
 
 def test_noise_symmetric_and_clipped():
