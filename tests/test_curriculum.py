@@ -134,3 +134,40 @@ def test_ar1_noise_has_the_per_step_spread_and_is_correlated():
     x = xs[:, 0, 0, 0]
     assert abs(x[200:].std() - 0.3) < 0.03
     assert abs(np.corrcoef(x[200:-1], x[201:])[0, 1] - 0.9) < 0.03
+
+
+class _UntilAdvance(Trainer):
+    """The real trainer, stopped at its first curriculum advance."""
+
+    def _budget_left(self) -> bool:
+        return self.stage == 0 and super()._budget_left()
+
+
+@pytest.mark.slow
+def test_first_stage_of_a_curriculum_reaches_its_threshold_on_the_real_simulator(tmp_path):
+    """The recipe's first stage (1 UAV of the team, empty world) for a 2-UAV team passes its
+    0.8 held-out threshold within the budget (measured in docs/TRAINING.md, "Tests")."""
+    cfg = TrainConfig(
+        algo="mardpg",
+        scene="all",
+        uavs=2,
+        density=0.1,
+        curriculum="1:0.0,2:0.1",
+        curriculum_threshold=0.8,
+        max_steps=200,
+        n_envs=4,
+        n_workers=1,
+        learning_starts=1000,
+        eval_every=150,
+        eval_episodes=8,
+        checkpoint_every=10**6,
+        log_every=50,
+        updates_per_round=3,
+        wall_minutes=15,
+    )
+    torch.set_num_threads(1)
+    with _UntilAdvance(cfg, tmp_path / "run", progress=False, tensorboard=False) as tr:
+        tr.train()
+        assert tr.stage == 1, tr.last_eval
+        assert tr.last_eval["success_rate"] >= 0.8
+        print(f"stage 1 passed at {tr.learner.n_updates} updates, {tr.wall_s:.0f} s")
