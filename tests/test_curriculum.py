@@ -139,8 +139,17 @@ def test_ar1_noise_has_the_per_step_spread_and_is_correlated():
 class _UntilAdvance(Trainer):
     """The real trainer, stopped at its first curriculum advance."""
 
+    advanced_at = None
+
     def _budget_left(self) -> bool:
         return self.stage == 0 and super()._budget_left()
+
+    def evaluate(self) -> dict:
+        stage = self.stage
+        row = super().evaluate()
+        if self.stage != stage:
+            self.advanced_at = row
+        return row
 
 
 @pytest.mark.slow
@@ -169,5 +178,6 @@ def test_first_stage_of_a_curriculum_reaches_its_threshold_on_the_real_simulator
     with _UntilAdvance(cfg, tmp_path / "run", progress=False, tensorboard=False) as tr:
         tr.train()
         assert tr.stage == 1, tr.last_eval
-        assert tr.last_eval["success_rate"] >= 0.8
-        print(f"stage 1 passed at {tr.learner.n_updates} updates, {tr.wall_s:.0f} s")
+        assert tr.advanced_at["success_rate"] >= 0.8
+        row = tr.advanced_at
+        print(f"stage 1 passed at {row['updates']} updates, {row['wall_s']:.0f} s")
