@@ -55,7 +55,6 @@ RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
 EVENT_NONE, EVENT_ARRIVED, EVENT_COLLIDED, EVENT_TRAPPED = 0, 1, 2, 3
 EVENT_NAMES = (None, "arrived", "collided", "trapped")
 HIT_NONE, HIT_OBSTACLE, HIT_UAV, HIT_BOUNDS = 0, 1, 2, 3
-HIT_NAMES = (None, "obstacle", "uav", "bounds")
 """What a collided UAV hit (``MultiUAVSim.hit``): an obstacle (the floor and ceiling included),
 another UAV, or the world box's side (it left the world)."""
 
