@@ -334,8 +334,13 @@ class Bridge:
             self._set_now(now)
             self._flush(now)
             self._publish_clouds(now)  # point-cloud mode: the tick's clouds before its beacon
-            if k > 0:
-                for ep in self.endpoints:
+            for ep in self.endpoints:
+                if k == 0:
+                    # frame 0 again, whole: a runtime that bound its port while the handshake
+                    # was sending saw its beacon but not all of it (the 1 Hz HEARTBEAT above
+                    # all), and would wait a virtual second for the next one
+                    ep.veh.publish(now, force=True)
+                else:
                     ep.veh.publish(now + 1e-6)  # HEARTBEAT, SYS_STATUS when due (1 Hz)
                     ep.veh.send_state()  # one sensor frame per tick
             self._flush(now)

@@ -363,3 +363,51 @@ def test_relative_model_and_log_paths_from_another_folder(goal_seeker, tmp_path,
     (overall,) = rep["overall"].values()  # one policy
     assert overall["success_rate"] == 1.0
     assert list((tmp_path / "logs" / "flight_logs").glob("*.json"))
+
+
+def test_lockstep_runtime_that_missed_the_handshake_heartbeat_starts_on_tick_0(
+    goal_seeker, tmp_path, monkeypatch
+):
+    """A runtime that binds its port while the handshake sends sees the beacon but not the 1 Hz
+    HEARTBEAT before it (UDP to an unbound port is lost). Tick 0 resends the whole frame, so it
+    leaves WAIT_LINK at t = 0 like the others instead of a virtual second later."""
+    from hil.bridge import Bridge
+    from hil.mock_autopilot import MockVehicle
+
+    dropped: list[int] = []
+    handshaking = [False]
+    send, handshake = MockVehicle._send_heartbeat, Bridge._handshake
+
+    def lossy(self):
+        if self.sysid == 2 and handshaking[0]:
+            dropped.append(self.sysid)  # every handshake HEARTBEAT to UAV 1 is lost
+            return
+        send(self)
+
+    def handshake_of_a_late_runtime(self):
+        handshaking[0] = True
+        try:
+            handshake(self)
+        finally:
+            handshaking[0] = False
+
+    monkeypatch.setattr(MockVehicle, "_send_heartbeat", lossy)
+    monkeypatch.setattr(Bridge, "_handshake", handshake_of_a_late_runtime)
+    rep = run_hil(
+        HilConfig(
+            model=goal_seeker,
+            uavs=2,
+            density=0.0,
+            episodes=1,
+            base_port=_port(120),
+            log_dir=str(tmp_path),
+        )
+    )
+    assert dropped and set(dropped) == {2}
+    ep = rep["hil"]["episodes"][0]
+    starts = []
+    for rt in ep["runtimes"]:
+        tr = json.loads(Path(rt["log"]).read_text())["transitions"]
+        starts.append([(t["from"], t["to"], t["t_s"]) for t in tr[:1]])
+        assert rt["final_state"] == "ARRIVED"
+    assert starts == [[("WAIT_LINK", "PREFLIGHT", 0.0)]] * 2
