@@ -146,6 +146,15 @@ def configure(p: argparse.ArgumentParser) -> None:
         help="pointcloud: the points' frame: body FLU (base_link), or a forward-facing "
         "camera's optical frame (z forward, x right, y down)",
     )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run the control loop under SCHED_FIFO at priority N (1-99; needs root or "
+        "CAP_SYS_NICE, as `chrt -f N` does), so that other processes on the companion "
+        "computer cannot delay a control period (0 = the default scheduler)",
+    )
     p.add_argument("--log-level", default="INFO", help="logging level (DEBUG, INFO, WARNING)")
 
 
@@ -157,6 +166,38 @@ def parse_goal(text: str) -> tuple[float, float, float]:
     if len(vals) != 3 or not all(v == v and abs(v) != float("inf") for v in vals):
         raise ValueError(f"--goal must be three finite numbers N,E,D in m, got {text!r}")
     return vals  # type: ignore[return-value]
+
+
+def check_rt_priority(prio: int) -> None:
+    """A one-line error for a ``--rt-priority`` outside SCHED_FIFO's range (0 = off)."""
+    import os
+
+    if prio == 0:
+        return
+    if not hasattr(os, "SCHED_FIFO"):
+        raise ValueError("--rt-priority needs SCHED_FIFO, which this OS does not offer")
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= prio <= hi:
+        raise ValueError(
+            f"--rt-priority must be 0 (off) or a SCHED_FIFO priority {lo}..{hi}, got {prio}"
+        )
+
+
+def apply_rt_priority(prio: int) -> None:
+    """Put this process under SCHED_FIFO at ``prio`` (0: leave it); a one-line error when the
+    system does not permit it."""
+    import os
+
+    check_rt_priority(prio)
+    if prio == 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except PermissionError:
+        raise ValueError(
+            f"--rt-priority {prio}: SCHED_FIFO is not permitted here (needs root or "
+            "CAP_SYS_NICE, and an RLIMIT_RTPRIO of at least that priority: `ulimit -r`)"
+        ) from None
 
 
 def setup_from_args(args: argparse.Namespace):
@@ -176,6 +217,7 @@ def setup_from_args(args: argparse.Namespace):
         raise ValueError(f"--rate must be in [0.5, 200] Hz, got {args.rate}")
     if not 1 <= args.sysid <= 254:
         raise ValueError(f"--sysid must be in 1..254, got {args.sysid}")
+    check_rt_priority(getattr(args, "rt_priority", 0))
     if args.uav_index < 0:
         raise ValueError(f"--uav-index must be >= 0, got {args.uav_index}")
     if args.start_alt is not None and args.start_alt <= 0:

@@ -679,3 +679,63 @@ def test_geofence_stops_any_policy(models, tmp_path):
     assert mode == "HOLD" and veh.armed and 3.0 < n_max < 10.0, (mode, n_max)
     assert _hold_commands(mock, 0.0)
     assert "-> STANDBY: geofence: the vehicle would stop outside the fence" in fly.output
+
+
+# --------------------------------------------------------------------------- real-time priority
+def _fifo_permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def test_rt_priority_flies_under_sched_fifo(models, tmp_path):
+    """`--rt-priority 10`: the runtime process flies under SCHED_FIFO 10; where the system does
+    not permit it, it refuses in one line before it connects."""
+    port = free_udp_port()
+    with MockThread(f"udpout:127.0.0.1:{port}") as mock:
+        fly = Fly(tmp_path, port, models["greedy"], "40,0,-3", "--rt-priority", "10")
+        try:
+            if not _fifo_permitted():
+                assert fly.proc.wait(timeout=20) == 2
+                (line,) = fly.output.strip().splitlines()
+                assert "--rt-priority 10: SCHED_FIFO is not permitted" in line
+                return
+            assert wait_until(lambda: flying(mock), 25.0), fly.output
+            assert os.sched_getscheduler(fly.proc.pid) == os.SCHED_FIFO
+            assert os.sched_getparam(fly.proc.pid).sched_priority == 10
+        finally:
+            fly.stop()
+    assert "POLICY" in [tr["to"] for tr in fly.summary()["transitions"]]
+
+
+def test_rt_priority_bad_values_are_one_line_errors(tmp_path, capsys, monkeypatch):
+    from deploy.flyargs import apply_rt_priority
+    from mardpg_nav.cli import main
+
+    rc = main(
+        [
+            "fly",
+            "--connect",
+            "udpin:127.0.0.1:1",
+            "--model",
+            str(tmp_path / "a.onnx"),
+            "--goal",
+            "1,0,-3",
+            "--rt-priority",
+            "100",
+        ]
+    )
+    assert rc == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--rt-priority must be 0 (off) or a SCHED_FIFO priority 1..99, got 100" in line
+
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    with pytest.raises(ValueError, match=r"--rt-priority 5: SCHED_FIFO is not permitted here"):
+        apply_rt_priority(5)
+    apply_rt_priority(0)  # off: the scheduler is left alone

@@ -24,6 +24,14 @@ def configure(p: argparse.ArgumentParser) -> None:
         default=None,
         help="ONNX actor; default: export an untrained MARDPG actor (needs torch)",
     )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="each runtime's `mardpg fly --rt-priority N` (SCHED_FIFO; the mocks stay on the "
+        "default scheduler, as an autopilot on its own board would not compete); 0 = off",
+    )
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
 
 
@@ -46,6 +54,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.n < 1 or args.rate <= 0 or args.seconds <= 0:
         raise ValueError("--n, --rate and --seconds must be positive")
+    if args.rt_priority:
+        from deploy.flyargs import apply_rt_priority
+
+        # the runtimes' one-line error before any starts: try it here, then step back down
+        apply_rt_priority(args.rt_priority)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     tmp = Path(tempfile.mkdtemp(prefix="mardpg_bench_deploy_"))
     if args.model is None:
         from mardpg_train.export import export_actor
@@ -105,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
                         str(args.seconds + 25),
                         "--log-level",
                         "WARNING",
+                        "--rt-priority",
+                        str(args.rt_priority),
                     ],
                     stdout=subprocess.DEVNULL,
                     stderr=subprocess.DEVNULL,
@@ -161,6 +177,7 @@ def run(args: argparse.Namespace) -> int:
         "max_setpoint_gap_ms": round(max(gaps) * 1000, 1) if gaps else None,
         "period_ms": period_ms,
         "cpu_count": os.cpu_count(),
+        "rt_priority": args.rt_priority,
         "logs": str(tmp),
         # what one runtime needs from its autopilot on a serial link (8N1: baud / 10 bytes/s)
         "serial_need_B_s": round(mio.serial_budget(DEFAULT_SPEC.n_rays, args.rate)),
@@ -171,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{args.n} runtimes + {args.n} mock autopilots at {args.rate:.0f} Hz on loopback, "
         f"{flying} flying, {a.size} decisions"
+        + (f", runtimes SCHED_FIFO {args.rt_priority}" if args.rt_priority else "")
     )
     print(
         f"  sensor frame in -> setpoint out: p50 {res['latency_us']['p50'] / 1000:.3f} ms, "
