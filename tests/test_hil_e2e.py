@@ -58,6 +58,21 @@ def lstm_actor(tmp_path_factory) -> str:
     return str(out)
 
 
+def _free_space_pair(model: str, tmp_path, port_offset: int, **kw) -> dict:
+    """`run_hil` of one episode with 2 UAVs in an empty world (both arrive when nothing fails)."""
+    return run_hil(
+        HilConfig(
+            model=model,
+            uavs=2,
+            density=0.0,
+            episodes=1,
+            base_port=_port(port_offset),
+            log_dir=str(tmp_path),
+            **kw,
+        )
+    )
+
+
 def _procs_on_port(port: int) -> list[int]:
     """PIDs (not zombies) whose command line holds our runtime's udpin port."""
     pids = []
@@ -156,17 +171,7 @@ def test_lockstep_parity_with_eval(model, request, tmp_path):
     ids=["drop30", "delay100", "sensor_dropout5"],
 )
 def test_fault_modes_run_and_arrive(goal_seeker, tmp_path, faults, offset):
-    rep = run_hil(
-        HilConfig(
-            model=goal_seeker,
-            uavs=2,
-            density=0.0,
-            episodes=1,
-            base_port=_port(offset),
-            faults=faults,
-            log_dir=str(tmp_path),
-        )
-    )
+    rep = _free_space_pair(goal_seeker, tmp_path, offset, faults=faults)
     ep = rep["hil"]["episodes"][0]
     fc = [link["faults"] for link in ep["links"]]
     for f in fc:
@@ -197,19 +202,14 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
     which saw the link fail, re-streams setpoints and asks for OFFBOARD again (REENGAGE) instead
     of standing by."""
     timeout_s = 0.5
-    rep = run_hil(
-        HilConfig(
-            model=goal_seeker,
-            uavs=2,
-            density=0.0,
-            episodes=1,
-            base_port=_port(offset),
-            autopilot=autopilot,
-            offboard_timeout_s=timeout_s,
-            reengage=True,
-            faults=FaultConfig(outage_s=2.0, outage_at_s=3.0),
-            log_dir=str(tmp_path),
-        )
+    rep = _free_space_pair(
+        goal_seeker,
+        tmp_path,
+        offset,
+        autopilot=autopilot,
+        offboard_timeout_s=timeout_s,
+        reengage=True,
+        faults=FaultConfig(outage_s=2.0, outage_at_s=3.0),
     )
     rec = rep["_records"][0]
     t = rec.extra["vehicle_t_s"] - rec.extra["episode_t0_s"]
@@ -241,17 +241,7 @@ def test_outage_vehicles_hold_then_finish(goal_seeker, tmp_path, autopilot, offs
 def test_realtime_mardpg_fly_team(goal_seeker, tmp_path):
     """Real rates, unmodified `mardpg fly` runtimes: the team arrives on real-time links. (Missed
     control periods depend on the machine's load: `mardpg bench deploy` prints them.)"""
-    rep = run_hil(
-        HilConfig(
-            model=goal_seeker,
-            uavs=2,
-            density=0.0,
-            episodes=1,
-            base_port=_port(70),
-            realtime=True,
-            log_dir=str(tmp_path),
-        )
-    )
+    rep = _free_space_pair(goal_seeker, tmp_path, 70, realtime=True)
     (overall,) = rep["overall"].values()  # one policy
     assert overall["success_rate"] == 1.0
     ep = rep["hil"]["episodes"][0]
@@ -393,16 +383,7 @@ def test_lockstep_runtime_that_missed_the_handshake_heartbeat_starts_on_tick_0(
 
     monkeypatch.setattr(MockVehicle, "_send_heartbeat", lossy)
     monkeypatch.setattr(Bridge, "_handshake", handshake_of_a_late_runtime)
-    rep = run_hil(
-        HilConfig(
-            model=goal_seeker,
-            uavs=2,
-            density=0.0,
-            episodes=1,
-            base_port=_port(120),
-            log_dir=str(tmp_path),
-        )
-    )
+    rep = _free_space_pair(goal_seeker, tmp_path, 120)
     assert dropped and set(dropped) == {2}
     ep = rep["hil"]["episodes"][0]
     starts = []
