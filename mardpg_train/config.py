@@ -155,6 +155,12 @@ class TrainConfig:
         "from the online weights at each curriculum advance. Evaluation, best.pt, checkpoints' "
         "actors and export use the average; collection flies the online actors (TRAINING.md)",
     )
+    twin_critic: bool = _f(
+        False,
+        "TD3's clipped double Q (not in the paper): a second critic, trained on the same target; "
+        "the target takes the smaller of the two target critics' values, the actors follow the "
+        "first critic (TRAINING.md)",
+    )
     policy_delay: int = _f(1, "critic updates per actor + target-actor update (TD3: 2)")
     target_noise: float = _f(
         0.0, "TD3 target policy smoothing: Gaussian sigma on the target action (0 = off)"

@@ -17,7 +17,8 @@ One update on a batch of windows:
 
 Stabilisers (``TrainConfig``, measured reasons in docs/TRAINING.md): ``n_step`` targets
 (:func:`n_step_target`), ``action_reg`` (penalty on the pre-tanh actor output against
-saturation), TD3's ``policy_delay`` and ``target_noise``, and the demonstration guidance
+saturation), TD3's ``policy_delay``, ``target_noise`` and ``twin_critic`` (clipped double Q),
+and the demonstration guidance
 the shipped models were trained with: ``bc_weight`` adds ``bc · |mu(h_t) - gap(o_t)|^2`` to
 the actor loss with a linearly decaying weight, where ``gap`` is the scripted ray-gap
 expert (:mod:`mardpg_sim.baselines.gap`), a function of the observation alone that labels
@@ -131,11 +132,31 @@ class Learner:
             cfg.enc_dim,
             cfg.critic_layout,
         )
+        # TD3's second critic, initialised after everything else so that the first critic and
+        # the actors start from the same weights with or without it
+        self.critic2 = (
+            Critic(
+                spec,
+                cfg.uavs,
+                cfg.centralized,
+                cfg.recurrent,
+                cfg.critic_hidden,
+                cfg.conv_channels,
+                cfg.enc_dim,
+                cfg.critic_layout,
+            )
+            if cfg.twin_critic
+            else None
+        )
         self.device = resolve_device(cfg.device)
         self.actors.to(self.device)
         self.critic.to(self.device)
         self.actors_targ = copy.deepcopy(self.actors).requires_grad_(False)
         self.critic_targ = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic2_targ = None
+        if self.critic2 is not None:
+            self.critic2.to(self.device)
+            self.critic2_targ = copy.deepcopy(self.critic2).requires_grad_(False)
         # the policy that is evaluated and exported when --actor-avg is on: an EMA of the actors
         self.actors_avg = (
             copy.deepcopy(self.actors).requires_grad_(False) if cfg.actor_avg > 0 else None
@@ -143,6 +164,11 @@ class Learner:
         self.avg_steps = 0  # average steps since the last restart (its warm-up)
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=cfg.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.critic2_opt = (
+            None
+            if self.critic2 is None
+            else torch.optim.Adam(self.critic2.parameters(), lr=cfg.lr_critic)
+        )
         self.rng = np.random.default_rng([seed, 2])  # replay sampling
         self.n_updates = 0
         self._actor_stats = {
@@ -213,17 +239,26 @@ class Learner:
         valid = batch.valid * batch.loss_mask.unsqueeze(-1)
         with record_function("update/target"):
             y = self._target(batch, state)
+        twins = [(self.critic, self.critic_opt)]
+        if self.critic2 is not None:
+            twins.append((self.critic2, self.critic2_opt))
         with record_function("update/critic_forward"):
             z = self.critic.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
             q = self.critic.q(z, batch.act)
-            critic_loss = _masked_mean((q - y) ** 2, valid)
+            losses = [_masked_mean((q - y) ** 2, valid)]
+            if self.critic2 is not None:
+                z2 = self.critic2.trunk(batch.obs[:, :w], batch.prev_act[:, :w])
+                losses.append(_masked_mean((self.critic2.q(z2, batch.act) - y) ** 2, valid))
         with record_function("update/critic_backward"):
-            self.critic_opt.zero_grad(set_to_none=True)
-            critic_loss.backward()
+            for _, opt in twins:
+                opt.zero_grad(set_to_none=True)
+            sum(losses).backward()  # the critics share no parameter: each gets its own gradient
         with record_function("update/critic_step"):
-            if cfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.grad_clip)
-            self.critic_opt.step()
+            for critic, opt in twins:
+                if cfg.grad_clip > 0:
+                    nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
+                opt.step()
+        critic_loss = losses[0]
 
         # TD3-style delayed policy (and target) updates; the first update always trains it
         stats = self._actor_stats  # repeated on updates that skip the actor (policy_delay)
@@ -232,15 +267,20 @@ class Learner:
 
         with record_function("update/soft_update"):
             soft_update(self.critic_targ, self.critic, cfg.tau)
+            if self.critic2 is not None:
+                soft_update(self.critic2_targ, self.critic2, cfg.tau)
         self.n_updates += 1
         with torch.no_grad():
             q_mean = _masked_mean(q, valid)
-        return {
+        out = {
             "critic_loss": float(critic_loss.detach()),
             **stats,
             "q_mean": float(q_mean),
             "target_mean": float(_masked_mean(y, valid)),
         }
+        if self.critic2 is not None:
+            out["critic2_loss"] = float(losses[1].detach())
+        return out
 
     def _target(self, batch: Batch, state) -> torch.Tensor:
         """The n-step target y of (13) from the target actors and the target critic."""
@@ -262,9 +302,16 @@ class Learner:
             # target bootstraps from mu'(h_{t+1}), not from a zero action)
             flying = (batch.next_active + batch.valid * (1.0 - batch.term)).clamp(max=1.0)
             a_next = a_next * flying.unsqueeze(-1)
-            z_targ = self.critic_targ.trunk(batch.obs, batch.prev_act)  # (B, W+1, G, H)
-            q_next = self.critic_targ.q(z_targ[:, 1:], a_next)  # (B, W, n)
+            q_next = self._target_q(self.critic_targ, batch, a_next)  # (B, W, n)
+            if self.critic2_targ is not None:  # TD3's clipped double Q
+                q_next = torch.minimum(q_next, self._target_q(self.critic2_targ, batch, a_next))
             return n_step_target(batch, q_next, cfg.gamma, cfg.n_step)
+
+    @staticmethod
+    def _target_q(critic: Critic, batch: Batch, a_next: torch.Tensor) -> torch.Tensor:
+        """Q'(h_{t+1}, mu'(h_{t+1})) of one target critic over the window (B, W, n)."""
+        z_targ = critic.trunk(batch.obs, batch.prev_act)  # (B, W+1, G, H)
+        return critic.q(z_targ[:, 1:], a_next)
 
     def _actor_update(self, batch: Batch, state, z, valid, w: int) -> dict[str, float]:
         """The actors on (11): -Q_i with agent i's action from its policy and the others'
@@ -340,6 +387,15 @@ class Learner:
                 if self.actors_avg is None
                 else {"actors_avg": self.actors_avg.state_dict(), "avg_steps": self.avg_steps}
             ),
+            **(
+                {}
+                if self.critic2 is None
+                else {
+                    "critic2": self.critic2.state_dict(),
+                    "critic2_targ": self.critic2_targ.state_dict(),
+                    "critic2_opt": self.critic2_opt.state_dict(),
+                }
+            ),
         }
 
     def load_state_dict(self, d: dict[str, Any]) -> None:
@@ -353,6 +409,10 @@ class Learner:
             self.actors_avg.load_state_dict(d["actors_avg"])
             self.avg_steps = int(d["avg_steps"])
         self.critic_opt.load_state_dict(d["critic_opt"])
+        if self.critic2 is not None:
+            self.critic2.load_state_dict(d["critic2"])
+            self.critic2_targ.load_state_dict(d["critic2_targ"])
+            self.critic2_opt.load_state_dict(d["critic2_opt"])
         self.rng.bit_generator.state = d["rng"]
         self.n_updates = int(d["n_updates"])
         saved = d.get("actor_stats", {})  # a checkpoint may log stats of retired options

@@ -52,10 +52,11 @@ def test_same_seed_same_updates_with_and_without_workers(tmp_path):
     assert h3 != h1
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-    full = _tiny(total_steps=320)
+@pytest.mark.parametrize("twin", [False, True], ids=["one_critic", "twin_critic"])
+def test_resume_equals_uninterrupted(tmp_path, twin):
+    full = _tiny(total_steps=320, twin_critic=twin)
     _, h_full, p_full = _train(full, tmp_path / "full")
-    half = _tiny(total_steps=160)
+    half = _tiny(total_steps=160, twin_critic=twin)
     _, h_a, _ = _train(half, tmp_path / "part")
     _, h_b, p_res = _train(full, tmp_path / "part", resume=True)
     assert h_a + h_b == h_full

@@ -475,3 +475,44 @@ def test_actor_learning_rate_decays_linearly_and_holds():
         _cfg(lr_decay_updates=4).validate()
     with pytest.raises(ValueError, match=r"actor_avg is an averaging decay in \[0, 1\)"):
         _cfg(actor_avg=1.0).validate()
+
+
+def test_twin_critic_target_takes_the_smaller_target_critic_and_round_trips():
+    """--twin-critic (TD3's clipped double Q): the target uses min(Q'_1, Q'_2); with the second
+    target critic a copy of the first it equals the single-critic target exactly, lowered it
+    lowers the target, raised it leaves it alone. Off, the learner is the single-critic one
+    (same initial weights); on, a checkpoint restores the second critic and the next update."""
+    import copy
+
+    cfg = _cfg(twin_critic=True)
+    rng = np.random.default_rng(5)
+    rp = _replay(cfg, rng)
+    ln = Learner(cfg)
+    single = Learner(_cfg())
+    for a, b in zip(single.state_dict()["critic"].values(), ln.state_dict()["critic"].values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    batch = rp.sample(cfg.batch_size, cfg.window, cfg.burn_in, ln.rng)
+    state = (batch.h0, batch.c0)
+    own, twin2 = ln.critic2_targ, copy.deepcopy(ln.critic_targ)
+    ln.critic2_targ = twin2
+    y_same = ln._target(batch, state)
+    ln.critic2_targ = None
+    y_single = ln._target(batch, state)
+    torch.testing.assert_close(y_same, y_single, rtol=0, atol=0)
+    ln.critic2_targ = twin2
+    with torch.no_grad():
+        twin2.head[-1].bias += 5.0  # the second target critic reads 5 higher everywhere
+    torch.testing.assert_close(ln._target(batch, state), y_single, rtol=0, atol=0)
+    with torch.no_grad():
+        twin2.head[-1].bias -= 10.0  # and now 5 lower
+    y_low = ln._target(batch, state)
+    assert (y_low <= y_single).all() and (y_low < y_single - 1.0).sum() > y_low.numel() // 4
+    ln.critic2_targ = own
+
+    out = ln.update(batch)
+    assert {"critic_loss", "critic2_loss"} <= set(out) and np.isfinite(out["critic2_loss"])
+    b = Learner(cfg, seed=99)
+    b.load_state_dict(ln.state_dict())
+    ra = ln.update(rp.sample(8, 6, 3, ln.rng))
+    rb = b.update(rp.sample(8, 6, 3, b.rng))
+    assert ra == rb
