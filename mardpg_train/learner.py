@@ -122,20 +122,9 @@ class Learner:
             cfg.conv_channels,
             cfg.enc_dim,
         )
-        self.critic = Critic(
-            spec,
-            cfg.uavs,
-            cfg.centralized,
-            cfg.recurrent,
-            cfg.critic_hidden,
-            cfg.conv_channels,
-            cfg.enc_dim,
-            cfg.critic_layout,
-        )
-        # TD3's second critic, initialised after everything else so that the first critic and
-        # the actors start from the same weights with or without it
-        self.critic2 = (
-            Critic(
+
+        def make_critic() -> Critic:
+            return Critic(
                 spec,
                 cfg.uavs,
                 cfg.centralized,
@@ -145,9 +134,11 @@ class Learner:
                 cfg.enc_dim,
                 cfg.critic_layout,
             )
-            if cfg.twin_critic
-            else None
-        )
+
+        self.critic = make_critic()
+        # TD3's second critic, initialised after everything else so that the first critic and
+        # the actors start from the same weights with or without it
+        self.critic2 = make_critic() if cfg.twin_critic else None
         self.device = resolve_device(cfg.device)
         self.actors.to(self.device)
         self.critic.to(self.device)
