@@ -200,6 +200,16 @@ def apply_rt_priority(prio: int) -> None:
         ) from None
 
 
+def probe_rt_priority(prio: int) -> None:
+    """The one-line error of :func:`apply_rt_priority` without keeping the priority: this process
+    tries SCHED_FIFO at ``prio`` and steps back to the default scheduler."""
+    import os
+
+    apply_rt_priority(prio)
+    if prio:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def setup_from_args(args: argparse.Namespace):
     """Validate ``mardpg fly`` arguments, set up logging and SIGTERM, return the FlyConfig.
 
@@ -258,6 +268,8 @@ def setup_from_args(args: argparse.Namespace):
     signal.signal(
         signal.SIGTERM, lambda *_: sys.exit(0)
     )  # run the finally: the flight log is written
+    # before the link opens, nothing in flight yet; `mardpg fly` and the lock-step runtime alike
+    apply_rt_priority(getattr(args, "rt_priority", 0))
     return FlyConfig(
         connect=args.connect,
         model=args.model,

@@ -683,11 +683,12 @@ def test_geofence_stops_any_policy(models, tmp_path):
 
 # --------------------------------------------------------------------------- real-time priority
 def _fifo_permitted() -> bool:
+    from deploy.flyargs import probe_rt_priority
+
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except PermissionError:
+        probe_rt_priority(1)
+    except ValueError:
         return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     return True
 
 

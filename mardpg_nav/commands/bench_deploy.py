@@ -55,11 +55,9 @@ def run(args: argparse.Namespace) -> int:
     if args.n < 1 or args.rate <= 0 or args.seconds <= 0:
         raise ValueError("--n, --rate and --seconds must be positive")
     if args.rt_priority:
-        from deploy.flyargs import apply_rt_priority
+        from deploy.flyargs import probe_rt_priority
 
-        # the runtimes' one-line error before any starts: try it here, then step back down
-        apply_rt_priority(args.rt_priority)
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        probe_rt_priority(args.rt_priority)  # the runtimes' one-line error before any starts
     tmp = Path(tempfile.mkdtemp(prefix="mardpg_bench_deploy_"))
     if args.model is None:
         from mardpg_train.export import export_actor

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from deploy.flyargs import apply_rt_priority, configure, parse_goal, setup_from_args
+from deploy.flyargs import configure, parse_goal, setup_from_args
 
 __all__ = ["configure", "parse_goal", "run", "setup_from_args"]
 
@@ -16,7 +16,6 @@ def run(args: argparse.Namespace) -> int:
     from deploy.states import State
 
     cfg = setup_from_args(args)
-    apply_rt_priority(args.rt_priority)  # before the link opens: nothing is in flight yet
     rt = Runtime(cfg)
     code = run_realtime(rt)
     if rt.state is State.FAILED:
