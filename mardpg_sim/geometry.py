@@ -1,8 +1,8 @@
 """Analytic signed distances for the obstacle primitives, vectorised over points and obstacles.
 
-Pure numpy. Used for clearance (reward d_min, collisions) and for measuring the
-occupied volume fraction (density) of generated worlds. Obstacles are the
-JSON-serialisable dicts of ``World.obstacles``:
+numpy, and one compiled kernel for the step's grid lookup (:mod:`mardpg_sim._sdf_kernel`).
+Used for clearance (reward d_min, collisions) and for measuring the occupied volume fraction
+(density) of generated worlds. Obstacles are the JSON-serialisable dicts of ``World.obstacles``:
 
 - box:      ``half_extents`` [hx, hy, hz]
 - cylinder: ``radius``, ``height`` (axis = local z, centred on ``position``)
@@ -17,6 +17,8 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+
+from ._sdf_kernel import SHAPE_CODES, grid_sdf_min
 
 SHAPES = ("box", "cylinder", "sphere", "torus")
 
@@ -159,11 +161,27 @@ class ObstacleSet:
                 np.minimum(best, self._exact(shape, g, d, k[None, :]).min(axis=1), out=best)
             return best
         lo, cell_hi, stride, groups = self._padded_cells(cutoff)
+        out = np.full(p.shape[0], float(cutoff))
+        if p.shape[0] == 0:
+            return out
+        p = np.ascontiguousarray(p)
+        lo0, lo1, lim0, lim1, ny2 = float(lo[0]), float(lo[1]), *map(float, cell_hi), stride[0]
+        for _exact, _cg, (code, c, rot, prm) in groups:
+            grid_sdf_min(p, lo0, lo1, lim0, lim1, float(ny2), GRID_CELL_M, code, c, rot, prm, out)
+        return out
+
+    def sdf_numpy(self, points: np.ndarray, cutoff: float) -> np.ndarray:
+        """:meth:`sdf` with a finite ``cutoff`` in vectorised numpy (the reference the compiled
+        kernel, :mod:`mardpg_sim._sdf_kernel`, is tested against: bit-identical)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if not self.groups:
+            return np.full(p.shape[0], cutoff)
+        lo, cell_hi, stride, groups = self._padded_cells(cutoff)
         # one ring of empty cells around the grid: a point outside clips onto one of them
         ij = np.minimum(np.maximum((p[:, :2] - lo) // GRID_CELL_M, -1.0), cell_hi)
         cell = (ij @ stride).astype(np.int64)
         best = None
-        for exact, cg in groups:
+        for exact, cg, _packed in groups:
             d = p[:, None, :] - cg["c"][cell]  # the per-cell tables are gathered already
             dk = exact(cg, d, cell).min(axis=1)
             best = np.minimum(dk, cutoff) if best is None else np.minimum(best, dk, out=best)
@@ -188,13 +206,10 @@ class ObstacleSet:
             ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
             pad[((ii + 1) * ny2 + jj + 1).ravel()] = (ii * ny + jj).ravel()
             pad = np.concatenate([pad[ny2 + 1 :], pad[: ny2 + 1]])  # index ij @ (ny2, 1)
-            groups = [
-                (
-                    functools.partial(self._exact, shape),
-                    {k: (a[pad] if isinstance(a, np.ndarray) else a) for k, a in cg.items()},
-                )
-                for shape, cg in self._cell_groups(cutoff).items()
-            ]
+            groups = []
+            for shape, cg in self._cell_groups(cutoff).items():
+                cg = {k: (a[pad] if isinstance(a, np.ndarray) else a) for k, a in cg.items()}
+                groups.append((functools.partial(self._exact, shape), cg, _packed(shape, cg)))
             limit = np.array([float(nx), float(ny)])
             self._grids[key] = (lo, limit, np.array([float(ny2), 1.0]), groups)
         return self._grids[key]
@@ -225,6 +240,27 @@ class ObstacleSet:
         if shape == "cylinder":
             return _cylinder(local, g["r"][k], g["hh"][k])
         return _torus(local, g["R0"][k], g["r"][k])
+
+
+def _packed(shape: str, cg: dict) -> tuple:
+    """A shape group's gathered arrays as the compiled kernel takes them: (code, centres,
+    rotations, sizes (cells, w, 3))."""
+    c = cg["c"]
+    prm = np.zeros(c.shape[:2] + (3,))
+    if shape == "box":
+        prm[...] = cg["half"]
+    elif shape == "cylinder":
+        prm[..., 0], prm[..., 1] = cg["r"], cg["hh"]
+    elif shape == "sphere":
+        prm[..., 0] = cg["r"]
+    else:
+        prm[..., 0], prm[..., 1] = cg["R0"], cg["r"]
+    return (
+        SHAPE_CODES[shape],
+        np.ascontiguousarray(c),
+        np.ascontiguousarray(cg["R"]),
+        np.ascontiguousarray(prm),
+    )
 
 
 def obstacle_sdf(obstacle: dict, points: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Exact ray–torus intersection, vectorised over all (ray, torus) pairs of a step. Pure numpy.
+"""Exact ray–torus intersection: a compiled per-ray kernel, and its vectorised numpy reference.
 
 Bullet has no torus primitive, and a triangle mesh with its vertices on the surface lies
 inside the true torus (and outside it in the saddle region near the hole), so rays would
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._torus_kernel import first_hit as _kernel_first_hit
 from .geometry import quat_xyzw_to_matrix
 
 NEWTON_TOL_M = 1e-5
@@ -41,8 +42,10 @@ class TorusSet:
     def __init__(self, tori: list[dict]):
         self.n = len(tori)
         self.c = np.array([o["position"] for o in tori], dtype=np.float64).reshape(-1, 3)
-        self.rot = quat_xyzw_to_matrix(
-            np.array([o["orientation"] for o in tori], dtype=np.float64).reshape(-1, 4)
+        self.rot = np.ascontiguousarray(
+            quat_xyzw_to_matrix(
+                np.array([o["orientation"] for o in tori], dtype=np.float64).reshape(-1, 4)
+            ).reshape(-1, 3, 3)
         )
         self.major = np.array([o["major_radius"] for o in tori], dtype=np.float64)
         self.minor = np.array([o["minor_radius"] for o in tori], dtype=np.float64)
@@ -55,7 +58,23 @@ class TorusSet:
         """(G, k) distance t ∈ [t0, t1] along each unit ray ``origins[g] + t·dirs[g, j]`` to the
         first torus surface (t0 where ``origins[g] + t0·dirs[g, j]`` is inside a torus), ``inf``
         where none. origins (G, 3): one per group of k rays (a UAV's rangefinders), dirs (G, k, 3).
+
+        Compiled (:mod:`mardpg_sim._torus_kernel`); :meth:`first_hit_numpy` is the vectorised
+        reference it is tested against.
         """
+        o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(o.shape[0], -1, 3)
+        if self.n == 0 or d.shape[0] == 0 or d.shape[1] == 0:
+            return np.full(d.shape[:2], np.inf)
+        return _kernel_first_hit(
+            o, d, self.c, self.rot, self.major, self.minor, self.bound,
+            float(t0), float(t1), NEWTON_TOL_M, 3 + NEWTON_MAX_ITER,
+        )  # fmt: skip
+
+    def first_hit_numpy(
+        self, origins: np.ndarray, dirs: np.ndarray, t0: float, t1: float
+    ) -> np.ndarray:
+        """:meth:`first_hit` in vectorised numpy over all (ray, torus) pairs (the reference)."""
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d = np.asarray(dirs, dtype=np.float64).reshape(o.shape[0], -1, 3)
         G, k = d.shape[:2]

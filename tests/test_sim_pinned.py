@@ -4,8 +4,9 @@ The worlds (tests/data/pinned_worlds.json) are generated worlds stored as custom
 lists, so these digests pin the simulator's step (kinematics, clearance, rays, reward,
 observation) independently of the world generator. The digests of the pillars, cylinders
 and forest worlds were computed with the simulator as it stood before its per-step cost was
-reduced and before ring rays became analytic, the rings digest with the analytic ring rays
-before the per-step cost was reduced: any change to what such a world returns, a reordered
+reduced and before ring rays became analytic; the rings digests are those of the compiled
+ring-ray kernel, and the numpy reference of ring rays still gives the digests pinned before the
+per-step cost was reduced (REFERENCE_RINGS): any change to what such a world returns, a reordered
 floating-point operation included, changes them. numpy's SIMD math kernels differ in the last
 bit between CPUs: the digests are those of its AVX2 (X86_V3) kernels, which the Makefile
 selects on every machine (NPY_DISABLE_CPU_FEATURES).
@@ -75,8 +76,8 @@ PINNED = {
         0.0,
     ): "d4c7f406033e255cf940064d8262b632a362ce08234c11a481fb22e96c5d2a5a",
     ("forest-10-4-0.1", 4, 0.1): "ec92a257a3ff46876eb05e64fb70530d47ea80521f2179942416f3d12d59580b",
-    # rings: pinned once ring rays were analytic (the mesh gave other readings)
-    ("rings-5-5-0.1", 5, 0.0): "548e04d6cadb5bc4670eaa001c218af73993a74eeadd01993c311c1722233ffe",
+    # rings: pinned on the compiled ring-ray kernel (REFERENCE_RINGS: the numpy reference's)
+    ("rings-5-5-0.1", 5, 0.0): "9ec7b16325bb35c0301dbf8c2038efd95da9f7dce14dbdbb90779126179ee066",
 }
 
 
@@ -176,14 +177,14 @@ PINNED_GENERATED = {
         14,
         "none",
         0.0,
-    ): "6ecf213a305bfb0760c4ba174596f21d2f53ad5d6aa4077201848072b0cd1772",
+    ): "e8ac660924bec68701b8b7ca126346866af29e463cfc5c14e9ec555641badf2b",
     (
         "rings",
         5,
         15,
         "none",
         3.0,
-    ): "031add28c93c81580c5fcf2e7da0ea98b94c1ab7a4a126c1e0dfd7eaffdec220",
+    ): "c5a44a5350316cf5d79d838702aee3f287e1500037cddb223156c804176197b5",
     (
         "pillars",
         5,
@@ -197,12 +198,60 @@ PINNED_GENERATED = {
         17,
         "px4",
         0.0,
-    ): "b2171005709586cc220bb21a9204dd27116ac38fd9ff1dafc9ffc0fc8ea1f2f5",
+    ): "9703f04d9279f9ca3995c8fad9af8b7089b79b189e1e8ad15166f71f5416517a",
 }
 PINNED_ENV = {
     ("pillars", 5, 21): "8af580c601c63b86d94bca7f9dd8385a851a3dfd7552f294fc61bad2a8160b4d",
-    ("rings", 5, 22): "6a7f32aa5114aac58a064d441d2352636940f67c831a441600dc3a938366903d",
+    ("rings", 5, 22): "7d7204fbc58e3e5b06fe48a3b83cca5e97ac080d0856987caad8e3f560bae007",
 }
+
+
+# The rings digests above are the compiled ring-ray kernel's. With the vectorised numpy
+# reference (TorusSet.first_hit_numpy) the same rollouts give the digests pinned before the
+# kernel: it changes only the last bits of ring ranges (every observation, reward and event of
+# these rollouts is the same; test_torus_rays bounds the ranges' difference).
+REFERENCE_RINGS = {
+    (
+        "rollout",
+        "rings-5-5-0.1",
+        5,
+        0.0,
+    ): "548e04d6cadb5bc4670eaa001c218af73993a74eeadd01993c311c1722233ffe",
+    (
+        "generated",
+        "rings",
+        10,
+        14,
+        "none",
+        0.0,
+    ): "6ecf213a305bfb0760c4ba174596f21d2f53ad5d6aa4077201848072b0cd1772",
+    (
+        "generated",
+        "rings",
+        5,
+        15,
+        "none",
+        3.0,
+    ): "031add28c93c81580c5fcf2e7da0ea98b94c1ab7a4a126c1e0dfd7eaffdec220",
+    (
+        "generated",
+        "rings",
+        5,
+        17,
+        "px4",
+        0.0,
+    ): "b2171005709586cc220bb21a9204dd27116ac38fd9ff1dafc9ffc0fc8ea1f2f5",
+    ("env", "rings", 5, 22): "6a7f32aa5114aac58a064d441d2352636940f67c831a441600dc3a938366903d",
+}
+
+
+@pytest.mark.parametrize("key", sorted(REFERENCE_RINGS))
+def test_rings_rollouts_with_numpy_reference_rays(key, monkeypatch):
+    from mardpg_sim.torus import TorusSet
+
+    monkeypatch.setattr(TorusSet, "first_hit", TorusSet.first_hit_numpy)
+    digest = {"rollout": rollout_digest, "generated": generated_digest, "env": env_digest}
+    assert digest[key[0]](*key[1:]) == REFERENCE_RINGS[key]
 
 
 @pytest.mark.parametrize("key", sorted(PINNED_GENERATED))

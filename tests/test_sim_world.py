@@ -231,3 +231,25 @@ def test_culled_group_cast_equals_the_full_cast(scene):
         checked += int((want < DEFAULT_SPEC.range_max_m).sum())
     assert checked > 200  # many hits among the compared rays
     w.close()
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_compiled_grid_sdf_bit_identical_to_numpy_and_exact(scene):
+    """The step's clearance (the compiled grid kernel) is bit-identical to the vectorised numpy
+    reference, and equal to the brute-force SDF over every obstacle below the cutoff."""
+    from mardpg_sim.world import CLEARANCE_CUTOFF_M
+
+    rng = np.random.default_rng(7)
+    w = World.generate(scene, 0.3, 5, rng)
+    pts = rng.uniform([-8, -8, -4], [88, 88, 64], (4000, 3))  # outside the grid too
+    oset = w.obstacle_set
+    for cutoff in (CLEARANCE_CUTOFF_M, 1.5):
+        got = oset.sdf(pts, cutoff)
+        assert np.array_equal(got.view(np.int64), oset.sdf_numpy(pts, cutoff).view(np.int64))
+        exact = oset.sdf(pts)  # no cutoff: every obstacle
+        near = exact < cutoff
+        assert 200 < near.sum() < len(pts)
+        assert np.array_equal(got[near], exact[near])
+        assert (got[~near] == cutoff).all()
+    assert oset.sdf(pts[:0], CLEARANCE_CUTOFF_M).shape == (0,)
+    w.close()

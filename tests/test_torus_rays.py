@@ -4,7 +4,7 @@ independent reference (dense sampling of the signed distance along the ray + bis
 import numpy as np
 import pytest
 
-from mardpg_core.spec import DEFAULT_SPEC
+from mardpg_core.spec import DEFAULT_SPEC, ray_directions_world
 from mardpg_sim.geometry import obstacle_sdf, quat_xyzw_to_matrix
 from mardpg_sim.torus import TorusSet
 from mardpg_sim.world import World
@@ -220,10 +220,7 @@ def test_ring_world_rays_agree_with_collision_sdf():
     w.close()
 
 
-def _torus_digest() -> str:
-    """sha256 of first_hit over random, grazing and near-surface rays, grouped and single."""
-    import hashlib
-
+def _digest_rays():
     rng = np.random.default_rng(5)
     tori = _random_tori(rng, 8)
     ts = TorusSet(tori)
@@ -231,13 +228,51 @@ def _torus_digest() -> str:
     origins = rng.uniform(-10, 10, (60, 3))
     gdirs = rng.normal(size=(60, 25, 3))
     gdirs /= np.linalg.norm(gdirs, axis=2, keepdims=True)
+    return ts, start, dirs, origins, gdirs
+
+
+def _torus_digest(method: str) -> str:
+    """sha256 of first_hit over random, grazing and near-surface rays, grouped and single."""
+    import hashlib
+
+    ts, start, dirs, origins, gdirs = _digest_rays()
+    cast = getattr(ts, method)
     h = hashlib.sha256()
-    h.update(ts.first_hit_rays(start, dirs, 9.49).tobytes())
-    h.update(ts.first_hit(origins, gdirs, 0.51, 10.0).tobytes())
+    h.update(cast(start[:, None, :], dirs[:, None, :], 0.0, 9.49).tobytes())
+    h.update(cast(origins, gdirs, 0.51, 10.0).tobytes())
     return h.hexdigest()
 
 
 def test_torus_ranges_bit_identical():
-    """Pinned on the first analytic implementation: faster culls may drop only pairs that
-    cannot hit, and the surviving pairs' arithmetic is unchanged."""
-    assert _torus_digest() == "63aa27e78609522d19e5f55bd4c29b6b4bc4c948e59010171216c735d0c32ea3"
+    """The numpy reference is pinned on the first analytic implementation (faster culls may
+    drop only pairs that cannot hit, the surviving pairs' arithmetic is unchanged); the
+    compiled kernel is pinned on its own first version."""
+    assert (
+        _torus_digest("first_hit_numpy")
+        == "63aa27e78609522d19e5f55bd4c29b6b4bc4c948e59010171216c735d0c32ea3"
+    )
+    assert _torus_digest("first_hit") == (
+        "813df6675fc28fda6ec43cd8bd442e7d4757d37b307c0c7d26133fa7c19fbcbf"
+    )
+
+
+def test_compiled_kernel_agrees_with_numpy_reference():
+    """Same hits and misses as the vectorised reference, ranges within 1e-9 m, on the pinned
+    rays (grazing and near-surface ones included) and on the rangefinder fans of ring worlds."""
+    ts, start, dirs, origins, gdirs = _digest_rays()
+    cases = [(ts, start[:, None, :], dirs[:, None, :], 0.0, 9.49), (ts, origins, gdirs, 0.51, 10.0)]
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        w = World.generate("rings", 0.05 + 0.1 * seed, 10, rng)
+        o = np.concatenate([w.starts, rng.uniform(w.starts.min(0), w.goals.max(0), (60, 3))])
+        fan = ray_directions_world(rng.uniform(-np.pi, np.pi, len(o)), DEFAULT_SPEC)
+        cases.append((w.tori, o, fan, 0.51, 10.0))
+        w.close()
+    hits = 0
+    for tori, o, d, t0, t1 in cases:
+        got, ref = tori.first_hit(o, d, t0, t1), tori.first_hit_numpy(o, d, t0, t1)
+        assert np.array_equal(np.isinf(got), np.isinf(ref))
+        fin = np.isfinite(ref)
+        hits += fin.sum()
+        assert np.abs(got[fin] - ref[fin]).max() < 1e-9
+    assert hits > 3000
