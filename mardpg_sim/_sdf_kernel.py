@@ -5,7 +5,7 @@ The same candidate tables (per cell of the static horizontal grid, the obstacles
 cutoff) and the same arithmetic, operation for operation, as the vectorised numpy reference
 (:meth:`~mardpg_sim.geometry.ObstacleSet.sdf_numpy`): the results are bit-identical
 (``tests/test_geometry.py``), without the (points × candidates) temporaries and ~10 numpy calls
-per shape.
+per shape. Compiled (or loaded from numba's cache) at import: the signature is given.
 """
 
 from __future__ import annotations
@@ -17,7 +17,11 @@ from numba import njit
 SHAPE_CODES = {"box": 0, "cylinder": 1, "sphere": 2, "torus": 3}
 
 
-@njit(cache=True)
+@njit(
+    "void(f8[:, ::1], f8, f8, f8, f8, f8, f8, i8, f8[:, :, ::1], f8[:, :, :, ::1], f8[:, :, ::1],"
+    " f8[::1])",
+    cache=True,
+)
 def grid_sdf_min(p, lo0, lo1, lim0, lim1, ny2, cell_m, code, c, rot, prm, out):
     """out[i] = min(out[i], SDF of point i to each candidate of its cell) for one shape group.
 

@@ -3,7 +3,9 @@ time.
 
 The same four stages and the same arithmetic as the vectorised numpy reference
 (:func:`mardpg_sim.torus.first_hit_numpy`), written per (ray, torus) pair so that a step costs
-what its rays cost rather than ~150 numpy calls. Results agree with the reference to the
+what its rays cost rather than ~150 numpy calls. The signatures are given, so the machine code
+is compiled (or loaded from numba's cache) when the module is imported, never inside a timed
+step. Results agree with the reference to the
 Newton tolerance (both converge on the same root; the last bits may differ).
 """
 
@@ -22,7 +24,7 @@ def _quartic(s, a3, a2, a1, a0):
     return (((s + a3) * s + a2) * s + a1) * s + a0
 
 
-@njit(cache=True)
+@njit("f8(f8, f8, f8, f8, f8, f8, f8, f8, f8, f8, f8, i8)", cache=True)
 def _first_root(ox, oy, oz, dx, dy, dz, R, r, ta, tb, tol, max_iter):
     """Smallest t in [ta, tb] with f(t) = 0 (ta if f(ta) <= 0), inf if f > 0 throughout."""
     tm = 0.5 * (ta + tb)
@@ -96,7 +98,11 @@ def _first_root(ox, oy, oz, dx, dy, dz, R, r, ta, tb, tol, max_iter):
     return math.inf
 
 
-@njit(cache=True)
+@njit(
+    "f8[:, ::1](f8[:, ::1], f8[:, :, ::1], f8[:, ::1], f8[:, :, ::1], f8[::1], f8[::1], f8[::1],"
+    " f8, f8, f8, i8)",
+    cache=True,
+)
 def first_hit(o, d, c, rot, major, minor, bound, t0, t1, tol, max_iter):
     """(G, k) first hit of each ray ``o[g] + t d[g, j]``, t in [t0, t1], over all tori; inf if
     none. o (G, 3), d (G, k, 3); tori: centres c (n, 3), world-from-local rot (n, 3, 3), radii,

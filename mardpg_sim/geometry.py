@@ -18,8 +18,6 @@ import functools
 
 import numpy as np
 
-from ._sdf_kernel import SHAPE_CODES, grid_sdf_min
-
 SHAPES = ("box", "cylinder", "sphere", "torus")
 
 
@@ -80,6 +78,7 @@ class ObstacleSet:
     def __init__(self, obstacles: list[dict]):
         self.groups: dict[str, dict[str, np.ndarray]] = {}
         self._grids: dict[float, tuple] = {}
+        self._kernel_calls: dict[float, list] = {}
         for shape in SHAPES:
             obs = [o for o in obstacles if o["shape"] == shape]
             if not obs:
@@ -160,15 +159,26 @@ class ObstacleSet:
                 d = p[:, None, :] - g["c"][None, : g["K"], :]  # (m, K, 3)
                 np.minimum(best, self._exact(shape, g, d, k[None, :]).min(axis=1), out=best)
             return best
-        lo, cell_hi, stride, groups = self._padded_cells(cutoff)
+        calls = self._kernel_calls.get(cutoff)
+        if calls is None:
+            calls = self._kernel_calls_for(cutoff)
         out = np.full(p.shape[0], float(cutoff))
-        if p.shape[0] == 0:
-            return out
-        p = np.ascontiguousarray(p)
-        lo0, lo1, lim0, lim1, ny2 = float(lo[0]), float(lo[1]), *map(float, cell_hi), stride[0]
-        for _exact, _cg, (code, c, rot, prm) in groups:
-            grid_sdf_min(p, lo0, lo1, lim0, lim1, float(ny2), GRID_CELL_M, code, c, rot, prm, out)
+        if not p.flags.c_contiguous:
+            p = p.copy()
+        for kernel, args in calls:  # one compiled call per shape group
+            kernel(p, *args, out)
         return out
+
+    def _kernel_calls_for(self, cutoff: float) -> list:
+        """The compiled kernel and its arguments per shape group, for :meth:`sdf` at ``cutoff``
+        (numba is loaded here, with the world, not on import)."""
+        from ._sdf_kernel import grid_sdf_min
+
+        lo, cell_hi, stride, groups = self._padded_cells(cutoff)
+        grid = (float(lo[0]), float(lo[1]), float(cell_hi[0]), float(cell_hi[1]), float(stride[0]))
+        calls = [(grid_sdf_min, grid + (GRID_CELL_M,) + packed) for _e, _cg, packed in groups]
+        self._kernel_calls[cutoff] = calls
+        return calls
 
     def sdf_numpy(self, points: np.ndarray, cutoff: float) -> np.ndarray:
         """:meth:`sdf` with a finite ``cutoff`` in vectorised numpy (the reference the compiled
@@ -189,9 +199,9 @@ class ObstacleSet:
 
     def prepare(self, cutoff: float) -> None:
         """Build :meth:`sdf`'s grid for ``cutoff`` now (a world does it at construction, so its
-        first step costs what the others do)."""
+        first step costs what the others do), and load the compiled kernel."""
         if self.groups and np.isfinite(cutoff):
-            self._padded_cells(cutoff)
+            self._kernel_calls_for(cutoff)
 
     def _padded_cells(self, cutoff: float):
         """:meth:`_cell_groups` on the grid with one ring of empty cells around it: (lo, clip
@@ -255,6 +265,8 @@ def _packed(shape: str, cg: dict) -> tuple:
         prm[..., 0] = cg["r"]
     else:
         prm[..., 0], prm[..., 1] = cg["R0"], cg["r"]
+    from ._sdf_kernel import SHAPE_CODES
+
     return (
         SHAPE_CODES[shape],
         np.ascontiguousarray(c),

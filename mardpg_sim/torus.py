@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._torus_kernel import first_hit as _kernel_first_hit
 from .geometry import quat_xyzw_to_matrix
 
 NEWTON_TOL_M = 1e-5
@@ -53,6 +52,10 @@ class TorusSet:
             raise ValueError("every torus needs major_radius > minor_radius > 0")
         self.bound = self.major + self.minor
         self._c2 = (self.c * self.c).sum(axis=1)
+        if self.n:  # numba: compiled, or loaded from its cache, with the first world of tori
+            from ._torus_kernel import first_hit
+
+            self._kernel = first_hit
 
     def first_hit(self, origins: np.ndarray, dirs: np.ndarray, t0: float, t1: float) -> np.ndarray:
         """(G, k) distance t ∈ [t0, t1] along each unit ray ``origins[g] + t·dirs[g, j]`` to the
@@ -66,7 +69,7 @@ class TorusSet:
         d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(o.shape[0], -1, 3)
         if self.n == 0 or d.shape[0] == 0 or d.shape[1] == 0:
             return np.full(d.shape[:2], np.inf)
-        return _kernel_first_hit(
+        return self._kernel(
             o, d, self.c, self.rot, self.major, self.minor, self.bound,
             float(t0), float(t1), NEWTON_TOL_M, 3 + NEWTON_MAX_ITER,
         )  # fmt: skip
