@@ -4,8 +4,9 @@ finite cutoff, one point at a time.
 The same candidate tables (per cell of the static horizontal grid, the obstacles within the
 cutoff) and the same arithmetic, operation for operation, as the vectorised numpy reference
 (:meth:`~mardpg_sim.geometry.ObstacleSet.sdf_numpy`): the results are bit-identical
-(``tests/test_geometry.py``), without the (points × candidates) temporaries and ~10 numpy calls
-per shape. Compiled (or loaded from numba's cache) at import: the signature is given.
+(``tests/test_sim_world.py``), without the (points × candidates) temporaries and ~10 numpy calls
+per shape. The signature is given, so the machine code is compiled (or loaded from numba's
+cache) when the module is imported: by ``ObstacleSet.prepare``, with the world.
 """
 
 from __future__ import annotations

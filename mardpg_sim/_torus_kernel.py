@@ -2,11 +2,11 @@
 time.
 
 The same four stages and the same arithmetic as the vectorised numpy reference
-(:func:`mardpg_sim.torus.first_hit_numpy`), written per (ray, torus) pair so that a step costs
-what its rays cost rather than ~150 numpy calls. The signatures are given, so the machine code
-is compiled (or loaded from numba's cache) when the module is imported, never inside a timed
-step. Results agree with the reference to the
-Newton tolerance (both converge on the same root; the last bits may differ).
+(:meth:`mardpg_sim.torus.TorusSet.first_hit_numpy`), written per (ray, torus) pair so that a
+step costs what its rays cost rather than ~150 numpy calls. The signatures are given, so the
+machine code is compiled (or loaded from numba's cache) when the module is imported (by the
+first ``TorusSet`` with tori), never inside a timed step. Results agree with the reference to
+the Newton tolerance (both converge on the same root; the last bits may differ).
 """
 
 from __future__ import annotations

@@ -176,7 +176,11 @@ class ObstacleSet:
 
         lo, cell_hi, stride, groups = self._padded_cells(cutoff)
         grid = (float(lo[0]), float(lo[1]), float(cell_hi[0]), float(cell_hi[1]), float(stride[0]))
-        calls = [(grid_sdf_min, grid + (GRID_CELL_M,) + packed) for _e, _cg, packed in groups]
+        shapes = self._cell_groups(cutoff)  # the groups' shapes, in the groups' order
+        calls = [
+            (grid_sdf_min, grid + (GRID_CELL_M,) + _packed(shape, cg))
+            for shape, (_exact, cg) in zip(shapes, groups)
+        ]
         self._kernel_calls[cutoff] = calls
         return calls
 
@@ -191,7 +195,7 @@ class ObstacleSet:
         ij = np.minimum(np.maximum((p[:, :2] - lo) // GRID_CELL_M, -1.0), cell_hi)
         cell = (ij @ stride).astype(np.int64)
         best = None
-        for exact, cg, _packed in groups:
+        for exact, cg in groups:
             d = p[:, None, :] - cg["c"][cell]  # the per-cell tables are gathered already
             dk = exact(cg, d, cell).min(axis=1)
             best = np.minimum(dk, cutoff) if best is None else np.minimum(best, dk, out=best)
@@ -216,10 +220,13 @@ class ObstacleSet:
             ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
             pad[((ii + 1) * ny2 + jj + 1).ravel()] = (ii * ny + jj).ravel()
             pad = np.concatenate([pad[ny2 + 1 :], pad[: ny2 + 1]])  # index ij @ (ny2, 1)
-            groups = []
-            for shape, cg in self._cell_groups(cutoff).items():
-                cg = {k: (a[pad] if isinstance(a, np.ndarray) else a) for k, a in cg.items()}
-                groups.append((functools.partial(self._exact, shape), cg, _packed(shape, cg)))
+            groups = [
+                (
+                    functools.partial(self._exact, shape),
+                    {k: (a[pad] if isinstance(a, np.ndarray) else a) for k, a in cg.items()},
+                )
+                for shape, cg in self._cell_groups(cutoff).items()
+            ]
             limit = np.array([float(nx), float(ny)])
             self._grids[key] = (lo, limit, np.array([float(ny2), 1.0]), groups)
         return self._grids[key]
