@@ -122,8 +122,8 @@ def load_actors(path: str | os.PathLike):
 
 
 def load_policy(path: str | os.PathLike, name: str | None = None):
-    """A :class:`~mardpg_train.policy.TorchPolicy` from a checkpoint file or run folder."""
-    from .policy import TorchPolicy
+    """A :class:`~mardpg_train.policy.NumpyPolicy` from a checkpoint file or run folder."""
+    from .policy import NumpyPolicy
 
     actors, meta = load_actors(path)
-    return TorchPolicy(actors, name=name or meta["algo"])
+    return NumpyPolicy(actors, name=name or meta["algo"])

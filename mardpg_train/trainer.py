@@ -34,7 +34,7 @@ from .collect import Collector
 from .config import TrainConfig
 from .curriculum import next_stage, parse_schedule
 from .learner import Learner, linear_schedule
-from .policy import TorchPolicy
+from .policy import NumpyPolicy
 from .replay import EpisodeReplay
 
 # fields that may change when a run is resumed (budget and housekeeping, not the algorithm)
@@ -209,7 +209,7 @@ class Trainer:
         final = self.stage == len(self.stages) - 1
         if not final:  # a curriculum stage is evaluated on its own (held-out) worlds
             sim_cfg = sim_cfg.replace(uavs=st.uavs, density=st.density)
-        policy = TorchPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
+        policy = NumpyPolicy(list(self.learner.actors_cpu().actors), name=cfg.algo)
         seeds = eval_seed_list(cfg.eval_seed, cfg.eval_episodes)
         with quiet_c_stdout():
             m = evaluate_policy(policy, sim_cfg, seeds)

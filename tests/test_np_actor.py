@@ -130,3 +130,30 @@ def test_bench_train_bad_ratio_is_one_line(capsys):
     assert cli_main(["bench", "train", "--update-every", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--update-every" in err[0] and ">= 1" in err[0]
+
+
+@pytest.mark.parametrize(
+    "n_agents,team,sharing,recurrent",
+    [(2, 5, "lower", True), (1, 3, "full", True), (3, 3, "none", False)],
+)
+def test_numpy_policy_flies_as_the_torch_policy(n_agents, team, sharing, recurrent):
+    """What `mardpg eval --policy RUN.pt` and the trainer's evaluations fly: the torch
+    policy's actions, memory and i % k assignment, to float32 rounding, over 30 steps."""
+    from mardpg_train.policy import NumpyPolicy, TorchPolicy
+
+    g = _group(n_agents, sharing, recurrent)
+    ref, pol = TorchPolicy(list(g.actors)), NumpyPolicy(list(g.actors))
+    rng = np.random.default_rng(3)
+    for episode in range(2):  # the second checks that reset clears the state
+        ref.reset(n_uavs=team)
+        pol.reset(n_uavs=team)
+        for _ in range(30):
+            obs = rng.random((team, DEFAULT_SPEC.obs_dim), dtype=np.float32)
+            a_ref, a = ref.act(obs), pol.act(obs)
+            assert a.shape == (team, 2) and a.dtype == np.float32
+            np.testing.assert_allclose(a, a_ref, rtol=0, atol=2e-6)
+    if recurrent:  # memory is carried: the same observation twice gives two actions
+        pol.reset(n_uavs=team)
+        assert not np.allclose(pol.act(obs), pol.act(obs))
+    with pytest.raises(ValueError, match=r"obs must have shape \(n_uavs, 30\)"):
+        pol.act(np.zeros((team, 29), np.float32))
