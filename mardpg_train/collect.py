@@ -22,6 +22,7 @@ all UAVs in one batched step, BLAS held to one thread); ``actor="torch"`` runs t
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import os
 import signal
@@ -171,7 +172,12 @@ class CollectorCore:
         st = self.stages[stage]
         if stage == len(self.stages) - 1:  # the target: the run's own simulator config
             return self._make_sim(self._sim_config)
-        return self._make_sim(self._sim_config.replace(uavs=st.uavs, density=st.density))
+        cfg = self._sim_config.replace(uavs=st.uavs, density=st.density)
+        if st.collision_penalty is not None:  # the stage's own crash extra (curriculum.py)
+            cfg = cfg.replace(
+                reward=dataclasses.replace(cfg.reward, collision_penalty=st.collision_penalty)
+            )
+        return self._make_sim(cfg)
 
     def slots(self, i: int) -> np.ndarray:
         """The agent slots world ``i``'s open episode flies."""

@@ -171,7 +171,9 @@ class TrainConfig:
         "",
         "curriculum stages UAVS:DENSITY,... ending at the target --uavs:--density, e.g. "
         "1:0.0,3:0.05,5:0.2 (empty = train on the target only); a stage advances when a "
-        "held-out evaluation on its worlds reaches --curriculum-threshold",
+        "held-out evaluation on its worlds reaches --curriculum-threshold. A stage before the "
+        "target may add :COLLISION, its own collision extra in place of --collision-penalty "
+        "(e.g. 1:0.0:-10,5:0.1,5:0.3)",
     )
     curriculum_threshold: float = _f(
         0.8, "held-out success on the current stage's worlds that advances the curriculum"

@@ -17,6 +17,10 @@ def test_schedule_parses_and_ends_at_the_target():
         Stage(5, 0.2),
     ]
     assert parse_schedule("", 5, 0.2) == [Stage(5, 0.2)]
+    # a stage before the target may carry its own collision extra; the target's is the run's
+    st = parse_schedule("1:0.0:-10,5:0.1,5:0.3", 5, 0.3)
+    assert st == [Stage(1, 0.0, -10.0), Stage(5, 0.1), Stage(5, 0.3)]
+    assert [str(s) for s in st] == ["1:0:-10", "5:0.1", "5:0.3"]
 
 
 @pytest.mark.parametrize(
@@ -27,6 +31,10 @@ def test_schedule_parses_and_ends_at_the_target():
         ("7:0.0,5:0.2", r"stage 1 has 7 UAVs; expected 1 to --uavs 5"),
         ("1:0.9,5:0.2", r"stage 1 density 0.9 is outside"),
         ("1:0.0,3:0.2", r"the last stage must be the run's target 5:0.2"),
+        ("1:0.0:5,5:0.2", r"stage 1 collision extra 5 must be <= 0"),
+        ("1:0.0:nan,5:0.2", r"stage 1 collision extra nan must be <= 0"),
+        ("1:0.0:-1:2,5:0.2", r"stage 1 '1:0.0:-1:2' is not UAVS:DENSITY or UAVS:DENSITY:COLLISION"),
+        ("1:0.0,5:0.2:-50", r"the last stage is the target, whose collision extra is"),
     ],
 )
 def test_bad_schedules_are_one_line_errors(spec, msg):
@@ -58,6 +66,20 @@ from mardpg_train.collect import CollectorCore  # noqa: E402
 from mardpg_train.trainer import Trainer  # noqa: E402
 
 TINY = dict(_TINY, uavs=3, curriculum="1:0.0,3:0.0")
+
+
+def test_a_stage_with_its_own_collision_extra_pays_it_and_the_target_pays_the_runs():
+    cfg = TrainConfig(**dict(TINY, curriculum="1:0.0:-10,3:0.0", collision_penalty=-50.0))
+    core = CollectorCore(cfg.to_dict(), cfg.sim_config(), [0], 1, 0)
+    try:
+        stage0, target = core._sim_for(0), core._sim_for(1)
+        assert stage0.config.reward.collision_penalty == -10.0 and stage0.n_uavs == 1
+        assert target.config.reward.collision_penalty == -50.0 and target.n_uavs == 3
+        assert stage0.config.reward.arrival_bonus == target.config.reward.arrival_bonus == 10.0
+        stage0.close()
+        target.close()
+    finally:
+        core.close()
 
 
 def test_a_small_stage_flies_some_slots_and_leaves_the_others_empty():
