@@ -79,6 +79,7 @@ class NumpyPolicy:
         self.spec = a0.spec
         self.recurrent = a0.recurrent
         self.hidden_size = a0.hidden_size
+        self.actors = list(actors)  # the modules the weights were copied from
         k = len(actors)
         # k actors, UAV i -> actor i % k: a 'none' group of k agents (or 'full' for one)
         self._group = NumpyActorGroup(
