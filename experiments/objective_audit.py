@@ -79,10 +79,14 @@ def main() -> int:
     p.add_argument("--collision-penalty", type=float, default=-10.0)
     args = p.parse_args()
     gammas = [float(g) for g in args.gammas.split(",")]
-    reward = RewardConfig(arrival_bonus=args.arrival_bonus, collision_penalty=args.collision_penalty)
+    reward = RewardConfig(
+        arrival_bonus=args.arrival_bonus, collision_penalty=args.collision_penalty
+    )
     seeds = eval_seeds(0, args.episodes)
-    print(f"reward extras +{args.arrival_bonus:g} / {args.collision_penalty:g}, "
-          f"{args.episodes} episodes per family, seed base 0")
+    print(
+        f"reward extras +{args.arrival_bonus:g} / {args.collision_penalty:g}, "
+        f"{args.episodes} episodes per family, seed base 0"
+    )
     for spec in args.policy:
         _label, kind, path = describe_policy(spec)
         pol = make_policy(kind, path)
@@ -100,7 +104,8 @@ def main() -> int:
         cols = "  ".join(
             f"g={g:g}: J0 {np.mean(allj0[g]):7.3f}  Jbar {np.mean(alljb[g]):7.3f}" for g in gammas
         )
-        print(f"{Path(spec).name:45s} success {np.mean(o == 1):.3f} collision {np.mean(o == 2):.3f}  {cols}")
+        rates = f"success {np.mean(o == 1):.3f} collision {np.mean(o == 2):.3f}"
+        print(f"{Path(spec).name:45s} {rates}  {cols}")
     return 0
 
 

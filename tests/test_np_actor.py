@@ -144,7 +144,7 @@ def test_numpy_policy_flies_as_the_torch_policy(n_agents, team, sharing, recurre
     g = _group(n_agents, sharing, recurrent)
     ref, pol = TorchPolicy(list(g.actors)), NumpyPolicy(list(g.actors))
     rng = np.random.default_rng(3)
-    for episode in range(2):  # the second checks that reset clears the state
+    for _episode in range(2):  # the second checks that reset clears the state
         ref.reset(n_uavs=team)
         pol.reset(n_uavs=team)
         for _ in range(30):
