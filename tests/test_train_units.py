@@ -419,7 +419,7 @@ def test_renamed_fields_load_under_their_current_name():
         for p in saved
     }
     before = [n for n, tc in configs.items() if "noise_sigma" in tc]
-    assert len(saved) == 10 and len(before) == 5, sorted(configs)  # 5 saved after the rename
+    assert len(saved) == 11 and len(before) == 5, sorted(configs)  # 6 saved after the rename
     for name, tc in configs.items():
         assert ("noise_sigma" in tc) != ("range_sigma" in tc), name
         assert (
