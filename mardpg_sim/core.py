@@ -48,7 +48,18 @@ from mardpg_core.spec import (
 
 from .density import check_density, volume_fraction
 from .vehicle import RESPONSE_NAMES, ResponseParams, climb_rad, preset, response_step
-from .world import RAY_CULL_MARGIN_M, SCENES, World, WorldConfig, resolve_scene
+from .world import RAY_CULL_MARGIN_M, RAY_START_RADII, SCENES, World, WorldConfig, resolve_scene
+
+_KERNELS = None  # (step_before_cast, step_after_cast), loaded with the first step
+
+
+def _load_kernels() -> None:
+    """Import the compiled step (numba: loaded with the first simulator, not on import)."""
+    global _KERNELS
+    from ._step_kernel import step_after_cast, step_before_cast
+
+    _KERNELS = (step_before_cast, step_after_cast)
+
 
 RESPONSE_CHOICES = ("none", "random") + RESPONSE_NAMES
 
@@ -167,6 +178,21 @@ class MultiUAVSim:
         self.response = None  # vehicle response parameters of the episode (SimConfig.response)
         body = ray_directions_body(self.spec)  # (n_rays, 3) level body frame
         self._body_cols = (body[:, 0].copy(), body[:, 1].copy(), body[:, 2].copy())
+        s, rc = self.spec, config.reward
+        self._uav_reach = s.range_max_m + s.uav_radius_m + RAY_CULL_MARGIN_M
+        self._no_action = np.zeros((self.n_uavs, 2))
+        # the compiled step's constants (mardpg_sim._step_kernel)
+        r0 = s.uav_radius_m * RAY_START_RADII  # World.cast_groups' ray start
+        self._c_before = np.array(
+            [s.max_steer_rad, s.max_climb_rad, s.step_length_m, r0, s.range_max_m]
+        )
+        d1, d2, d3, d4 = rc.delta
+        extras = 1.0 if (rc.arrival_bonus or rc.collision_penalty) else 0.0
+        self._c_after = np.array(
+            [s.uav_radius_m, config.arrival_radius_m, s.range_max_m, s.goal_dist_scale_m,
+             s.goal_dist_clip, rc.alpha, rc.lam, rc.sigma, rc.r_free, d1, d2, d3,
+             d4 * rc.r_step, rc.arrival_bonus, rc.collision_penalty, extras]
+        )  # fmt: skip
 
     def _forward_ray_index(self) -> int:
         s = self.spec
@@ -214,6 +240,14 @@ class MultiUAVSim:
         self.dist_goal = np.linalg.norm(self.goal - self.pos, axis=1)
         self.world.set_uav_positions(self.pos, self.active)
         self._reset_response(seed)
+        b = self.world.bounds_m
+        self._fence = (
+            (np.full(3, -np.inf), np.full(3, np.inf))
+            if b is None
+            else tuple(np.array(v, dtype=np.float64).reshape(3) for v in b)
+        )
+        self.ranges_m = np.full((n, self.spec.n_rays), self.spec.range_max_m)
+        self.ray_dirs = np.empty((n, self.spec.n_rays, 3))
         self._sense(self.active)
         self.obs = self._observe()
         return self.obs.copy()
@@ -277,54 +311,32 @@ class MultiUAVSim:
     def all_done(self) -> bool:
         return not self.active.any()
 
-    def _sense(self, who: np.ndarray, trig=None, nearest_uav=None) -> None:
-        """Cast the rays of the UAVs in ``who`` (one batched call); others keep old readings.
-        ``trig``: (cos, sin) of the step's new heading of every UAV (n,) each (for those in
-        ``who``, their heading), and ``nearest_uav``: each UAV's distance to the nearest other
-        one in ``who`` (n,), where the step has them."""
-        near = None
-        if nearest_uav is not None:
-            reach = self.spec.range_max_m + self.spec.uav_radius_m + RAY_CULL_MARGIN_M
-            near = nearest_uav <= reach
-        if not hasattr(self, "ranges_m"):
-            self.ranges_m = np.full((self.n_uavs, self.spec.n_rays), self.spec.range_max_m)
-            self.ray_dirs = ray_directions_world(self.heading, self.spec)
+    def _sense(self, who: np.ndarray) -> None:
+        """Cast the rays of the UAVs in ``who`` from their present pose (the others keep their
+        readings and ray directions)."""
         idx = np.flatnonzero(who)
-        if idx.size == 0:
-            return
-        if (
-            self.spec.ray_cone_half_angle_deg > 0.0
-        ):  # cone beams: nearest hit of each sub-ray bundle
-            dirs = ray_directions_world(self.heading[idx], self.spec)
-            self.ranges_m[idx] = self._cast_beams(dirs, idx)
-            self.ray_dirs[idx] = dirs
-            return
-        if idx.size == self.n_uavs:  # everyone: no gathers
-            self.ray_dirs = dirs = self._ray_dirs_all(trig)  # (n, 25, 3)
-            self.ranges_m = self.world.cast_groups(self.pos, dirs, None, near)
-            return
-        if trig is None:
-            dirs = ray_directions_world(self.heading[idx], self.spec)  # (k, 25, 3)
-        else:  # cos/sin of every UAV's new heading; the flying ones' are their headings
-            dirs = self._ray_dirs_all(trig)[idx]
-        self.ranges_m[idx] = self.world.cast_groups(
-            self.pos[idx], dirs, idx, None if near is None else near[idx]
-        )
-        self.ray_dirs[idx] = dirs
+        dirs = self.ray_dirs.copy()
+        dirs[idx] = ray_directions_world(self.heading[idx], self.spec)
+        self._cast(dirs, who, idx.size == self.n_uavs)
 
-    def _ray_dirs_all(self, trig=None) -> np.ndarray:
-        """:func:`ray_directions_world` of every UAV, from the step's cos/sin of the heading."""
-        if trig is None:
-            h = self.heading.reshape(-1, 1)
-            c, s = np.cos(h), np.sin(h)
+    def _cast(self, dirs, who, everyone, segments=None, nearest_uav=None) -> None:
+        """Ranges of the UAVs in ``who`` along their rays ``dirs`` (n, r, 3) into
+        ``self.ranges_m`` (the others keep their readings); ``segments``: their Bullet ray
+        segments (start, end), r per UAV in order, and ``nearest_uav`` (n,) each UAV's distance
+        to the nearest other flying one, where the step has them."""
+        near = None if nearest_uav is None else nearest_uav <= self._uav_reach
+        world = self.world
+        if self.spec.ray_cone_half_angle_deg > 0.0:  # cone beams: nearest hit of each bundle
+            idx = np.flatnonzero(who)
+            self.ranges_m[idx] = self._cast_beams(dirs[idx], idx)
+        elif everyone:  # no gathers
+            self.ranges_m = world.cast_groups(self.pos, dirs, None, near, segments)
         else:
-            c, s = trig[0].reshape(-1, 1), trig[1].reshape(-1, 1)
-        bx, by, bz = self._body_cols
-        out = np.empty((self.n_uavs, bx.shape[0], 3))
-        out[..., 0] = c * bx - s * by
-        out[..., 1] = s * bx + c * by
-        out[..., 2] = bz
-        return out
+            idx = np.flatnonzero(who)
+            self.ranges_m[idx] = world.cast_groups(
+                self.pos[idx], dirs[idx], idx, None if near is None else near[idx], segments
+            )
+        self.ray_dirs = dirs
 
     def _cast_beams(self, dirs: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """(k, n_rays) beam readings: :func:`beam_directions` sub-rays, one batch, min per beam."""
@@ -345,46 +357,16 @@ class MultiUAVSim:
 
     def clearance(self) -> np.ndarray:
         """(n,) d_min of each UAV: obstacles, floor/ceiling and other flying UAVs, minus radii."""
-        return self._clearance()[0]
-
-    def _clearance(self) -> tuple[np.ndarray, np.ndarray]:
-        """(clearance (n,), centre distance to the nearest other flying UAV (n,), inf if none)."""
         R = self.spec.uav_radius_m
         d = self.world.clearance_m(self.pos) - R
-        everyone = self.active.all()
-        act = None if everyone else np.flatnonzero(self.active)
-        k = self.n_uavs if everyone else act.size
-        if k <= 1:
-            return d, np.full(self.n_uavs, np.inf)
-        pa = self.pos if everyone else self.pos[act]
-        diff = pa[:, None, :] - pa[None, :, :]
-        d2 = np.einsum("ijk,ijk->ij", diff, diff)
-        d2.flat[:: k + 1] = np.inf
-        nearest = np.sqrt(d2.min(axis=1))
-        near = nearest - 2 * R
-        if everyone:
-            np.minimum(d, near, out=d)
-            return d, nearest
-        d[act] = np.minimum(d[act], near)
-        out = np.full(self.n_uavs, np.inf)
-        out[act] = nearest
-        return d, out
-
-    def _kinematics(self, a: np.ndarray):
-        """:func:`step_kinematics` (equation (1)) on the simulator's own state, the same
-        arithmetic in fewer calls; also returns (cos, sin) of the new heading for the rays."""
-        s = self.spec
-        if not (a.min() >= -1.0 and a.max() <= 1.0):  # NaN fails here too
-            a = validate_action(a)  # raises, or clips what lies within its 1e-6 tolerance
-        k = s.max_steer_rad
-        heading = (self.heading + a[:, 0] * k + np.pi) % (2.0 * np.pi) - np.pi
-        climb = np.minimum(np.maximum(self.climb + a[:, 1] * k, -s.max_climb_rad), s.max_climb_rad)
-        cp, ch, sh = np.cos(climb), np.cos(heading), np.sin(heading)
-        d = np.empty((heading.shape[0], 3))
-        np.multiply(ch, cp, out=d[:, 0])
-        np.multiply(sh, cp, out=d[:, 1])
-        d[:, 2] = np.sin(climb)
-        return self.pos + s.step_length_m * d, heading, climb, (ch, sh)
+        act = np.flatnonzero(self.active)
+        if act.size > 1:
+            pa = self.pos[act]
+            diff = pa[:, None, :] - pa[None, :, :]
+            d2 = np.einsum("ijk,ijk->ij", diff, diff)
+            d2.flat[:: act.size + 1] = np.inf
+            d[act] = np.minimum(d[act], np.sqrt(d2.min(axis=1)) - 2 * R)
+        return d
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if self.world is None:
@@ -392,14 +374,12 @@ class MultiUAVSim:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.n_uavs, 2):
             raise ValueError(f"action must have shape ({self.n_uavs}, 2), got {a.shape}")
-        if not self.active.all():
-            a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
-        trig = None
-        if self.response is None:
-            new_pos, new_h, new_c, trig = self._kinematics(a)
+        if self.response is None:  # equation (1), in the compiled step
+            reward, event = self._advance(np.ascontiguousarray(a), None, None)
         else:
-            new_pos, new_h, new_c = self._respond(a)
-        reward, event = self._advance(new_pos, new_h, new_c, None, trig)
+            if not self.active.all():
+                a = np.where(self.active[:, None], a, 0.0)  # finished agents' rows are ignored
+            reward, event = self._advance(None, self._respond(a), None)
         return self.obs.copy(), reward, event, ~self.active
 
     def advance(
@@ -416,72 +396,58 @@ class MultiUAVSim:
         vehicles' positions. ``time_up`` overrides the time-limit test (default ``t >= max_steps``).
         Returns (reward (n,), event (n,)).
         """
-        return self._advance(
-            np.array(new_pos, dtype=np.float64),
-            np.array(new_heading, dtype=np.float64),
-            np.array(new_climb, dtype=np.float64),
-            time_up,
-            None,
+        n = self.n_uavs
+        given = (
+            np.array(new_pos, dtype=np.float64).reshape(n, 3),
+            np.array(new_heading, dtype=np.float64).reshape(n),
+            np.array(new_climb, dtype=np.float64).reshape(n),
         )
+        return self._advance(None, given, time_up)
 
-    def _advance(self, new_pos, new_heading, new_climb, time_up, trig):
-        """:meth:`advance` on float64 arrays of its own (kept, not copied); ``trig`` = (cos, sin)
-        of ``new_heading`` where the caller has them."""
-        cfg, rc = self.config, self.config.reward
+    def _advance(self, action, given, time_up):
+        """One step of the flying UAVs, to equation (1)'s state from ``action`` (n, 2) or to
+        ``given`` = (pos, heading, climb): the two compiled halves (:mod:`._step_kernel`)
+        around the ray cast. Returns (reward (n,), event (n,))."""
+        if _KERNELS is None:
+            _load_kernels()
+        step_before_cast, step_after_cast = _KERNELS
+        n, r = self.n_uavs, self.spec.n_rays
         was = self.active  # replaced below, never written in place
         everyone = bool(was.all())
-        step = new_pos - self.pos
-        moved = np.sqrt(np.add.reduce(step * step, axis=1))  # np.linalg.norm's arithmetic
-        if everyone:
-            self.pos, self.heading, self.climb = new_pos, new_heading, new_climb
-            self.path_length_m += moved
-        else:
-            m = was[:, None]  # trig stays: the flying UAVs' headings are new_heading's
-            self.pos = np.where(m, new_pos, self.pos)
-            self.heading = np.where(was, new_heading, self.heading)
-            self.climb = np.where(was, new_climb, self.climb)
-            self.path_length_m += np.where(was, moved, 0.0)
+        gp, gh, gc = (self.pos, self.heading, self.climb) if given is None else given
+        pos, heading, climb = np.empty((n, 3)), np.empty(n), np.empty(n)
+        new_dist, nearest, inside = np.empty(n), np.empty(n), np.empty(n, dtype=bool)
+        dirs, start, end = np.empty((n, r, 3)), np.empty((n * r, 3)), np.empty((n * r, 3))
+        state = (self.pos, self.heading, self.climb, was, everyone, self.goal) + self._fence
+        out = (pos, heading, climb, self.path_length_m, new_dist, inside, nearest, dirs)
+        a = self._no_action if action is None else action
+        fixed = self._body_cols + (self.ray_dirs, self._c_before)
+        k = step_before_cast(a, action is not None, gp, gh, gc, *state, *fixed, *out, start, end)
+        if k < 0:  # a flying UAV's action is NaN or outside [-1, 1]
+            a = validate_action(np.where(was[:, None], a, 0.0))  # raises, or clips within 1e-6
+            k = step_before_cast(a, True, gp, gh, gc, *state, *fixed, *out, start, end)
+        self.pos, self.heading, self.climb = pos, heading, climb
         self.t += 1
-
-        dmin, nearest_uav = self._clearance()
-        to_goal = self.goal - self.pos
-        new_dist = np.sqrt(np.add.reduce(to_goal * to_goal, axis=1))
-        inside = self.world.in_bounds(self.pos)
-        collided = (dmin < 0.0) | ~inside
-        arrived = new_dist <= cfg.arrival_radius_m
-        if not everyone:
-            collided &= was
-            arrived &= was
-        arrived &= ~collided
-        event = arrived.view(np.int8) | (collided.view(np.int8) << 1)  # EVENT_ARRIVED, _COLLIDED
-        if (self.t >= cfg.max_steps) if time_up is None else time_up:
-            event[was & (event == EVENT_NONE)] = EVENT_TRAPPED
-
         # rays of everyone who flew this step (their final observation too)
-        self.world.set_uav_positions(self.pos, was)
-        self._sense(was, trig, nearest_uav)
-        d1, d2, d3, d4 = rc.delta
-        r_trans = rc.alpha * (self.dist_goal - new_dist)
-        r_col = -rc.lam * np.exp(-rc.sigma * np.maximum(dmin, 0.0))
-        r_free = rc.r_free * (self.ranges_m[:, self._fwd_ray] >= self.spec.range_max_m)
-        reward = d1 * r_trans + d2 * r_col + d3 * r_free + d4 * rc.r_step
-        if rc.arrival_bonus or rc.collision_penalty:
-            reward = reward + rc.arrival_bonus * arrived + rc.collision_penalty * collided
-        if not everyone:
-            reward = np.where(was, reward, 0.0)
-        self.dist_goal = new_dist
-
-        finished = event != EVENT_NONE
-        self.outcome[finished] = event[finished]
-        if collided.any():  # rare: classify what each collided UAV hit
-            uav = nearest_uav - 2.0 * self.spec.uav_radius_m < 0.0
-            kind = np.where(~inside, HIT_BOUNDS, np.where(uav, HIT_UAV, HIT_OBSTACLE))
-            self.hit[collided] = kind[collided]
-        self.active = was & ~finished
+        self.world.set_uav_positions(pos, was)
+        if k:
+            self._cast(dirs, was, everyone, (start[: k * r], end[: k * r]), nearest)
+        else:
+            self.ray_dirs = dirs
+        cfg = self.config
+        obs_ranges = add_range_noise(self.ranges_m, cfg.range_sigma, self._noise_rng, self.spec)
+        tu = bool((self.t >= cfg.max_steps) if time_up is None else time_up)
+        reward, event = np.empty(n), np.empty(n, dtype=np.int8)
+        active, obs = np.empty(n, dtype=bool), np.empty((n, self.spec.obs_dim), dtype=np.float32)
+        step_after_cast(
+            pos, self.goal, heading, climb, self.ranges_m, obs_ranges,
+            self.world.clearance_m(pos), nearest, inside, new_dist, self.dist_goal, was,
+            everyone, tu, self._fwd_ray, self._c_after, self.obs,
+            reward, event, active, self.outcome, self.hit, obs,
+        )  # fmt: skip
         # finished bodies are parked by the next call's set_uav_positions; until then only
         # clearance() reads positions, and it ignores inactive UAVs.
-        obs = self._observe()
-        self.obs = obs if everyone else np.where(was[:, None], obs, self.obs)
+        self.dist_goal, self.active, self.obs = new_dist, active, obs
         return reward, event
 
     def close(self) -> None:

@@ -58,6 +58,8 @@ CLEARANCE_CUTOFF_M = 5.0
 RAY_CULL_MARGIN_M = 0.25
 """In a world without Bullet obstacles, a UAV's rays go to Bullet only if the floor, the ceiling
 or another UAV lies within range_max_m + this of it; the others read no hit, as Bullet would."""
+RAY_START_RADII = 1.02
+"""A ray starts this many UAV radii from its UAV's centre, just outside its own sphere."""
 _IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
 _HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
 
@@ -393,6 +395,9 @@ class World:
         self.uav_ids = np.array(_bodies(c, uav_shape, self._park_pos.tolist()))
         self._uav_id_list = [int(b) for b in self.uav_ids]
         self._uav_pos = self._park_pos.copy()
+        self._uav_rows = (
+            self._uav_pos.tolist()
+        )  # the bodies' positions, as set_uav_positions compares them
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
         self._own_all = None  # body id of each ray's caster when every UAV casts (cast_groups)
         self._all_uavs = np.arange(self.n_uavs)
@@ -427,13 +432,16 @@ class World:
 
     def set_uav_positions(self, pos_m: np.ndarray, active: np.ndarray) -> None:
         """Move the UAV bodies that moved; inactive UAVs are parked out of every ray's reach."""
-        target = np.where(active[:, None], pos_m, self._park_pos)
-        moved = np.flatnonzero((target != self._uav_pos).any(axis=1))
-        if moved.size:
-            reset, ids, rows, q = self._reset_pose, self._uav_id_list, target.tolist(), _IDENTITY_Q
-            for i in moved.tolist():
-                reset(ids[i], rows[i], q)
-        self._uav_pos = target
+        if active.all():
+            target = np.array(pos_m, dtype=np.float64)
+        else:
+            target = np.where(active[:, None], pos_m, self._park_pos)
+        rows = target.tolist()
+        reset, ids, q = self._reset_pose, self._uav_id_list, _IDENTITY_Q
+        for i, (row, old) in enumerate(zip(rows, self._uav_rows)):
+            if row != old:
+                reset(ids[i], row, q)
+        self._uav_pos, self._uav_rows = target, rows
 
     def cast_groups(
         self,
@@ -441,21 +449,27 @@ class World:
         dirs: np.ndarray,
         who: np.ndarray | None = None,
         uav_near: np.ndarray | None = None,
+        segments: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:
         """(k, r) ranges (m) of the r rays of each of k UAVs: :meth:`cast_rays` for rays in
         groups from UAV centres, without repeating the origins per ray.
 
         pos_m (k, 3) UAV centres, dirs (k, r, 3) unit directions, who (k,) their UAV indices
         (None: every UAV, in order); uav_near (k,) bool, optional: whether another UAV's centre
-        lies within range_max_m + radius + RAY_CULL_MARGIN_M (the caller may know). Only rays
-        that may meet a Bullet body go to Bullet: the same ranges as :meth:`cast_rays`.
+        lies within range_max_m + radius + RAY_CULL_MARGIN_M (the caller may know); segments,
+        optional: the rays' (start, end) points, (k·r, 3) each, ``pos + dirs·r0`` and ``pos +
+        dirs·range_max_m`` (the compiled step makes them). Only rays that may meet a Bullet
+        body go to Bullet: the same ranges as :meth:`cast_rays`.
         """
         rmax = self.spec.range_max_m
-        r0 = self.spec.uav_radius_m * 1.02
+        r0 = self.spec.uav_radius_m * RAY_START_RADII
         k, r = dirs.shape[:2]
-        c = pos_m[:, None, :]
-        start = (c + dirs * r0).reshape(-1, 3)
-        end = (c + dirs * rmax).reshape(-1, 3)
+        if segments is None:
+            c = pos_m[:, None, :]
+            start = (c + dirs * r0).reshape(-1, 3)
+            end = (c + dirs * rmax).reshape(-1, 3)
+        else:
+            start, end = segments
         if who is None:
             if k != self.n_uavs:
                 raise ValueError(f"cast_groups without who needs all {self.n_uavs} UAVs, got {k}")
@@ -505,7 +519,7 @@ class World:
         cast analytically (:class:`mardpg_sim.torus.TorusSet`) and the nearer hit is kept.
         """
         rmax = self.spec.range_max_m
-        r0 = self.spec.uav_radius_m * 1.02
+        r0 = self.spec.uav_radius_m * RAY_START_RADII
         start = origins + dirs * r0
         end = origins + dirs * rmax
         ranges = self._bullet_ranges(start, end, self.uav_ids[owner], r0, rmax)

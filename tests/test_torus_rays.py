@@ -7,7 +7,7 @@ import pytest
 from mardpg_core.spec import DEFAULT_SPEC, ray_directions_world
 from mardpg_sim.geometry import obstacle_sdf, quat_xyzw_to_matrix
 from mardpg_sim.torus import TorusSet
-from mardpg_sim.world import World
+from mardpg_sim.world import RAY_START_RADII, World
 
 TOL_M = 0.01
 
@@ -199,7 +199,7 @@ def test_ring_world_rays_agree_with_collision_sdf():
     """World.cast_rays in a generated rings world against the clearance SDF it collides on."""
     rng = np.random.default_rng(11)
     w = World.generate("rings", 0.1, 2, rng)
-    rmax, r0 = DEFAULT_SPEC.range_max_m, DEFAULT_SPEC.uav_radius_m * 1.02
+    rmax, r0 = DEFAULT_SPEC.range_max_m, DEFAULT_SPEC.uav_radius_m * RAY_START_RADII
     pts = rng.uniform([5, 5, 2], [75, 75, 58], (6000, 3))
     # near the tori: the rays this test is about
     pts = pts[

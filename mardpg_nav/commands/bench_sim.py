@@ -138,8 +138,10 @@ def _replay(sim, record: list, clock, bare_t: float, cast_t: float) -> tuple[flo
     """Replay the recorded steps of the current world: each step's bodies put back, then one
     bare rayTestBatch of that step's rays and one World.cast_groups of them (mean of
     REPLAYS), added to the running totals. Empties ``record``."""
+    from mardpg_sim.world import RAY_START_RADII
+
     w = sim.world
-    r0 = sim.spec.uav_radius_m * 1.02
+    r0 = sim.spec.uav_radius_m * RAY_START_RADII
     rmax = sim.spec.range_max_m
     for pos, was, flying, dirs in record:
         w.set_uav_positions(pos, was)
