@@ -291,3 +291,30 @@ def test_vec_and_process_collectors_agree():
     finally:
         pv.close()
         v.close()
+
+
+def test_step_actions_within_tolerance_clip_and_finished_rows_are_ignored():
+    """The compiled step validates only the flying UAVs' actions: 1 + 1e-7 flies as 1.0 (the
+    1e-6 tolerance of validate_action), a NaN in a finished UAV's row is ignored, a NaN in a
+    flying row raises and leaves the state as it was."""
+    cfg = SimConfig(scene="pillars", density=0.1, uavs=3)
+    a, b = MultiUAVSim(cfg), MultiUAVSim(cfg)
+    a.reset(4)
+    b.reset(4)
+    act = np.array([[1.0 + 1e-7, -0.2], [0.3, -1.0 - 1e-7], [0.0, 0.5]])
+    oa, ra, _, _ = a.step(act)
+    ob, rb, _, _ = b.step(np.clip(act, -1.0, 1.0))
+    np.testing.assert_array_equal(oa, ob)
+    np.testing.assert_array_equal(ra, rb)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    a.active[2] = False  # as if UAV 2 had finished
+    before = (a.pos.copy(), a.path_length_m.copy(), a.t)
+    with pytest.raises(ValueError, match="NaN"):
+        a.step(np.array([[np.nan, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    np.testing.assert_array_equal(a.pos, before[0])
+    np.testing.assert_array_equal(a.path_length_m, before[1])
+    assert a.t == before[2]
+    pos2 = a.pos[2].copy()
+    a.step(np.array([[0.0, 0.0], [0.0, 0.0], [np.nan, np.nan]]))
+    np.testing.assert_array_equal(a.pos[2], pos2)
+    assert a.t == before[2] + 1
