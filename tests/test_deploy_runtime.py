@@ -21,6 +21,8 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from procs import default_sigint  # noqa: E402
+
 from deploy import mavlink_io as mio  # noqa: E402
 from hil.mock_autopilot import MockThread  # noqa: E402
 from mardpg_core.spec import DEFAULT_SPEC, Spec  # noqa: E402
@@ -81,7 +83,12 @@ class Fly:
         self._err = open(self.stderr_path, "w")  # noqa: SIM115
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(
-            cmd, cwd=ROOT, stdout=self._err, stderr=subprocess.STDOUT, env=env
+            cmd,
+            cwd=ROOT,
+            stdout=self._err,
+            stderr=subprocess.STDOUT,
+            env=env,
+            preexec_fn=default_sigint,
         )
 
     @property

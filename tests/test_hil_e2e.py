@@ -18,6 +18,8 @@ pytest.importorskip("pybullet")
 pytest.importorskip("onnxruntime")
 pytest.importorskip("torch")
 
+from procs import default_sigint  # noqa: E402
+
 from hil.faults import FaultConfig  # noqa: E402
 from hil.launcher import REPO_ROOT, HilConfig, run_hil  # noqa: E402
 
@@ -283,6 +285,7 @@ def test_no_child_left_after_signal(goal_seeker, tmp_path, sig, code):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         start_new_session=True,
+        preexec_fn=default_sigint,
     )
     try:
         t_end = time.monotonic() + 60
