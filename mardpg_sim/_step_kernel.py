@@ -73,7 +73,7 @@ def step_before_cast(
                 dirs[i, j, 2] = old_dirs[i, j, 2]
             continue
         if use_action:
-            h = (heading[i] + a[i, 0] * k_steer + _PI) % _TWO_PI - _PI
+            h = _wrap(heading[i] + a[i, 0] * k_steer)
             cl = min(max(climb[i] + a[i, 1] * k_steer, -max_climb), max_climb)
             cp = math.cos(cl)
             ch = math.cos(h)
@@ -140,13 +140,14 @@ def step_after_cast(
     observation (``obs_ranges`` are the readings it shows; the others' rows copied from
     ``old_obs``). c = (uav_radius_m, arrival_radius_m, range_max_m, goal_dist_scale_m,
     goal_dist_clip, alpha, lam, sigma, r_free, δ1, δ2, δ3, δ4 · r_step, arrival bonus,
-    collision penalty, extras on (1/0))."""
+    collision penalty); the two extras are added only where one of them is non-zero, as the
+    numpy step added them."""
     n = pos.shape[0]
     r = ranges.shape[1]
     R, arr_r, rmax, g_scale, g_clip = c[0], c[1], c[2], c[3], c[4]
     alpha, lam, sigma, r_free = c[5], c[6], c[7], c[8]
     d1, d2, d3, step_term, bonus, penalty = c[9], c[10], c[11], c[12], c[13], c[14]
-    extras = c[15] != 0.0
+    extras = bonus != 0.0 or penalty != 0.0
     two_r = 2.0 * R
     for i in range(n):
         dmin = world_clear[i] - R

@@ -187,11 +187,10 @@ class MultiUAVSim:
             [s.max_steer_rad, s.max_climb_rad, s.step_length_m, r0, s.range_max_m]
         )
         d1, d2, d3, d4 = rc.delta
-        extras = 1.0 if (rc.arrival_bonus or rc.collision_penalty) else 0.0
         self._c_after = np.array(
             [s.uav_radius_m, config.arrival_radius_m, s.range_max_m, s.goal_dist_scale_m,
              s.goal_dist_clip, rc.alpha, rc.lam, rc.sigma, rc.r_free, d1, d2, d3,
-             d4 * rc.r_step, rc.arrival_bonus, rc.collision_penalty, extras]
+             d4 * rc.r_step, rc.arrival_bonus, rc.collision_penalty]
         )  # fmt: skip
 
     def _forward_ray_index(self) -> int:
