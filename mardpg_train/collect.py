@@ -116,7 +116,6 @@ class CollectorCore:
             self._reset_world(i)
         self.h = np.zeros((self.k, self.n, self.hs), np.float32)
         self.c = np.zeros((self.k, self.n, self.hs), np.float32)
-        self.noise = np.zeros((self.k, self.n, 2))  # correlated exploration noise state
         self.bufs = [self._empty(i) for i in range(self.k)]
         self.env_steps = 0
         # diagnostics for `mardpg bench train` (not checkpointed): flying UAVs stepped, episodes
@@ -197,15 +196,10 @@ class CollectorCore:
         self.active[i][sl] = True
 
     def _explore(self, a: np.ndarray, sigma: float) -> np.ndarray:
-        """Exploration noise: per-step Gaussian, or AR(1) with the same per-step spread."""
+        """Exploration noise: per-step Gaussian of spread ``sigma``."""
         if sigma <= 0:
             return a
-        eps = self.rng.normal(0.0, 1.0, size=a.shape)
-        if self.cfg.noise_type == "gaussian":
-            return a + sigma * eps
-        rho = self.cfg.noise_corr
-        self.noise = rho * self.noise + np.sqrt(1.0 - rho**2) * eps
-        return a + sigma * self.noise
+        return a + sigma * self.rng.normal(0.0, 1.0, size=a.shape)
 
     def seed_of(self, i: int, episode: int | None = None) -> int:
         ep = int(self.ep_idx[i]) if episode is None else episode
@@ -287,7 +281,6 @@ class CollectorCore:
                 cpu["reset_s"] += clock() - t0
                 self.h[i] = 0.0
                 self.c[i] = 0.0
-                self.noise[i] = 0.0
                 self.bufs[i] = self._empty(i)
             self.env_steps += self.k
         cpu["collect_s"] += clock() - t_start
@@ -307,7 +300,6 @@ class CollectorCore:
         return {
             "stage": self.stage,
             "ep_stage": self.ep_stage.copy(),
-            "noise": self.noise.copy(),
             "envs": list(self.envs),
             "ep_idx": self.ep_idx.copy(),
             "obs": self.obs.copy(),
@@ -329,7 +321,6 @@ class CollectorCore:
         self.env_steps = int(d["env_steps"])
         self.rng.bit_generator.state = d["rng"]
         self.bufs = [{k: list(v) for k, v in b.items()} for b in d["bufs"]]
-        self.noise = np.asarray(d.get("noise", np.zeros_like(self.noise))).copy()
         # each world replays its open episode at the stage it was started in
         self.stage = int(d.get("stage", 0))
         ep_stage = np.asarray(d.get("ep_stage", np.zeros(self.k, np.int64)))

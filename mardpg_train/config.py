@@ -27,11 +27,16 @@ ALGOS: dict[str, dict[str, Any]] = {
 SHARING = ("lower", "full", "none")
 CRITIC_LAYOUTS = ("joint", "agent")
 DEVICES = ("auto", "cpu", "cuda")
-NOISE_TYPES = ("gaussian", "ar1")
 # Options that were measured not to help and left the product (docs/notes/training-history.md).
 # A saved config or checkpoint may still name them: at these values they are dropped, at any
 # other value loading stops with one sentence naming the option.
-RETIRED: dict[str, Any] = {"expert": "gap", "actor_base": "none", "bc_q_filter": False}
+RETIRED: dict[str, Any] = {
+    "expert": "gap",
+    "actor_base": "none",
+    "bc_q_filter": False,
+    "noise_type": "gaussian",
+    "noise_corr": 0.9,
+}
 # Fields whose default changed after runs were saved without them: the value those runs used.
 # (runs saved before the paper density axis trained on the volume fraction)
 PREDATED: dict[str, Any] = {"critic_layout": "joint", "density_scale": "volume"}
@@ -179,15 +184,6 @@ class TrainConfig:
         0.8, "held-out success on the current stage's worlds that advances the curriculum"
     )
     # --- exploration
-    noise_type: str = _f(
-        "gaussian",
-        "exploration noise: gaussian = independent per step; ar1 = temporally correlated "
-        "(AR(1), coefficient --noise-corr) with the same per-step spread",
-        choices=NOISE_TYPES,
-    )
-    noise_corr: float = _f(
-        0.9, "AR(1) coefficient of --noise-type ar1 (time constant ~1/(1-c) steps)"
-    )
     noise_start: float = _f(0.3, "Gaussian exploration sigma at the start (action units)")
     noise_end: float = _f(0.05, "Gaussian exploration sigma after the decay")
     noise_decay_steps: int = _f(500_000, "env steps of linear sigma decay")
@@ -255,12 +251,6 @@ class TrainConfig:
             raise ValueError(
                 f"unknown critic_layout {self.critic_layout!r}; expected one of {CRITIC_LAYOUTS}"
             )
-        if self.noise_type not in NOISE_TYPES:
-            raise ValueError(
-                f"unknown noise_type {self.noise_type!r}; expected one of {NOISE_TYPES}"
-            )
-        if not 0.0 <= self.noise_corr < 1.0:
-            raise ValueError(f"noise_corr must lie in [0, 1), got {self.noise_corr}")
         if not 0.0 < self.curriculum_threshold <= 1.0:
             raise ValueError(
                 f"curriculum_threshold must lie in (0, 1], got {self.curriculum_threshold}"

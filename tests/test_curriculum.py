@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -144,18 +143,6 @@ def test_resume_with_another_schedule_is_refused(tmp_path):
     other = TrainConfig(**{**TINY, "curriculum": "2:0.0,3:0.0"})
     with pytest.raises(ValueError, match="settings differ from the saved run: curriculum"):
         Trainer(other, tmp_path / "r", resume=True, progress=False, tensorboard=False)
-
-
-def test_ar1_noise_has_the_per_step_spread_and_is_correlated():
-    cfg = TrainConfig(**{**TINY, "curriculum": "", "noise_type": "ar1", "noise_corr": 0.9})
-    core = CollectorCore(cfg.to_dict(), cfg.sim_config(), [0], 1, 0)
-    try:
-        xs = np.stack([core._explore(np.zeros((1, 3, 2)), 0.3) for _ in range(4000)])
-    finally:
-        core.close()
-    x = xs[:, 0, 0, 0]
-    assert abs(x[200:].std() - 0.3) < 0.03
-    assert abs(np.corrcoef(x[200:-1], x[201:])[0, 1] - 0.9) < 0.03
 
 
 class _UntilAdvance(Trainer):

@@ -370,14 +370,21 @@ def test_bc_weight_decays_and_pulls_the_actor_to_the_expert():
 
 def test_retired_options_load_at_their_old_default_and_are_refused_otherwise():
     """Configs and checkpoints of older builds name options that left the product (the stored-
-    label experts, the gap base under the actor, the Q-filter): at their old defaults they are
-    dropped; set to anything else, loading stops with one sentence naming the option."""
+    label experts, the gap base under the actor, the Q-filter, correlated exploration noise): at
+    their old defaults they are dropped; set to anything else, loading stops with one sentence
+    naming the option."""
     from mardpg_train.checkpoint import build_group
     from mardpg_train.config import RETIRED
 
     old = dict(_cfg().to_dict(), **RETIRED)
     assert TrainConfig.from_dict(old) == TrainConfig.from_dict(_cfg().to_dict())
-    for name, value in (("expert", "oracle"), ("actor_base", "gap"), ("bc_q_filter", True)):
+    for name, value in (
+        ("expert", "oracle"),
+        ("actor_base", "gap"),
+        ("bc_q_filter", True),
+        ("noise_type", "ar1"),
+        ("noise_corr", 0.5),
+    ):
         with pytest.raises(ValueError, match=f"sets {name}=.*retired"):
             TrainConfig.from_dict(dict(old, **{name: value}))
     meta = {
@@ -420,8 +427,14 @@ def test_renamed_fields_load_under_their_current_name():
     }
     before = [n for n, tc in configs.items() if "noise_sigma" in tc]
     assert len(saved) == 11 and len(before) == 5, sorted(configs)  # 6 saved after the rename
+    retired = {n for n, tc in configs.items() if tc.get("noise_type", "gaussian") != "gaussian"}
+    assert retired == {"docs/notes/data/mardpg_ar1_curriculum_table1_u5_best.pt"}
     for name, tc in configs.items():
         assert ("noise_sigma" in tc) != ("range_sigma" in tc), name
+        if name in retired:  # trained with an option that has left the product: refused
+            with pytest.raises(ValueError, match="sets noise_type='ar1'.*retired"):
+                TrainConfig.from_dict(tc)
+            continue
         assert (
             TrainConfig.from_dict(tc).range_sigma
             == tc.get("noise_sigma", tc.get("range_sigma"))

@@ -1,7 +1,7 @@
 """``mardpg bench explore``: what exploration noise does to the training episodes.
 
 Flies the real collector (the training worlds and seeds of ``mardpg train``) with a fixed actor
-— the untrained initial actor, or the actors of a checkpoint — under each noise type and scale,
+— the untrained initial actor, or the actors of a checkpoint — under each exploration scale,
 and prints the share of UAVs that collide, arrive or are trapped. It measures how many of the
 episodes a run learns from end in a crash because of the noise alone.
 """
@@ -20,7 +20,6 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--checkpoint", default="", help="actors of this run / .pt (default: the initial actor)"
     )
     parser.add_argument("--sigmas", default="0,0.1,0.2,0.3", help="comma-separated noise scales")
-    parser.add_argument("--types", default="gaussian,ar1", help="comma-separated noise types")
     parser.add_argument("--uavs", type=int, default=5, help="UAVs per world")
     parser.add_argument("--scene", default="pillars", help="scene family")
     parser.add_argument(
@@ -35,13 +34,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mardpg_train.collect import CollectorCore
-    from mardpg_train.config import NOISE_TYPES, TrainConfig
+    from mardpg_train.config import TrainConfig
 
     sigmas = [float(s) for s in args.sigmas.split(",") if s.strip()]
-    types = [t.strip() for t in args.types.split(",") if t.strip()]
-    for t in types:
-        if t not in NOISE_TYPES:
-            raise ValueError(f"--types: unknown noise type {t!r}; expected {NOISE_TYPES}")
     if any(s < 0 for s in sigmas) or args.episodes < 1:
         raise ValueError("--sigmas must be >= 0 and --episodes >= 1")
     world = dict(
@@ -60,42 +55,40 @@ def run(args: argparse.Namespace) -> int:
             actor_hidden=tc.get("actor_hidden", 64),
         )
         state = group.state_dict()  # what the collector's own ActorGroup loads
+    cfg = base.validate()
     out = []
-    for t in types:
-        for s in sigmas:
-            cfg = TrainConfig(**{**base.to_dict(), "noise_type": t}).validate()
-            core = CollectorCore(
-                cfg.to_dict(), cfg.sim_config(), list(range(cfg.n_envs)), cfg.n_envs, 0
-            )
-            outcomes, lengths = [], []
-            try:
-                first = True
-                while len(lengths) < args.episodes:
-                    _, stats, _ = core.collect(50, s, state if first else None)
-                    first = False
-                    for st in stats:
-                        outcomes.append(st["outcome"])
-                        lengths.append(st["length"])
-            finally:
-                core.close()
-            o = np.concatenate(outcomes)
-            row = {
-                "noise_type": t,
-                "sigma": s,
-                "episodes": len(lengths),
-                "uav_flights": int(o.size),
-                "collided": round(float(np.mean(o == 2)), 3),
-                "arrived": round(float(np.mean(o == 1)), 3),
-                "trapped": round(float(np.mean(o == 3)), 3),
-                "mean_length": round(float(np.mean(lengths)), 1),
-            }
-            out.append(row)
-            print(
-                f"{t:8s} sigma {s:4.2f}: {row['episodes']} episodes, {row['uav_flights']} flights: "
-                f"collided {row['collided']:.1%}, arrived {row['arrived']:.1%}, "
-                f"trapped {row['trapped']:.1%}, mean length {row['mean_length']}",
-                flush=True,
-            )
+    for s in sigmas:
+        core = CollectorCore(
+            cfg.to_dict(), cfg.sim_config(), list(range(cfg.n_envs)), cfg.n_envs, 0
+        )
+        outcomes, lengths = [], []
+        try:
+            first = True
+            while len(lengths) < args.episodes:
+                _, stats, _ = core.collect(50, s, state if first else None)
+                first = False
+                for st in stats:
+                    outcomes.append(st["outcome"])
+                    lengths.append(st["length"])
+        finally:
+            core.close()
+        o = np.concatenate(outcomes)
+        row = {
+            "sigma": s,
+            "episodes": len(lengths),
+            "uav_flights": int(o.size),
+            "collided": round(float(np.mean(o == 2)), 3),
+            "arrived": round(float(np.mean(o == 1)), 3),
+            "trapped": round(float(np.mean(o == 3)), 3),
+            "mean_length": round(float(np.mean(lengths)), 1),
+        }
+        out.append(row)
+        print(
+            f"sigma {s:4.2f}: {row['episodes']} episodes, {row['uav_flights']} flights: "
+            f"collided {row['collided']:.1%}, arrived {row['arrived']:.1%}, "
+            f"trapped {row['trapped']:.1%}, mean length {row['mean_length']}",
+            flush=True,
+        )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(
