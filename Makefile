@@ -31,7 +31,7 @@ lint: install
 # tests on the AVX2 (X86_V3) kernels, whatever wider ones its CPU has.
 export NPY_DISABLE_CPU_FEATURES := X86_V4 AVX512_ICL AVX512_SPR
 test: install lint
-	$(BIN)/python -m pytest -n 2 -m "(unit or integration) and not slow" tests
+	$(BIN)/python -m pytest -n 2 --durations=15 -m "(unit or integration) and not slow" tests
 
 test-unit: install
 	$(BIN)/python -m pytest -n 2 -m "unit and not slow" tests
