@@ -192,6 +192,11 @@ class TrainConfig:
     eval_episodes: int = _f(8, "held-out worlds per evaluation")
     eval_seed: int = _f(1, "base seed of the held-out evaluation worlds (10**6 + base*10**4 + k)")
     checkpoint_every: int = _f(1000, "updates between checkpoints")
+    keep_eval_actors: bool = _f(
+        False,
+        "also keep the actors of every evaluation on the target as RUN/evals/actors-UPDATES.pt, "
+        "to choose a checkpoint afterwards on more worlds than the in-run evaluation flies",
+    )
     log_every: int = _f(20, "updates between loss logs")
     ray: bool = _f(
         False,

@@ -44,6 +44,7 @@ RESUMABLE_OVERRIDES = (
     "eval_every",
     "eval_episodes",
     "checkpoint_every",
+    "keep_eval_actors",
     "log_every",
     "torch_threads",
     "device",
@@ -244,6 +245,8 @@ class Trainer:
         ):
             self.best = row
             self._write_best()
+        if final and cfg.keep_eval_actors:
+            self._write_actors(row, self.run_dir / "evals" / f"actors-{row['updates']:06d}.pt")
         nxt = next_stage(
             self.stage, len(self.stages), row["success_rate"], cfg.curriculum_threshold
         )
@@ -259,10 +262,14 @@ class Trainer:
         return row
 
     def _write_best(self) -> None:
-        meta = actors_meta(self.cfg, self.spec, self.best, self._counters())
-        atomic_torch_save(
-            {"meta": meta, "actors": self.learner.actor_state_cpu()}, self.run_dir / "best.pt"
-        )
+        self._write_actors(self.best, self.run_dir / "best.pt")
+
+    def _write_actors(self, row: dict, path: Path) -> None:
+        """The evaluated actors with the evaluation ``row`` in their meta (``mardpg eval`` and
+        ``mardpg export`` read the file)."""
+        path.parent.mkdir(exist_ok=True)
+        meta = actors_meta(self.cfg, self.spec, row, self._counters())
+        atomic_torch_save({"meta": meta, "actors": self.learner.actor_state_cpu()}, path)
 
     # ------------------------------------------------------------------ logging
     def _log(self, tag: str, value: float) -> None:

@@ -74,6 +74,28 @@ def test_best_is_chosen_among_rl_only_evaluations_of_a_warm_start(tmp_path):
     assert res["best"] is None and not (tmp_path / "g" / "best.pt").exists()
 
 
+def test_keep_eval_actors_writes_the_actors_of_every_target_evaluation(tmp_path):
+    from mardpg_train.checkpoint import load_actor_group
+
+    res, _, _ = _train(_tiny(eval_every=2, eval_episodes=1, keep_eval_actors=True), tmp_path / "k")
+    rows = (tmp_path / "k" / "eval.csv").read_text().splitlines()[1:]
+    kept = sorted((tmp_path / "k" / "evals").glob("actors-*.pt"))
+    assert [p.name for p in kept] == [f"actors-{int(r.split(',')[2]):06d}.pt" for r in rows]
+    assert len(kept) >= 2
+    best = torch.load(tmp_path / "k" / "best.pt", weights_only=False)
+    same = torch.load(
+        kept[[int(r.split(",")[2]) for r in rows].index(res["best"]["updates"])], weights_only=False
+    )
+    assert same["meta"]["eval"] == best["meta"]["eval"]
+    for k, v in best["actors"].items():
+        assert torch.equal(v, same["actors"][k]), k
+    group, meta = load_actor_group(str(kept[-1]))  # what mardpg eval --policy reads
+    assert meta["eval"]["updates"] == int(rows[-1].split(",")[2]) and group.k >= 1
+    # off by default: no evals/ folder
+    _train(_tiny(eval_every=2, eval_episodes=1), tmp_path / "d")
+    assert not (tmp_path / "d" / "evals").exists()
+
+
 def test_actor_average_is_evaluated_saved_and_restarted_at_a_stage_advance(tmp_path, monkeypatch):
     import mardpg_train.trainer as trainer_mod
     from mardpg_train.learner import Learner
