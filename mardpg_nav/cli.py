@@ -39,7 +39,7 @@ BENCHES: dict[str, tuple[str, str]] = {
         "bench_wall",
         "HIL flights at a wall across the path against a slow vehicle: wall touches",
     ),
-    "explore": ("bench_explore", "collision share of training episodes per noise type and scale"),
+    "explore": ("bench_explore", "collision share of training episodes per noise scale"),
 }
 
 

@@ -90,7 +90,7 @@ def test_keep_eval_actors_writes_the_actors_of_every_target_evaluation(tmp_path)
     for k, v in best["actors"].items():
         assert torch.equal(v, same["actors"][k]), k
     group, meta = load_actor_group(str(kept[-1]))  # what mardpg eval --policy reads
-    assert meta["eval"]["updates"] == int(rows[-1].split(",")[2]) and group.k >= 1
+    assert meta["eval"]["updates"] == int(rows[-1].split(",")[2]) and group.k == TINY["uavs"]
     # off by default: no evals/ folder
     _train(_tiny(eval_every=2, eval_episodes=1), tmp_path / "d")
     assert not (tmp_path / "d" / "evals").exists()
