@@ -121,6 +121,17 @@ def load_actors(path: str | os.PathLike):
     return list(group.actors), meta
 
 
+def write_selected(src: str | os.PathLike, dst: str | os.PathLike, selection: dict) -> Path:
+    """Copy checkpoint ``src``'s actors and metadata to ``dst`` (atomic), with ``selection``
+    (how it was chosen: worlds, episodes, figures) in ``meta["selection"]``. Learner and
+    collector state are left behind: the copy is what ``best.pt`` is, a policy file."""
+    d = _load(resolve(src))
+    out = Path(dst)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_torch_save({"meta": dict(d["meta"], selection=selection), "actors": d["actors"]}, out)
+    return out
+
+
 def load_policy(path: str | os.PathLike, name: str | None = None):
     """A :class:`~mardpg_train.policy.NumpyPolicy` from a checkpoint file or run folder."""
     from .policy import NumpyPolicy

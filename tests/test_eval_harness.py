@@ -244,3 +244,56 @@ def test_two_policies_over_team_sizes_of_one_density_pool_without_clashing():
     rep = run_sweep(pols, conds, eval_seeds(0, 2), workers=1)
     assert rep["overall"]["gap"]["episodes"] == 4
     assert rep["overall"]["gap"]["vs"]["policy"] == "greedy"
+
+
+def test_select_writes_the_best_checkpoint_with_the_figures_it_was_chosen_on(tmp_path, capsys):
+    import shutil
+    from pathlib import Path
+
+    import torch
+
+    from mardpg_nav.commands.eval import selection_key
+    from mardpg_train.checkpoint import load_policy
+
+    data = Path(__file__).resolve().parents[1] / "docs" / "notes" / "data"
+    # two runs' kept actors of one name: the labels take the run folder
+    cands = []
+    for run, src in (
+        ("runA", "mardpg_late50_seed1_selected_table1_u5.pt"),
+        ("runB", "mardpg_rl_only_pillars_u5_d005_best.pt"),
+    ):
+        (tmp_path / run / "evals").mkdir(parents=True)
+        cands.append(tmp_path / run / "evals" / "actors-000300.pt")
+        shutil.copy(data / src, cands[-1])
+    out, rep = tmp_path / "sel" / "selected.pt", tmp_path / "r.json"
+    argv = ["eval", "--scene", "pillars", "--density", "0.1", "--uavs", "3", "--episodes", "3"]
+    argv += ["--max-steps", "300", "--workers", "1", "--quiet", "--json", str(rep)]
+    rc = main([*argv, "--policy", str(cands[0]), "--policy", str(cands[1]), "--select", str(out)])
+    assert rc == 0
+    overall = json.loads(rep.read_text())["overall"]
+    assert set(overall) == {"runA/actors-000300", "runB/actors-000300"}
+    label = max(overall, key=lambda k: selection_key(overall[k]))
+    assert label == "runA/actors-000300"
+    chosen = cands[0]
+    printed = capsys.readouterr().out.strip().splitlines()[-1]
+    assert printed.startswith(f"selected {label}: success ") and printed.endswith(str(out))
+    saved, src = (torch.load(p, weights_only=False) for p in (out, chosen))
+    assert set(saved) == {"meta", "actors"}
+    for k, v in src["actors"].items():
+        assert torch.equal(v, saved["actors"][k]), k
+    sel = saved["meta"]["selection"]
+    assert sel["source"] == str(chosen) and sel["candidates"] == 2 and sel["seed"] == 0
+    assert sel["episodes"] == 3 and sel["success_rate"] == overall[label]["success_rate"]
+    assert saved["meta"]["eval"] == src["meta"]["eval"]  # the in-run figures stay
+    assert load_policy(out).actors  # a policy file, as best.pt is
+
+
+def test_select_refuses_a_candidate_that_is_not_a_checkpoint(tmp_path, capsys):
+    from pathlib import Path
+
+    ckpt = Path(__file__).resolve().parents[1] / "docs/notes/data/mardpg_rl_table1_u5_best.pt"
+    out = tmp_path / "s.pt"
+    rc = main(["eval", "--policy", "greedy", "--policy", str(ckpt), "--select", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--select" in err[0] and "greedy" in err[0]
+    assert not out.exists()

@@ -253,3 +253,40 @@ def test_compiled_grid_sdf_bit_identical_to_numpy_and_exact(scene):
         assert (got[~near] == cutoff).all()
     assert oset.sdf(pts[:0], CLEARANCE_CUTOFF_M).shape == (0,)
     w.close()
+
+
+def test_scene_weights_set_the_families_shares_and_uniform_keeps_the_stored_draw():
+    from collections import Counter
+
+    from mardpg_sim.world import resolve_scene
+
+    seeds = range(1000)
+    # no weights: the draw every stored seed was made with
+    for s in seeds:
+        assert resolve_scene("all", np.random.default_rng(s)) == str(
+            np.random.default_rng(s).choice(SCENES)
+        )
+    drawn = Counter(resolve_scene("all", np.random.default_rng(s), (1, 1, 1, 2)) for s in seeds)
+    assert drawn == {"rings": 416, "forest": 204, "cylinders": 204, "pillars": 176}
+    only = {resolve_scene("all", np.random.default_rng(s), (0, 0, 0, 1)) for s in range(50)}
+    assert only == {"rings"}
+    assert resolve_scene("forest", np.random.default_rng(0), (0, 0, 0, 1)) == "forest"
+    sim = MultiUAVSim(SimConfig(scene="all", density=0.1, uavs=2, scene_weights=(0, 0, 1, 0)))
+    try:
+        assert {(sim.reset(s), sim.scene)[1] for s in range(4)} == {"forest"}
+    finally:
+        sim.close()
+
+
+@pytest.mark.parametrize(
+    "kw, needle",
+    [
+        (dict(scene="pillars", scene_weights=(1, 1, 1, 2)), "needs scene='all'"),
+        (dict(scene="all", scene_weights=(1, 1, 2)), "4 finite weights"),
+        (dict(scene="all", scene_weights=(1, 1, -1, 2)), "4 finite weights"),
+        (dict(scene="all", scene_weights=(0, 0, 0, 0)), "not all be 0"),
+    ],
+)
+def test_bad_scene_weights_are_one_clear_error(kw, needle):
+    with pytest.raises(ValueError, match=needle):
+        SimConfig(**kw)

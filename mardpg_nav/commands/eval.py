@@ -120,6 +120,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="only summarise: Fig. 10 (final return and time to converge vs UAVs) from "
         "training run folders; prints a table, and with --plot DIR draws fig10.png",
     )
+    o.add_argument(
+        "--select",
+        metavar="FILE",
+        help="choose among the checkpoint policies the one with the highest overall success "
+        "(ties: lower collision, then higher reward) and write its actors to FILE with the "
+        "figures it was chosen on; fly worlds the report does not use, e.g. --seed 2 for "
+        "Table I, whose own seeds are base 0 (docs/TRAINING.md)",
+    )
     o.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -186,6 +194,22 @@ def describe_policy(arg: str) -> tuple[str, str, str | None]:
     )
 
 
+def _unique_labels(described: list[tuple]) -> list[tuple]:
+    """Files of one name from different folders (two runs' ``evals/actors-006900.pt``) get
+    their folder in the label: the first folder above them that is not ``evals``."""
+    paths: dict[str, set] = {}
+    for _, _, label, _, path in described:
+        if path is not None:
+            paths.setdefault(label, set()).add(str(Path(path).resolve()))
+    out = []
+    for arg, plus, label, kind, path in described:
+        if path is not None and len(paths[label]) > 1:
+            up = [d.name for d in Path(path).resolve().parents if d.name and d.name != "evals"]
+            label = f"{up[0]}/{label}" if up else label
+        out.append((arg, plus, label, kind, path))
+    return out
+
+
 def _policy_args(values: list[str] | None) -> list[str]:
     out: list[str] = []
     for v in values or []:
@@ -227,6 +251,11 @@ def _validate(args) -> None:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.plot_episodes < 0:
         raise ValueError(f"--plot-episodes must be >= 0, got {args.plot_episodes}")
+    if getattr(args, "select", None) and (args.from_json or args.training_curves):
+        raise ValueError(
+            "--select chooses among evaluated --policy checkpoints; "
+            "--training-curves and --from-json only plot"
+        )
     if args.from_json and args.policy:
         raise ValueError(
             "--from-json only re-plots a saved sweep; it cannot be combined with --policy"
@@ -304,9 +333,60 @@ def evaluate_cli(args, names: list[str]) -> int:
     """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0."""
     factories = build_policies(args, names)
     conditions = build_conditions(args)
+    if getattr(args, "select", None):
+        check_selectable(factories)
     report = evaluate(args, factories, conditions)
     write_outputs(args, report, factories, conditions)
+    if getattr(args, "select", None):
+        write_selection(args, report, factories)
     return 0
+
+
+def check_selectable(factories: dict) -> None:
+    """``--select`` copies a checkpoint's actors: every candidate must be one, unshielded."""
+    bad = [
+        label
+        for label, f in factories.items()
+        if f.args[0] != "checkpoint" or f.keywords.get("shield")
+    ]
+    if bad:
+        raise ValueError(
+            f"--select chooses among torch checkpoints (e.g. RUN/evals/actors-*.pt); "
+            f"not one: {', '.join(bad)}"
+        )
+
+
+def selection_key(overall: dict):
+    """The order ``--select`` ranks policies by: success, then fewer collisions, then reward."""
+    return (overall["success_rate"], -overall["collision_rate"], overall["mean_reward"])
+
+
+def write_selection(args, report: dict, factories: dict) -> None:
+    """Write the best policy's actors to ``--select`` FILE; one line on stdout names it."""
+    from mardpg_train.checkpoint import write_selected
+
+    label = max(report["overall"], key=lambda k: selection_key(report["overall"][k]))
+    best = report["overall"][label]
+    meta = report["meta"]
+    selection = {
+        "source": factories[label].args[1],
+        "candidates": len(factories),
+        "command": meta["command"],
+        "sweep": meta["sweep"],
+        "seed": meta["seed"],
+        "episodes_per_condition": meta["episodes"],
+        **{
+            k: best[k]
+            for k in ("episodes", "success_rate", "success_ci95", "collision_rate", "mean_reward")
+        },
+    }
+    out = write_selected(factories[label].args[1], args.select, selection)
+    ci = best.get("success_ci95")  # None on too few episodes for an interval
+    ci_txt = f" ({100 * ci[0]:.1f}-{100 * ci[1]:.1f})" if ci else ""
+    print(
+        f"selected {label}: success {100 * best['success_rate']:.1f} %{ci_txt} over "
+        f"{best['episodes']} episodes, the best of {len(factories)}; wrote {out}"
+    )
 
 
 def build_policies(args, names: list[str]) -> dict:
@@ -327,6 +407,7 @@ def build_policies(args, names: list[str]) -> dict:
         )
         for arg in names
     ]
+    described = _unique_labels(described)
     learned = ("onnx", "checkpoint")
     if getattr(args, "shield", False) and not any(
         kind in learned for _, _, _, kind, _ in described
@@ -445,7 +526,8 @@ def write_outputs(args, report: dict, factories: dict, conditions: list) -> None
                 pol = factory()
                 cfg = cond.sim_config(spec=getattr(pol, "spec", None))
                 for rec in evaluate_records(pol, cfg, seeds[:k], keep_trajectories=True):
-                    name = f"traj_{label}_{rec.scene}_d{cond.density:g}_n{cond.uavs}_{rec.seed}.png"
+                    stem = label.replace("/", "_")  # a run-qualified label names no folder
+                    name = f"traj_{stem}_{rec.scene}_d{cond.density:g}_n{cond.uavs}_{rec.seed}.png"
                     title = (
                         f"{label}: {rec.scene}, density {cond.density:g}, {cond.uavs} UAVs, "
                         f"seed {rec.seed}"
