@@ -268,7 +268,8 @@ def test_select_writes_the_best_checkpoint_with_the_figures_it_was_chosen_on(tmp
     out, rep = tmp_path / "sel" / "selected.pt", tmp_path / "r.json"
     argv = ["eval", "--scene", "pillars", "--density", "0.1", "--uavs", "3", "--episodes", "3"]
     argv += ["--max-steps", "300", "--workers", "1", "--quiet", "--json", str(rep)]
-    rc = main([*argv, "--policy", str(cands[0]), "--policy", str(cands[1]), "--select", str(out)])
+    # several files after one --policy, as a shell glob gives them
+    rc = main([*argv, "--policy", str(cands[0]), str(cands[1]), "--select", str(out)])
     assert rc == 0
     overall = json.loads(rep.read_text())["overall"]
     assert set(overall) == {"runA/actors-000300", "runB/actors-000300"}

@@ -26,14 +26,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("what to evaluate")
     g.add_argument(
         "--policy",
-        action="append",
+        action="extend",
+        nargs="+",
         metavar="POLICY",
         help="PATH.onnx | model folder (onnx_models/<name>/) | torch CHECKPOINT | orca3d "
         "| greedy | gap | memplan "
         "(planner on its own remembered ray hits) | oracle (privileged planner on the "
         "true map, a reference); "
-        "repeat (or comma-separate) to compare policies side by side; append +shield to fly "
-        "one policy under memplan's safety shield (e.g. onnx_models/mardpg+shield, greedy+shield)",
+        "repeat (or give several, or comma-separate) to compare policies side by side; "
+        "append +shield to fly one policy under memplan's safety shield "
+        "(e.g. onnx_models/mardpg+shield, greedy+shield)",
     )
     g.add_argument(
         "--shield",
