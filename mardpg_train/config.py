@@ -44,6 +44,26 @@ PREDATED: dict[str, Any] = {"critic_layout": "joint", "density_scale": "volume"}
 # old name -> current name.
 RENAMED: dict[str, str] = {"noise_sigma": "range_sigma"}
 SCENES = ("pillars", "cylinders", "forest", "rings", "all")
+# Named recipes (`mardpg train --recipe NAME`): the options of the best measured RL-only run on
+# a task; options given on the command line override them (docs/TRAINING.md, "Recipes").
+RECIPES: dict[str, dict[str, Any]] = {
+    # Table I's worlds (four families, 5 UAVs, paper density 0.3), no demonstrations: a
+    # curriculum from one UAV in an empty world, the -50 collision extra once the team flies
+    # the target at -10, and the actors of every target evaluation kept for `--select`.
+    "table1": {
+        "scene": "all",
+        "uavs": 5,
+        "density": 0.3,
+        "updates_per_round": 3,
+        "curriculum": "1:0.0:-10,5:0.1:-10,5:0.3:-10,5:0.3",
+        "collision_penalty": -50.0,
+        "curriculum_threshold": 0.8,
+        "eval_every": 300,
+        "eval_episodes": 16,
+        "keep_eval_actors": True,
+        "wall_minutes": 130.0,
+    },
+}
 # mardpg_sim.core.RESPONSE_CHOICES (stdlib-only module: repeated here, a test keeps them equal)
 RESPONSES = ("none", "random", "ideal", "px4", "arducopter", "lag03")
 

@@ -392,3 +392,27 @@ def test_scene_weights_shape_the_training_worlds_not_the_held_out_ones(tmp_path,
     assert len(set(scenes)) > 1
     assert evaluated and {c.scene for c in evaluated} == {"all"}
     assert {c.scene_weights for c in evaluated} == {None}
+
+
+def test_recipe_sets_its_options_and_the_command_line_overrides_them(tmp_path):
+    from mardpg_nav.cli import build_parser
+    from mardpg_nav.commands.train import build_config
+    from mardpg_train.config import RECIPES
+
+    def config(*argv):
+        return build_config(build_parser().parse_args(["train", *argv]))
+
+    cfg, _, resume = config("--recipe", "table1")
+    assert not resume
+    for k, v in RECIPES["table1"].items():
+        assert getattr(cfg, k) == v, k
+    assert cfg.algo == "mardpg" and cfg.keep_eval_actors
+    cfg, _, _ = config("--recipe", "table1", "--algo", "rdpg", "--seed", "3", "--wall-minutes", "5")
+    assert (cfg.algo, cfg.sharing, cfg.seed, cfg.wall_minutes) == ("rdpg", "full", 3, 5.0)
+    assert cfg.curriculum == RECIPES["table1"]["curriculum"]
+    cfg, _, _ = config("--recipe", "table1", "--no-keep-eval-actors")
+    assert not cfg.keep_eval_actors
+    with pytest.raises(ValueError, match="--recipe table1 sets up a new run"):
+        config("--recipe", "table1", "--resume", str(tmp_path))
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--recipe", "paper"])

@@ -46,6 +46,15 @@ def given(args: argparse.Namespace) -> dict:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
+    from mardpg_train.config import RECIPES
+
+    parser.add_argument(
+        "--recipe",
+        choices=tuple(RECIPES),
+        default=None,
+        help="start from a named recipe's options (table1: Table I's worlds, RL only, "
+        "docs/TRAINING.md); options given beside it override its values",
+    )
     add_config_arguments(parser)
     parser.add_argument(
         "--resume",
@@ -63,6 +72,13 @@ def build_config(args: argparse.Namespace):
     from mardpg_train.trainer import RESUMABLE_OVERRIDES, load_run_config
 
     kw = given(args)
+    recipe = getattr(args, "recipe", None)
+    if recipe and args.resume:
+        raise ValueError(f"--recipe {recipe} sets up a new run; --resume continues one as saved")
+    if recipe:
+        from mardpg_train.config import RECIPES
+
+        kw = {**RECIPES[recipe], **kw}
     if "algo" in kw and kw["algo"] not in ALGOS:
         raise ValueError(f"--algo {kw['algo']!r} is unknown; expected one of {sorted(ALGOS)}")
     if args.resume:
