@@ -132,6 +132,23 @@ def write_selected(src: str | os.PathLike, dst: str | os.PathLike, selection: di
     return out
 
 
+def average_actors(paths: list[str | os.PathLike]) -> dict[str, torch.Tensor]:
+    """The uniform average of the actor weights in checkpoint files ``paths`` (one architecture;
+    summed in float64, stored in each tensor's own dtype): a stochastic weight average (SWA,
+    Izmailov et al. 2018) over a run's kept evaluations."""
+    if not paths:
+        raise ValueError("average_actors needs at least one checkpoint")
+    states = [_load(resolve(p))["actors"] for p in paths]
+    keys = set(states[0])
+    for p, st in zip(paths, states, strict=True):
+        if set(st) != keys or any(st[k].shape != states[0][k].shape for k in keys):
+            raise ValueError(f"{p}: its actors differ in shape from {paths[0]}'s; cannot average")
+    return {
+        k: (sum(st[k].double() for st in states) / len(states)).to(states[0][k].dtype)
+        for k in states[0]
+    }
+
+
 def load_policy(path: str | os.PathLike, name: str | None = None):
     """A :class:`~mardpg_train.policy.NumpyPolicy` from a checkpoint file or run folder."""
     from .policy import NumpyPolicy

@@ -221,7 +221,8 @@ class TrainConfig:
     keep_eval_actors: bool = _f(
         False,
         "also keep the actors of every evaluation on the target as RUN/evals/actors-UPDATES.pt, "
-        "to choose a checkpoint afterwards on more worlds than the in-run evaluation flies",
+        "and their uniform weight average as RUN/evals/average.pt, to choose a policy "
+        "afterwards on more worlds than the in-run evaluation flies",
     )
     log_every: int = _f(20, "updates between loss logs")
     ray: bool = _f(

@@ -29,7 +29,7 @@ import torch
 
 from mardpg_core.spec import DEFAULT_SPEC, Spec
 
-from .checkpoint import FORMAT, actors_meta, atomic_torch_save
+from .checkpoint import FORMAT, actors_meta, atomic_torch_save, average_actors
 from .collect import Collector
 from .config import TrainConfig
 from .curriculum import next_stage, parse_schedule
@@ -247,6 +247,7 @@ class Trainer:
             self._write_best()
         if final and cfg.keep_eval_actors:
             self._write_actors(row, self.run_dir / "evals" / f"actors-{row['updates']:06d}.pt")
+            self._write_average(self.run_dir / "evals")
         nxt = next_stage(
             self.stage, len(self.stages), row["success_rate"], cfg.curriculum_threshold
         )
@@ -263,6 +264,14 @@ class Trainer:
 
     def _write_best(self) -> None:
         self._write_actors(self.best, self.run_dir / "best.pt")
+
+    def _write_average(self, folder: Path) -> None:
+        """``folder/average.pt``: the uniform weight average of every kept target evaluation's
+        actors so far (not itself evaluated in the run: its ``eval`` is None)."""
+        kept = sorted(folder.glob("actors-*.pt"))
+        meta = actors_meta(self.cfg, self.spec, None, self._counters())
+        meta["averaged"] = [p.name for p in kept]
+        atomic_torch_save({"meta": meta, "actors": average_actors(kept)}, folder / "average.pt")
 
     def _write_actors(self, row: dict, path: Path) -> None:
         """The evaluated actors with the evaluation ``row`` in their meta (``mardpg eval`` and

@@ -91,6 +91,16 @@ def test_keep_eval_actors_writes_the_actors_of_every_target_evaluation(tmp_path)
         assert torch.equal(v, same["actors"][k]), k
     group, meta = load_actor_group(str(kept[-1]))  # what mardpg eval --policy reads
     assert meta["eval"]["updates"] == int(rows[-1].split(",")[2]) and group.k == TINY["uavs"]
+    # their uniform weight average, rewritten at every kept evaluation
+    avg = torch.load(tmp_path / "k" / "evals" / "average.pt", weights_only=False)
+    assert avg["meta"]["averaged"] == [p.name for p in kept] and avg["meta"]["eval"] is None
+    states = [torch.load(p, weights_only=False)["actors"] for p in kept]
+    for k, v in avg["actors"].items():
+        mean = sum(st[k].double() for st in states) / len(states)
+        torch.testing.assert_close(v, mean.to(v.dtype), rtol=0, atol=0)
+        assert v.dtype == states[0][k].dtype
+    assert any(not torch.equal(avg["actors"][k], states[-1][k]) for k in avg["actors"])
+    assert load_actor_group(str(tmp_path / "k" / "evals" / "average.pt"))[0].k == TINY["uavs"]
     # off by default: no evals/ folder
     _train(_tiny(eval_every=2, eval_episodes=1), tmp_path / "d")
     assert not (tmp_path / "d" / "evals").exists()

@@ -554,3 +554,17 @@ def test_twin_critic_target_takes_the_smaller_target_critic_and_round_trips():
     ra = ln.update(rp.sample(8, 6, 3, ln.rng))
     rb = b.update(rp.sample(8, 6, 3, b.rng))
     assert ra == rb
+
+
+def test_average_actors_refuses_actors_of_another_shape(tmp_path):
+    from mardpg_train.checkpoint import FORMAT, atomic_torch_save, average_actors
+
+    for name, n in (("a.pt", 3), ("b.pt", 3), ("c.pt", 4)):
+        w = torch.full((n,), float(n == 3 and name == "b.pt"), dtype=torch.float32)
+        atomic_torch_save({"meta": {"format": FORMAT}, "actors": {"w": w}}, tmp_path / name)
+    avg = average_actors([tmp_path / "a.pt", tmp_path / "b.pt"])
+    assert avg["w"].dtype == torch.float32 and torch.equal(avg["w"], torch.full((3,), 0.5))
+    with pytest.raises(ValueError, match="c.pt: its actors differ in shape"):
+        average_actors([tmp_path / "a.pt", tmp_path / "c.pt"])
+    with pytest.raises(ValueError, match="at least one"):
+        average_actors([])
