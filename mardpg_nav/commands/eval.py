@@ -128,7 +128,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="choose among the checkpoint policies the one with the highest overall success "
         "(ties: lower collision, then higher reward) and write its actors to FILE with the "
         "figures it was chosen on; fly worlds the report does not use, e.g. --seed 2 for "
-        "Table I, whose own seeds are base 0 (docs/TRAINING.md)",
+        "Table I, whose own seeds are base 0 (docs/EVALUATION.md)",
     )
     o.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
