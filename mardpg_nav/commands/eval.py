@@ -253,7 +253,7 @@ def _validate(args) -> None:
         raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     if args.plot_episodes < 0:
         raise ValueError(f"--plot-episodes must be >= 0, got {args.plot_episodes}")
-    if getattr(args, "select", None) and (args.from_json or args.training_curves):
+    if args.select and (args.from_json or args.training_curves):
         raise ValueError(
             "--select chooses among evaluated --policy checkpoints; "
             "--training-curves and --from-json only plot"
@@ -335,11 +335,11 @@ def evaluate_cli(args, names: list[str]) -> int:
     """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0."""
     factories = build_policies(args, names)
     conditions = build_conditions(args)
-    if getattr(args, "select", None):
+    if args.select:
         check_selectable(factories)
     report = evaluate(args, factories, conditions)
     write_outputs(args, report, factories, conditions)
-    if getattr(args, "select", None):
+    if args.select:
         write_selection(args, report, factories)
     return 0
 

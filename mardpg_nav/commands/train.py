@@ -72,13 +72,14 @@ def build_config(args: argparse.Namespace):
     from mardpg_train.trainer import RESUMABLE_OVERRIDES, load_run_config
 
     kw = given(args)
-    recipe = getattr(args, "recipe", None)
-    if recipe and args.resume:
-        raise ValueError(f"--recipe {recipe} sets up a new run; --resume continues one as saved")
-    if recipe:
+    if args.recipe and args.resume:
+        raise ValueError(
+            f"--recipe {args.recipe} sets up a new run; --resume continues one as saved"
+        )
+    if args.recipe:
         from mardpg_train.config import RECIPES
 
-        kw = {**RECIPES[recipe], **kw}
+        kw = {**RECIPES[args.recipe], **kw}
     if "algo" in kw and kw["algo"] not in ALGOS:
         raise ValueError(f"--algo {kw['algo']!r} is unknown; expected one of {sorted(ALGOS)}")
     if args.resume:
