@@ -121,9 +121,6 @@ class SimConfig:
     """With a fixed preset: setpoint latency, s, in [0, step_dt_s] (random draws its own)."""
     response_substeps: int = 5
     """Physics steps of the response model per decision period."""
-    scene_weights: tuple[float, ...] | None = None
-    """With ``scene='all'``: the families' shares of the worlds, one weight per family of
-    :data:`~mardpg_sim.world.SCENES` (None: uniform, the draw of every stored seed)."""
 
     def __post_init__(self) -> None:
         if self.scene not in SCENES + ("all", "custom"):
@@ -155,17 +152,6 @@ class SimConfig:
             raise ValueError(
                 f"response_substeps must be an integer >= 1, got {self.response_substeps!r}"
             )
-        if self.scene_weights is not None:
-            w = np.asarray(self.scene_weights, dtype=np.float64)
-            if self.scene != "all":
-                raise ValueError(f"scene_weights needs scene='all', got scene={self.scene!r}")
-            if w.shape != (len(SCENES),) or not (np.isfinite(w).all() and (w >= 0).all()):
-                raise ValueError(
-                    f"scene_weights must be {len(SCENES)} finite weights >= 0 (one per family of "
-                    f"{', '.join(SCENES)}), got {self.scene_weights!r}"
-                )
-            if w.sum() <= 0:
-                raise ValueError(f"scene_weights must not all be 0, got {self.scene_weights!r}")
         if self.starts is not None and len(self.starts) != self.uavs:
             raise ValueError(f"custom starts has {len(self.starts)} entries, uavs is {self.uavs}")
 
@@ -234,7 +220,7 @@ class MultiUAVSim:
                 client=client,
             )
         else:
-            self.scene = resolve_scene(cfg.scene, rng, cfg.scene_weights)
+            self.scene = resolve_scene(cfg.scene, rng)
             self.world = World.generate(
                 self.scene, cfg.volume_fraction, cfg.uavs, rng, self.spec, cfg.world, client
             )

@@ -575,17 +575,11 @@ class World:
             pass
 
 
-def resolve_scene(
-    scene: str, rng: np.random.Generator, weights: tuple[float, ...] | None = None
-) -> str:
-    """The family of one world: ``scene`` itself, or under ``all`` a draw from :data:`SCENES`,
-    uniform (``weights`` None: the draw every stored seed was made with) or in proportion to
-    ``weights`` (one per family, in :data:`SCENES` order)."""
+def resolve_scene(scene: str, rng: np.random.Generator) -> str:
+    """The family of one world: ``scene`` itself, or under ``all`` a uniform draw from
+    :data:`SCENES`."""
     if scene == "all":
-        if weights is None:
-            return str(rng.choice(SCENES))
-        w = np.asarray(weights, dtype=np.float64)
-        return str(rng.choice(SCENES, p=w / w.sum()))
+        return str(rng.choice(SCENES))
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {SCENES + ('all',)}, got {scene!r}")
     return scene

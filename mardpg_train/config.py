@@ -36,6 +36,7 @@ RETIRED: dict[str, Any] = {
     "bc_q_filter": False,
     "noise_type": "gaussian",
     "noise_corr": 0.9,
+    "scene_weights": "",
 }
 # Fields whose default changed after runs were saved without them: the value those runs used.
 # (runs saved before the paper density axis trained on the volume fraction)
@@ -79,12 +80,6 @@ class TrainConfig:
     algo: str = _f("mardpg", "algorithm: mardpg | maddpg | rdpg", choices=tuple(ALGOS))
     # --- world
     scene: str = _f("pillars", "scene family (all = random family per episode)", choices=SCENES)
-    scene_weights: str = _f(
-        "",
-        "with --scene all: the training worlds' family shares as FAMILY:WEIGHT,... (families "
-        "not named weigh 1, e.g. rings:2 = rings 2/5 of the worlds; empty = uniform); the "
-        "held-out evaluation stays uniform",
-    )
     uavs: int = _f(5, "UAVs per world (= agents of the centralized critic)")
     density: float = _f(0.2, "obstacle density in [0, 0.5] on density_scale")
     density_scale: str = _f(
@@ -287,7 +282,6 @@ class TrainConfig:
             raise ValueError(
                 f"curriculum_threshold must lie in (0, 1], got {self.curriculum_threshold}"
             )
-        parse_scene_weights(self.scene_weights, self.scene)  # one-line error
         from .curriculum import parse_schedule
 
         parse_schedule(
@@ -413,34 +407,7 @@ class TrainConfig:
             reward=reward,
             response=self.response,
             action_latency_s=self.action_latency_s,
-            scene_weights=parse_scene_weights(self.scene_weights, self.scene),
         )
-
-
-def parse_scene_weights(spec: str, scene: str) -> tuple[float, ...] | None:
-    """``--scene-weights`` FAMILY:WEIGHT,... -> one weight per family of
-    :data:`mardpg_sim.world.SCENES` (unnamed: 1), or None for an empty spec (uniform)."""
-    if not spec.strip():
-        return None
-    families = tuple(s for s in SCENES if s != "all")
-    if scene != "all":
-        raise ValueError(f"--scene-weights {spec!r} needs --scene all, got --scene {scene}")
-    weights = dict.fromkeys(families, 1.0)
-    for item in spec.split(","):
-        name, sep, value = item.strip().partition(":")
-        try:
-            w = float(value) if sep else float("nan")
-        except ValueError:
-            w = float("nan")
-        if name not in weights or not (w >= 0 and w < float("inf")):
-            raise ValueError(
-                f"--scene-weights item {item.strip()!r}: expected FAMILY:WEIGHT with FAMILY one "
-                f"of {', '.join(families)} and a finite WEIGHT >= 0"
-            )
-        weights[name] = w
-    if sum(weights.values()) <= 0:
-        raise ValueError(f"--scene-weights {spec!r}: the weights must not all be 0")
-    return tuple(weights[f] for f in families)
 
 
 def renamed(d: dict[str, Any], what: str) -> dict[str, Any]:

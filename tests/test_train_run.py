@@ -373,37 +373,6 @@ def test_guided_learning_threshold_real_sim(tmp_path, algo):
     assert res["updates"] >= 300 and res["best"]["success_rate"] >= 0.5, res["best"]
 
 
-def test_scene_weights_shape_the_training_worlds_not_the_held_out_ones(tmp_path, monkeypatch):
-    import mardpg_train.trainer as trainer_mod
-
-    evaluated = []
-
-    def fake_eval(policy, sim_cfg, seeds):
-        evaluated.append(sim_cfg)
-        return {"success_rate": 0.0, "mean_reward": 0.0}
-
-    from mardpg_sim.core import MultiUAVSim
-
-    scenes = []  # the family of every world the collector resets (evaluation is faked)
-    reset = MultiUAVSim.reset
-
-    def recorded_reset(self, seed):
-        obs = reset(self, seed)
-        scenes.append(self.scene)
-        return obs
-
-    monkeypatch.setattr(trainer_mod, "evaluate_policy", fake_eval)
-    monkeypatch.setattr(MultiUAVSim, "reset", recorded_reset)
-    cfg = _tiny(scene="all", scene_weights="pillars:0,cylinders:0,forest:0", eval_every=2)
-    train_tiny(cfg, tmp_path / "w")
-    assert len(scenes) > cfg.n_envs and set(scenes) == {"rings"}  # episodes ended and restarted
-    scenes.clear()
-    train_tiny(dataclasses.replace(cfg, scene_weights=""), tmp_path / "u")
-    assert len(set(scenes)) > 1
-    assert evaluated and {c.scene for c in evaluated} == {"all"}
-    assert {c.scene_weights for c in evaluated} == {None}
-
-
 def test_recipe_sets_its_options_and_the_command_line_overrides_them(tmp_path):
     from mardpg_nav.cli import build_parser
     from mardpg_nav.commands.train import build_config

@@ -235,31 +235,6 @@ def test_bad_configs():
         TrainConfig(n_step=0).validate()
 
 
-def test_scene_weights_parse_to_one_weight_per_simulator_family():
-    from mardpg_sim.world import SCENES as SIM_SCENES
-    from mardpg_train.config import SCENES, parse_scene_weights
-
-    assert parse_scene_weights("", "all") is None and parse_scene_weights(" ", "pillars") is None
-    assert parse_scene_weights("rings:2", "all") == (1.0, 1.0, 1.0, 2.0)
-    assert parse_scene_weights("pillars:0, forest:0.5", "all") == (0.0, 1.0, 0.5, 1.0)
-    cfg = TrainConfig(scene="all", scene_weights="rings:3").validate()
-    assert cfg.sim_config().scene_weights == (1.0, 1.0, 1.0, 3.0)
-    assert TrainConfig(scene="all").sim_config().scene_weights is None
-    # the order is the simulator's
-    assert [f for f in SCENES if f != "all"] == list(SIM_SCENES)
-    for spec, scene, needle in [
-        ("rings:2", "pillars", "needs --scene all"),
-        ("ring:2", "all", "'ring:2'"),
-        ("rings", "all", "FAMILY:WEIGHT"),
-        ("rings:x", "all", "'rings:x'"),
-        ("rings:-1", "all", "WEIGHT >= 0"),
-        ("rings:inf", "all", "finite"),
-        ("pillars:0,cylinders:0,forest:0,rings:0", "all", "not all be 0"),
-    ]:
-        with pytest.raises(ValueError, match=needle):
-            TrainConfig(scene=scene, scene_weights=spec).validate()
-
-
 @pytest.mark.parametrize("algo", ["mardpg", "maddpg", "rdpg"])
 def test_learning_threshold_bandit(algo):
     """Fast learning test: on a contextual bandit (reward -(a - f(obs))^2, terminal every step)
@@ -409,6 +384,7 @@ def test_retired_options_load_at_their_old_default_and_are_refused_otherwise():
         ("bc_q_filter", True),
         ("noise_type", "ar1"),
         ("noise_corr", 0.5),
+        ("scene_weights", "rings:2"),
     ):
         with pytest.raises(ValueError, match=f"sets {name}=.*retired"):
             TrainConfig.from_dict(dict(old, **{name: value}))
