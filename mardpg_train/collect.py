@@ -349,7 +349,10 @@ def _worker(conn, args) -> None:
     os.dup2(devnull, 1)
     import torch
 
+    from .malloc import retain_freed_memory
+
     torch.set_num_threads(1)
+    retain_freed_memory()
     core = None
     try:
         core = CollectorCore(*args)

@@ -34,6 +34,7 @@ from .collect import Collector
 from .config import TrainConfig
 from .curriculum import next_stage, parse_schedule
 from .learner import Learner, linear_schedule
+from .malloc import retain_freed_memory
 from .policy import NumpyPolicy
 from .replay import EpisodeReplay
 
@@ -116,6 +117,7 @@ class Trainer:
         self.run_dir = Path(run_dir or cfg.run_dir or default_run_dir(cfg))
         self.progress = progress
         torch.set_num_threads(cfg.torch_threads)
+        retain_freed_memory()  # a third of an update was page faults under glibc's defaults
         self.learner = Learner(cfg, spec)
         hs = cfg.actor_hidden if cfg.recurrent else 0
         self.replay = EpisodeReplay(

@@ -55,6 +55,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sim-steps", type=int, default=300, help="timed steps of the bare-simulator figure"
     )
+    parser.add_argument(
+        "--malloc",
+        choices=("retain", "glibc"),
+        default="retain",
+        help="retain: keep freed heap memory in the process, as training does "
+        "(mardpg_train.malloc); glibc: the C library's defaults, to measure what that saves",
+    )
 
 
 def _synthetic_replay(cfg, spec, rng):
@@ -89,13 +96,23 @@ def _synthetic_replay(cfg, spec, rng):
     return rp
 
 
-def _updates_per_s(learner, replay, cfg, seconds: float) -> float:
+def _updates_per_s(learner, replay, cfg, seconds: float) -> dict:
+    """Updates/s, with the minor page faults and the kernel CPU ms of each (this process)."""
+    import resource
+
     learner.update(replay.sample(cfg.batch_size, cfg.window, cfg.burn_in, learner.rng))  # warm-up
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds or n < 2:
         learner.update(replay.sample(cfg.batch_size, cfg.window, cfg.burn_in, learner.rng))
         n += 1
-    return n / (time.perf_counter() - t0)
+    dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    return {
+        "updates_per_s": round(n / dt, 3),
+        "page_faults_per_update": round((r1.ru_minflt - r0.ru_minflt) / n),
+        "kernel_ms_per_update": round((r1.ru_stime - r0.ru_stime) / n * 1e3, 1),
+    }
 
 
 PHASES = (
@@ -155,11 +172,16 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     base = TrainConfig()
     torch.set_num_threads(base.torch_threads)
+    if args.malloc == "retain":
+        from mardpg_train.malloc import retain_freed_memory
+
+        retain_freed_memory()
     sizes = {"default": {}}
     if not args.skip_paper_size:
         sizes = {"paper": {"batch_size": 128, "window": 80, "burn_in": 20}, **sizes}
     out: dict = {
         "torch_threads": base.torch_threads,
+        "malloc": args.malloc,
         "uavs": args.uavs,
         "learner": {},
         "collector": {},
@@ -172,10 +194,11 @@ def run(args: argparse.Namespace) -> int:
             )
             learner = Learner(cfg, DEFAULT_SPEC)
             rp = _synthetic_replay(cfg, DEFAULT_SPEC, rng)
-            ups = _updates_per_s(learner, rp, cfg, args.seconds)
+            fig = _updates_per_s(learner, rp, cfg, args.seconds)
+            ups = fig["updates_per_s"]
             key = f"{algo}/{size}"
             out["learner"][key] = {
-                "updates_per_s": round(ups, 3),
+                **fig,
                 "batch": cfg.batch_size,
                 "window": cfg.window,
                 "burn_in": cfg.burn_in,
@@ -183,7 +206,8 @@ def run(args: argparse.Namespace) -> int:
             }
             print(
                 f"learner {key:16s} batch {cfg.batch_size:3d} x {cfg.window}+{cfg.burn_in} steps, "
-                f"{args.uavs} UAVs: {ups:7.2f} updates/s",
+                f"{args.uavs} UAVs: {ups:7.2f} updates/s, {fig['page_faults_per_update']} page "
+                f"faults and {fig['kernel_ms_per_update']:.0f} ms kernel CPU per update",
                 flush=True,
             )
             if args.profile and algo == algos[0]:
