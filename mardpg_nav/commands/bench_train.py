@@ -59,8 +59,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--malloc",
         choices=("retain", "glibc"),
         default="retain",
-        help="retain: keep freed heap memory in the process, as training does "
-        "(mardpg_train.malloc); glibc: the C library's defaults, to measure what that saves",
+        help="the allocator of this process, where the learner figures are made: retain keeps "
+        "freed heap memory, as training does (mardpg_train.malloc); glibc, the C library's "
+        "defaults, measures what that saves (collector workers always retain)",
     )
 
 
