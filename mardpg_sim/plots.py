@@ -332,14 +332,20 @@ def curriculum_stages(run_dir: str | os.PathLike) -> dict[int, int]:
         }
 
 
-def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike) -> Path:
-    """Held-out eval success and collision rate vs wall-clock minutes, from each run's eval.csv.
+def plot_eval_curves(
+    run_dirs: Sequence[str | os.PathLike], path: str | os.PathLike, x: str = "wall"
+) -> Path:
+    """Held-out eval success and collision rate vs wall-clock minutes (``x="wall"``) or
+    environment steps (``x="steps"``: runs of different speed, or sharing a machine, compared
+    at equal samples), from each run's eval.csv.
 
     In a curriculum run the evaluations before the last stage fly that stage's (easier) worlds:
     they are drawn with open markers, and a dashed line in the run's success colour, labelled
     with the stage, marks each advance."""
     import json
 
+    if x not in ("wall", "steps"):
+        raise ValueError(f"x={x!r}: expected 'wall' or 'steps'")
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4.5))
     n = 0
@@ -350,7 +356,10 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
         rows = list(csv.DictReader(f.open()))
         if not rows:
             continue
-        t = np.array([float(r["wall_s"]) for r in rows]) / 60.0
+        if x == "wall":
+            t = np.array([float(r["wall_s"]) for r in rows]) / 60.0
+        else:
+            t = np.array([float(r["env_steps"]) for r in rows]) / 1000.0
         stage_of = curriculum_stages(run)
         stage = np.array([stage_of.get(int(float(r["updates"])), -1) for r in rows])
         final = stage == stage.max()  # every row when the run has no curriculum
@@ -376,7 +385,7 @@ def plot_eval_curves(run_dirs: Sequence[str | os.PathLike], path: str | os.PathL
     if n == 0:
         plt.close(fig)
         raise ValueError(f"no eval.csv with rows in {', '.join(map(str, run_dirs))}")
-    ax.set_xlabel("wall time, min")
+    ax.set_xlabel("wall time, min" if x == "wall" else "environment steps, thousands")
     ax.set_ylabel("held-out eval rate")
     ax.set_ylim(-0.02, 1.02)
     return _save(plt, fig, path, ax)

@@ -109,6 +109,32 @@ def test_eval_curves_from_eval_csv(tmp_path):
         plots.plot_eval_curves([tmp_path / "missing"], tmp_path / "none.png")
 
 
+def test_eval_curves_against_environment_steps(tmp_path):
+    """Two runs with the same evaluations at the same environment steps, one twice as slow:
+    against wall time their lines part, against steps the second covers the first."""
+    header = (
+        "wall_s,env_steps,updates,episodes,success_rate,collision_rate,trapped_rate,"
+        "path_efficiency,mean_reward"
+    )
+    runs = []
+    for name, slow in (("fast", 1), ("slow", 2)):
+        run = tmp_path / name
+        run.mkdir()
+        rows = [
+            f"{60 * i * slow},{1000 * i},{i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)
+        ]
+        (run / "eval.csv").write_text("\n".join([header, *rows]) + "\n")
+        runs.append(run)
+    wall = read_png(plots.plot_eval_curves(runs, tmp_path / "wall.png"), (8, 4.5))
+    steps = read_png(plots.plot_eval_curves(runs, tmp_path / "steps.png", x="steps"), (8, 4.5))
+    # C0/C1: the fast run's success/collision, drawn first; C2/C3: the slow run's, on top
+    assert_colours(wall, ["C0", "C1", "C2", "C3"], min_pixels=200)
+    assert_colours(steps, ["C2", "C3"], min_pixels=200)
+    assert pixels_of(steps, "C0") < pixels_of(wall, "C0") / 4
+    with pytest.raises(ValueError, match="x='episodes'"):
+        plots.plot_eval_curves(runs, tmp_path / "bad.png", x="episodes")
+
+
 def test_eval_curves_mark_curriculum_stages(tmp_path):
     import json
 

@@ -116,6 +116,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="only plot: training reward curves (Fig. 8) from run folders (CSV or TensorBoard)",
     )
     o.add_argument(
+        "--curves-x",
+        choices=("wall", "steps"),
+        default="wall",
+        help="x axis of --training-curves' eval_curves.png: wall-clock minutes, or environment "
+        "steps (compare runs of different speed at equal samples)",
+    )
+    o.add_argument(
         "--convergence",
         nargs="+",
         metavar="RUN",
@@ -306,7 +313,7 @@ def run(args) -> int:
             print(f"wrote {out}")
             try:
                 out = plots.plot_eval_curves(
-                    args.training_curves, Path(args.plot) / "eval_curves.png"
+                    args.training_curves, Path(args.plot) / "eval_curves.png", x=args.curves_x
                 )
                 print(f"wrote {out}")
             except ValueError:  # runs without periodic evaluation: the reward curve only
