@@ -240,16 +240,20 @@ def run_sweep(
     ray_address: str | None = None,
     chunk_episodes: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    all_pairs: bool = False,
 ) -> dict:
     """Evaluate every policy on every condition with the same ``seeds``.
 
     Returns ``{"conditions": [...], "overall": {name: metrics}}`` whatever the number of
     policies: ``conditions`` holds one entry per (condition, policy) in condition-major order and
     ``overall`` pools all of a policy's episodes (a metrics dict with ``"policy"``), keyed by the
-    policy's name in the order of ``policies``. Work is split into (policy, condition, seed
-    chunk) tasks and run in ``workers`` local processes (``workers=1``: in this process), or as
-    Ray tasks when ``ray_address`` is given (``"local"`` starts a local Ray instance). Results do
-    not depend on how the work was split or where it ran (except ``calc_time_ms``).
+    policy's name in the order of ``policies``. Every policy after the first gets ``"vs"``, its
+    paired difference against the first; with ``all_pairs`` and three or more policies,
+    ``"pairs"`` lists every pair (later minus earlier, all conditions pooled). Work is split
+    into (policy, condition, seed chunk) tasks and run in ``workers`` local processes
+    (``workers=1``: in this process), or as Ray tasks when ``ray_address`` is given
+    (``"local"`` starts a local Ray instance). Results do not depend on how the work was split
+    or where it ran (except ``calc_time_ms``).
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -314,18 +318,31 @@ def run_sweep(
                     "policy": ref_name,
                     **paired_difference(per_cell[ref_i], per_cell[i]),
                 }
+        pooled = {name: _pooled(cells, per_cell, name) for name in names}
         for name in names[1:]:
-            # pool condition by condition: a scene/seed key repeats across densities, noise and
-            # teams
-            ref_recs, oth_recs = [], []
-            for i, (c, nm) in enumerate(cells):
-                if nm == name:
-                    ref_i = cells.index((c, ref_name))
-                    tag = f"{c.density:g}/{c.range_sigma:g}/{c.uavs}/"
-                    ref_recs += [_tagged(r, tag) for r in per_cell[ref_i]]
-                    oth_recs += [_tagged(r, tag) for r in per_cell[i]]
-            overall[name]["vs"] = {"policy": ref_name, **paired_difference(ref_recs, oth_recs)}
-    return {"conditions": out_conditions, "overall": overall}
+            overall[name]["vs"] = {
+                "policy": ref_name,
+                **paired_difference(pooled[ref_name], pooled[name]),
+            }
+    report = {"conditions": out_conditions, "overall": overall}
+    if all_pairs and len(names) > 2:  # an ordering: every pair, all conditions pooled
+        report["pairs"] = [
+            {"policy": b, "minus": a, **paired_difference(pooled[a], pooled[b])}
+            for k, a in enumerate(names)
+            for b in names[k + 1 :]
+        ]
+    return report
+
+
+def _pooled(cells: list, per_cell: list[list[EpisodeRecord]], name: str) -> list[EpisodeRecord]:
+    """Every episode ``name`` flew, pooled condition by condition: a scene/seed key repeats
+    across densities, noise and teams, so each record's scene is tagged with its condition."""
+    out = []
+    for i, (c, nm) in enumerate(cells):
+        if nm == name:
+            tag = f"{c.density:g}/{c.range_sigma:g}/{c.uavs}/"
+            out += [_tagged(r, tag) for r in per_cell[i]]
+    return out
 
 
 def _tagged(rec: EpisodeRecord, tag: str) -> EpisodeRecord:

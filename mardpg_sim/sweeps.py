@@ -201,6 +201,24 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
                 _ci_pts(v["collision_diff_ci95"]),
             ]
             lines.append("| " + " | ".join(cells) + " |")
+    if report.get("pairs"):
+        lines += [
+            "",
+            "Paired, every pair, all conditions pooled (policy minus the earlier one; 95% CI):",
+            "",
+            "| policy | minus | success diff | 95% CI | collision diff | 95% CI |",
+            "|" + "---|" * 6,
+        ]
+        for v in report["pairs"]:
+            cells = [
+                v["policy"],
+                v["minus"],
+                _signed(v["success_diff"]),
+                _ci_pts(v["success_diff_ci95"]),
+                _signed(v["collision_diff"]),
+                _ci_pts(v["collision_diff_ci95"]),
+            ]
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -21,6 +21,7 @@ from mardpg_sim.evaluation import (  # noqa: E402
     run_sweep,
 )
 from mardpg_sim.metrics import METRIC_KEYS, without_timing  # noqa: E402
+from mardpg_sim.sweeps import markdown_table  # noqa: E402
 
 CONDITION_KEYS = ["policy", "scene", "density", "uavs", "range_sigma", "density_scale"] + list(
     METRIC_KEYS
@@ -100,6 +101,41 @@ def test_same_seed_same_metrics_however_the_work_is_split():
         o["orca3d"]["success_rate"] - o["greedy"]["success_rate"]
     )
     assert "vs" not in o["greedy"]
+    assert "pairs" not in a
+
+
+def test_three_policies_give_every_pair(tmp_path):
+    pols = {n: functools.partial(make_policy, n) for n in ("greedy", "orca3d", "gap")}
+    cond, seeds = [Condition("pillars", 0.1, 3, 0.0, 60)], eval_seeds(1, 3)
+    assert "pairs" not in run_sweep(pols, cond, seeds, workers=1)
+    rep = run_sweep(pols, cond, seeds, workers=1, all_pairs=True)
+    o = rep["overall"]
+    assert [(v["policy"], v["minus"]) for v in rep["pairs"]] == [
+        ("orca3d", "greedy"),
+        ("gap", "greedy"),
+        ("gap", "orca3d"),
+    ]
+    for v in rep["pairs"]:
+        for k in ("success", "collision"):
+            assert v[f"{k}_diff"] == pytest.approx(
+                o[v["policy"]][f"{k}_rate"] - o[v["minus"]][f"{k}_rate"]
+            )
+    # the pairs with the first policy are its "vs" figures
+    keys = ("success_diff", "success_diff_ci95", "collision_diff", "collision_diff_ci95")
+    for v in rep["pairs"][:2]:
+        assert {k: v[k] for k in keys} == {k: o[v["policy"]]["vs"][k] for k in keys}
+    # the CLI flag: the same pairs in the JSON and its Markdown table
+    out = tmp_path / "pairs.json"
+    argv = ["eval", "--policy", "greedy", "orca3d", "gap", "--scene", "pillars", "--density"]
+    argv += ["0.1", "--uavs", "3", "--max-steps", "60", "--episodes", "3", "--seed", "1"]
+    assert main([*argv, "--workers", "1", "--quiet", "--all-pairs", "--json", str(out)]) == 0
+    cli = json.loads(out.read_text())
+    assert without_timing(cli["pairs"]) == without_timing(rep["pairs"])
+    assert "Paired, every pair" in out.with_suffix(".md").read_text()
+    table = markdown_table(rep)
+    assert "Paired, every pair" in table
+    row = next(ln for ln in table.splitlines() if ln.startswith("| gap | orca3d |"))
+    assert f"{100 * rep['pairs'][2]['success_diff']:+.1f} pts" in row
 
 
 @pytest.mark.integration

@@ -137,6 +137,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "figures it was chosen on; fly worlds the report does not use, e.g. --seed 2 for "
         "Table I, whose own seeds are base 0 (docs/EVALUATION.md)",
     )
+    o.add_argument(
+        "--all-pairs",
+        action="store_true",
+        help="with three or more policies, also the paired difference of every pair (later "
+        "minus earlier, all conditions pooled), to order them; without it every policy is "
+        "paired with the first",
+    )
     o.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -485,7 +492,13 @@ def evaluate(args, factories: dict, conditions: list) -> dict:
             )
 
     report = run_sweep(
-        factories, conditions, seeds, workers=args.workers, ray_address=args.ray, progress=progress
+        factories,
+        conditions,
+        seeds,
+        workers=args.workers,
+        ray_address=args.ray,
+        progress=progress,
+        all_pairs=args.all_pairs,
     )
     report["meta"] = sweep_meta(
         command="mardpg eval " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else "mardpg eval",
