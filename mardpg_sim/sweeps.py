@@ -188,18 +188,7 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
         rows += [("**overall**", "", "", "", o) for o in per_policy if "vs" in o]
         for scene, dens, uavs, noise, r in rows:
             v = r["vs"]
-            cells = [
-                scene,
-                dens,
-                uavs,
-                noise,
-                r["policy"],
-                v["policy"],
-                _signed(v["success_diff"]),
-                _ci_pts(v["success_diff_ci95"]),
-                _signed(v["collision_diff"]),
-                _ci_pts(v["collision_diff_ci95"]),
-            ]
+            cells = [scene, dens, uavs, noise, r["policy"], v["policy"], *_diff_cells(v)]
             lines.append("| " + " | ".join(cells) + " |")
     if report.get("pairs"):
         lines += [
@@ -210,16 +199,18 @@ def markdown_table(report: dict, columns=ALL_COLUMNS) -> str:
             "|" + "---|" * 6,
         ]
         for v in report["pairs"]:
-            cells = [
-                v["policy"],
-                v["minus"],
-                _signed(v["success_diff"]),
-                _ci_pts(v["success_diff_ci95"]),
-                _signed(v["collision_diff"]),
-                _ci_pts(v["collision_diff_ci95"]),
-            ]
-            lines.append("| " + " | ".join(cells) + " |")
+            lines.append("| " + " | ".join([v["policy"], v["minus"], *_diff_cells(v)]) + " |")
     return "\n".join(lines)
+
+
+def _diff_cells(v: dict) -> list[str]:
+    """A paired difference's cells: success and collision, each with its 95 % interval."""
+    return [
+        _signed(v["success_diff"]),
+        _ci_pts(v["success_diff_ci95"]),
+        _signed(v["collision_diff"]),
+        _ci_pts(v["collision_diff_ci95"]),
+    ]
 
 
 def _signed(v: float) -> str:
