@@ -56,12 +56,14 @@ PARK_Z = -1000.0  # finished UAV bodies are parked far below the floor
 CLEARANCE_CUTOFF_M = 5.0
 """Clearance is exact below this distance (the reward's exp(−15·d) is 0 beyond it)."""
 RAY_CULL_MARGIN_M = 0.25
-"""In a world without Bullet obstacles, a UAV's rays go to Bullet only if the floor, the ceiling
-or another UAV lies within range_max_m + this of it; the others read no hit, as Bullet would."""
+"""A UAV's rays go to Bullet only if the floor, the ceiling or another UAV lies within
+range_max_m + this of it, or (ray by ray) if the ray's segment crosses an obstacle's bounding
+box grown by this; the others read no hit, as Bullet would."""
 RAY_START_RADII = 1.02
 """A ray starts this many UAV radii from its UAV's centre, just outside its own sphere."""
 _IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
 _HIT_ID, _HIT_FRACTION = itemgetter(0), itemgetter(2)  # fields of a rayTestBatch result
+_RAYS_NEAR_BOXES = None  # mardpg_sim._cull_kernel.rays_near_boxes, with the first obstacle world
 
 
 @dataclass(frozen=True)
@@ -401,22 +403,27 @@ class World:
         self._body_to_uav = {int(b): i for i, b in enumerate(self.uav_ids)}
         self._own_all = None  # body id of each ray's caster when every UAV casts (cast_groups)
         self._all_uavs = np.arange(self.n_uavs)
-        # without Bullet obstacles (rings: tori are cast analytically) a UAV's rays can only meet
-        # the floor, the ceiling and other UAVs, so most need no Bullet test at all
-        self._cull = not any(o["shape"] != "torus" for o in self.obstacles)
+        # A ray goes to Bullet only if it may meet a Bullet body: the floor, the ceiling or
+        # another UAV within reach of its UAV, or an obstacle whose bounding box (Bullet's own,
+        # grown by RAY_CULL_MARGIN_M) its segment crosses. The others read no hit, as Bullet
+        # would say: most rays of a step (tori are cast analytically, without Bullet).
+        self._box_lo = self._box_hi = None
+        if self.obstacle_ids:
+            global _RAYS_NEAR_BOXES
+            if _RAYS_NEAR_BOXES is None:  # numba: compiled, or loaded from its cache, once
+                from ._cull_kernel import rays_near_boxes as _RAYS_NEAR_BOXES
+            box = np.array([c.getAABB(b) for b in self.obstacle_ids], dtype=np.float64)
+            self._box_lo = np.ascontiguousarray(box[:, 0] - RAY_CULL_MARGIN_M)
+            self._box_hi = np.ascontiguousarray(box[:, 1] + RAY_CULL_MARGIN_M)
         # the per-step Bullet calls, bound once (BulletClient builds a partial on every lookup)
         cid = c._client
         self._ray_test_batch = functools.partial(p.rayTestBatch, physicsClientId=cid)
         self._reset_pose = functools.partial(p.resetBasePositionAndOrientation, physicsClientId=cid)
 
-    def _needs_bullet(self, pos_m: np.ndarray, who: np.ndarray, uav_near) -> np.ndarray | None:
-        """(k,) bool in a world without Bullet obstacles: whether the floor, the ceiling or
-        another UAV body lies within a ray's reach (range_max_m + RAY_CULL_MARGIN_M) of each
-        UAV of ``who``; the rays of the others can meet only tori. None (all rays to Bullet)
-        in a world with Bullet obstacles. ``uav_near`` (k,): another UAV within reach (None:
-        tested here)."""
-        if not self._cull:
-            return None
+    def _uav_needs_bullet(self, pos_m: np.ndarray, who: np.ndarray, uav_near) -> np.ndarray:
+        """(k,) bool: whether the floor, the ceiling or another UAV body lies within a ray's
+        reach (range_max_m + RAY_CULL_MARGIN_M) of each UAV of ``who`` (all its rays then go to
+        Bullet). ``uav_near`` (k,): another UAV within reach (None: tested here)."""
         reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
         z = pos_m[:, 2]
         need = (z <= reach) | (z >= self.cfg.height_m - reach)  # floor top z = 0, ceiling
@@ -442,6 +449,29 @@ class World:
             if row != old:
                 reset(ids[i], row, q)
         self._uav_pos, self._uav_rows = target, rows
+
+    def bullet_rays(
+        self, pos_m: np.ndarray, who: np.ndarray, start: np.ndarray, end: np.ndarray, uav_near=None
+    ) -> tuple[np.ndarray, int]:
+        """Which rays :meth:`cast_groups` sends to Bullet, and how many: the rays of the UAVs
+        ``who`` at ``pos_m`` (k, 3), segments ``start``/``end`` (k·r, 3), r per UAV. Returns
+        (mask, count); the mask is per ray (k·r,) where some but not all rays go, else per UAV
+        (k,). ``uav_near`` (k,): another UAV within reach (None: tested here)."""
+        need = self._uav_needs_bullet(pos_m, who, uav_near)
+        k = len(need)
+        r = len(start) // max(k, 1)
+        if self._box_lo is None:
+            n_need = int(need.sum()) * r
+            if n_need and n_need < k * r:
+                need = np.repeat(need, r)
+            return need, n_need
+        uav_need, need = need, np.empty(k * r, dtype=bool)
+        reach = self.spec.range_max_m + RAY_CULL_MARGIN_M
+        pos_c = np.ascontiguousarray(pos_m, dtype=np.float64)
+        start, end = np.ascontiguousarray(start), np.ascontiguousarray(end)
+        box_lo, box_hi = self._box_lo, self._box_hi
+        n_need = _RAYS_NEAR_BOXES(pos_c, start, end, uav_need, box_lo, box_hi, reach, need)
+        return need, n_need
 
     def cast_groups(
         self,
@@ -479,13 +509,13 @@ class World:
             own = self._own_all
         else:
             own = np.repeat(self.uav_ids[who], r)
-        need = self._needs_bullet(pos_m, who, uav_near)
-        if need is None or need.all():
+        need, n_need = self.bullet_rays(pos_m, who, start, end, uav_near)
+        if n_need == k * r:
             ranges = self._bullet_ranges(start, end, own, r0, rmax)
         else:  # the others read no hit, as Bullet would say
             ranges = np.full(k * r, rmax)
-            sel = np.flatnonzero(np.repeat(need, r))
-            if sel.size:
+            if n_need:
+                sel = np.flatnonzero(need)
                 ranges[sel] = self._bullet_ranges(start[sel], end[sel], own[sel], r0, rmax)
         if self.tori.n:
             np.minimum(ranges, self.tori.first_hit(pos_m, dirs, r0, rmax).reshape(-1), out=ranges)

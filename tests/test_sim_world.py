@@ -233,6 +233,80 @@ def test_culled_group_cast_equals_the_full_cast(scene):
     w.close()
 
 
+@pytest.mark.parametrize("scene", ["pillars", "cylinders", "forest"])
+def test_box_cull_sends_bullet_only_rays_near_obstacles(scene):
+    """In worlds of Bullet obstacles, a ray goes to Bullet only if its segment crosses an
+    obstacle's (grown) bounding box: fewer rays are sent, and every range, grazing rays from
+    UAVs just outside the boxes' corners and edges included, equals the all-Bullet cast."""
+    from mardpg_core.spec import ray_directions_world
+
+    rng = np.random.default_rng(11)
+    n = 10
+    w = World.generate(scene, 0.3, n, rng)
+    sent = []
+    batch = w._ray_test_batch
+
+    def counting(start, end, **kw):
+        sent.append(len(start))
+        return batch(start, end, **kw)
+
+    w._ray_test_batch = counting
+    lo, hi = w._box_lo, w._box_hi
+    total = hits = 0
+    for trial in range(40):
+        if trial % 2:  # just outside a box: at a corner or an edge, rays graze it
+            b = rng.integers(len(lo), size=n)
+            corner = np.where(rng.uniform(size=(n, 3)) < 0.5, lo[b], hi[b])
+            pos = corner + rng.choice([-1.0, 1.0], (n, 3)) * rng.uniform(0.3, 1.5, (n, 3))
+            pos[:, 2] = np.clip(pos[:, 2], 12.0, 48.0)  # away from the floor and the ceiling
+        else:
+            pos = rng.uniform([0, 0, 12], [80, 80, 48], (n, 3))
+        w.set_uav_positions(pos, np.ones(n, dtype=bool))
+        who = np.arange(n)
+        dirs = ray_directions_world(rng.uniform(-np.pi, np.pi, n))
+        got = w.cast_groups(pos, dirs, who)
+        want = w.cast_rays(np.repeat(pos, 25, axis=0), dirs.reshape(-1, 3), np.repeat(who, 25))
+        assert np.array_equal(got.reshape(-1), want)
+        total += want.size
+        hits += int((want < DEFAULT_SPEC.range_max_m).sum())
+    # cast_rays sends all of its rays; cast_groups sent the rest of `sent`
+    culled_sent = sum(sent) - total
+    assert hits > 300
+    assert hits <= culled_sent < total
+    w.close()
+
+
+def test_ray_box_kernel_marks_crossing_segments_only():
+    from mardpg_sim._cull_kernel import rays_near_boxes
+
+    lo, hi = np.array([[0.0, 0.0, 0.0]]), np.array([[1.0, 1.0, 1.0]])
+    pos = np.array([[-1.0, 0.5, 0.5]])
+    start = np.array(
+        [
+            [-1.0, 0.5, 0.5],  # along +x through the box
+            [-1.0, 1.0, 0.5],  # along +x on its face y = 1 (touching counts)
+            [-1.0, 1.01, 0.5],  # along +x just past it
+            [-1.0, 0.5, 0.5],  # along -x, away from it
+            [-1.0, 0.5, 0.5],  # stops short of it
+            [0.5, 0.5, 2.0],  # along -z into it (two direction components are 0)
+        ]
+    )
+    end = start + np.array(
+        [[3, 0, 0], [3, 0, 0], [3, 0, 0], [-3, 0, 0], [0.9, 0, 0], [0, 0, -3]], dtype=float
+    )
+    need = np.empty(len(start), dtype=bool)
+    uav_need = np.zeros(6, dtype=bool)[:1]
+    pos6 = np.repeat(pos, 1, axis=0)
+    n = rays_near_boxes(pos6, start, end, uav_need, lo, hi, 10.0, need)
+    assert need.tolist() == [True, True, False, False, False, True] and n == 3
+    # a UAV that must send everything (floor, ceiling or another UAV in reach) marks all
+    n = rays_near_boxes(pos6, start, end, np.ones(1, dtype=bool), lo, hi, 10.0, need)
+    assert need.all() and n == 6
+    # boxes beyond reach of the UAV are not tested
+    n = rays_near_boxes(pos6, start, end, uav_need, lo + 50, hi + 50, 10.0, need)
+    assert not need.any() and n == 0
+
+
 @pytest.mark.parametrize("scene", SCENES)
 def test_compiled_grid_sdf_bit_identical_to_numpy_and_exact(scene):
     """The step's clearance (the compiled grid kernel) is bit-identical to the vectorised numpy

@@ -2,8 +2,8 @@
 
 Every timed step is replayed afterwards in its own world (its UAV bodies put back): ``bare ray
 µs`` is one ``rayTestBatch`` of exactly that step's rays, ``cast µs`` / ``rays/s`` one
-``World.cast_groups`` of them, the call the step makes (Bullet for the UAVs with a Bullet body
-in reach, the exact torus pass in rings worlds, the read-back). ``Bullet %`` is the share of
+``World.cast_groups`` of them, the call the step makes (Bullet for the rays that may meet a
+Bullet body, the exact torus pass in rings worlds, the read-back). ``Bullet %`` is the share of
 the step's rays that went to Bullet."""
 
 from __future__ import annotations
@@ -79,9 +79,8 @@ def _bench_one(
         agent_steps += flying.size
         done_steps += 1
         record.append((sim.pos.copy(), was, flying, sim.ray_dirs[flying]))
-        # the UAVs whose rays this step sent to Bullet (outside the timed call)
-        need = sim.world._needs_bullet(sim.pos[flying], flying, None)
-        to_bullet += flying.size if need is None else int(need.sum())
+        # the rays this step sent to Bullet (outside the timed call)
+        to_bullet += _bullet_rays(sim, flying)
     bare_t, cast_t = _replay(sim, record, clock, bare_t, cast_t)
     w = sim.world
     step_time = env_t / done_steps
@@ -101,9 +100,20 @@ def _bench_one(
         "cast_rays_us": cast * 1e6,
         "rays_per_s": agent_steps * sim.spec.n_rays / cast_t,
         "rays_per_step": agent_steps / done_steps * sim.spec.n_rays,
-        "bullet_ray_share": to_bullet / agent_steps,
+        "bullet_ray_share": to_bullet / (agent_steps * sim.spec.n_rays),
         "other_us": (step_time - cast) * 1e6,
     }
+
+
+def _bullet_rays(sim, flying) -> int:
+    """How many of the step's rays (the flying UAVs', from where they are now) went to Bullet."""
+    from mardpg_sim.world import RAY_START_RADII
+
+    pos, dirs = sim.pos[flying], sim.ray_dirs[flying]
+    c = pos[:, None, :]
+    start = (c + dirs * (sim.spec.uav_radius_m * RAY_START_RADII)).reshape(-1, 3)
+    end = (c + dirs * sim.spec.range_max_m).reshape(-1, 3)
+    return sim.world.bullet_rays(pos, flying, start, end)[1]
 
 
 REPLAYS = 3
