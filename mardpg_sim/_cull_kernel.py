@@ -4,7 +4,7 @@ Bullet's ray test reaches a body only through its bounding box, so a ray whose s
 every obstacle's box, grown by a margin, reads no hit from Bullet and need not be sent. The
 test is conservative (a slab test in float64 against boxes grown by ``RAY_CULL_MARGIN_M``), so
 the ranges are exactly those of the full Bullet call (``tests/test_sim_pinned.py``,
-``tests/test_world_rays.py``).
+``tests/test_sim_world.py``).
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ def rays_near_boxes(pos, start, end, uav_need, lo, hi, reach, need):
     with ``uav_need`` (k,). Boxes farther than ``reach`` from a UAV's centre (per axis) are not
     tested against its rays. Returns the number of rays marked."""
     k = pos.shape[0]
+    if k == 0:
+        return 0
     r = start.shape[0] // k
     m = lo.shape[0]
     cand = np.empty(m, dtype=np.int64)

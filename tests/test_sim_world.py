@@ -295,16 +295,19 @@ def test_ray_box_kernel_marks_crossing_segments_only():
         [[3, 0, 0], [3, 0, 0], [3, 0, 0], [-3, 0, 0], [0.9, 0, 0], [0, 0, -3]], dtype=float
     )
     need = np.empty(len(start), dtype=bool)
-    uav_need = np.zeros(6, dtype=bool)[:1]
-    pos6 = np.repeat(pos, 1, axis=0)
-    n = rays_near_boxes(pos6, start, end, uav_need, lo, hi, 10.0, need)
+    uav_need = np.zeros(1, dtype=bool)
+    pos1 = pos  # one UAV, its six rays
+    n = rays_near_boxes(pos1, start, end, uav_need, lo, hi, 10.0, need)
     assert need.tolist() == [True, True, False, False, False, True] and n == 3
     # a UAV that must send everything (floor, ceiling or another UAV in reach) marks all
-    n = rays_near_boxes(pos6, start, end, np.ones(1, dtype=bool), lo, hi, 10.0, need)
+    n = rays_near_boxes(pos1, start, end, np.ones(1, dtype=bool), lo, hi, 10.0, need)
     assert need.all() and n == 6
     # boxes beyond reach of the UAV are not tested
-    n = rays_near_boxes(pos6, start, end, uav_need, lo + 50, hi + 50, 10.0, need)
+    n = rays_near_boxes(pos1, start, end, uav_need, lo + 50, hi + 50, 10.0, need)
     assert not need.any() and n == 0
+    # no UAV, no ray
+    none = np.empty((0, 3))
+    assert rays_near_boxes(none, none, none, uav_need[:0], lo, hi, 10.0, need[:0]) == 0
 
 
 @pytest.mark.parametrize("scene", SCENES)
