@@ -450,6 +450,13 @@ class World:
                 reset(ids[i], row, q)
         self._uav_pos, self._uav_rows = target, rows
 
+    def ray_segments(self, pos_m: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The Bullet segments (start, end), (k·r, 3) each, of the rays ``dirs`` (k, r, 3) of
+        UAVs at ``pos_m`` (k, 3): from just outside each UAV's sphere to range_max_m."""
+        c = pos_m[:, None, :]
+        r0 = self.spec.uav_radius_m * RAY_START_RADII
+        return (c + dirs * r0).reshape(-1, 3), (c + dirs * self.spec.range_max_m).reshape(-1, 3)
+
     def bullet_rays(
         self, pos_m: np.ndarray, who: np.ndarray, start: np.ndarray, end: np.ndarray, uav_near=None
     ) -> tuple[np.ndarray, int]:
@@ -494,12 +501,7 @@ class World:
         rmax = self.spec.range_max_m
         r0 = self.spec.uav_radius_m * RAY_START_RADII
         k, r = dirs.shape[:2]
-        if segments is None:
-            c = pos_m[:, None, :]
-            start = (c + dirs * r0).reshape(-1, 3)
-            end = (c + dirs * rmax).reshape(-1, 3)
-        else:
-            start, end = segments
+        start, end = self.ray_segments(pos_m, dirs) if segments is None else segments
         if who is None:
             if k != self.n_uavs:
                 raise ValueError(f"cast_groups without who needs all {self.n_uavs} UAVs, got {k}")

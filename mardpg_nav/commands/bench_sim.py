@@ -107,12 +107,8 @@ def _bench_one(
 
 def _bullet_rays(sim, flying) -> int:
     """How many of the step's rays (the flying UAVs', from where they are now) went to Bullet."""
-    from mardpg_sim.world import RAY_START_RADII
-
-    pos, dirs = sim.pos[flying], sim.ray_dirs[flying]
-    c = pos[:, None, :]
-    start = (c + dirs * (sim.spec.uav_radius_m * RAY_START_RADII)).reshape(-1, 3)
-    end = (c + dirs * sim.spec.range_max_m).reshape(-1, 3)
+    pos = sim.pos[flying]
+    start, end = sim.world.ray_segments(pos, sim.ray_dirs[flying])
     return sim.world.bullet_rays(pos, flying, start, end)[1]
 
 
