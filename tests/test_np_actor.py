@@ -124,12 +124,13 @@ def test_collector_rejects_unknown_actor_backend():
         Collector(tiny_config(), tiny_config().sim_config(), actor="jax")
 
 
-def test_bench_train_bad_ratio_is_one_line(capsys):
+@pytest.mark.parametrize("flag", ["--update-every", "--torch-threads"])
+def test_bench_train_bad_count_is_one_line(capsys, flag):
     from mardpg_nav.cli import main as cli_main
 
-    assert cli_main(["bench", "train", "--update-every", "0"]) == 2
+    assert cli_main(["bench", "train", flag, "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--update-every" in err[0] and ">= 1" in err[0]
+    assert len(err) == 1 and flag in err[0] and ">= 1" in err[0]
 
 
 @pytest.mark.parametrize(

@@ -56,6 +56,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--sim-steps", type=int, default=300, help="timed steps of the bare-simulator figure"
     )
     parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads of the learner figures (default: the training default, 1)",
+    )
+    parser.add_argument(
         "--malloc",
         choices=("retain", "glibc"),
         default="retain",
@@ -167,12 +173,13 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--algos: unknown algorithm {a!r}; expected {sorted(ALGOS)}")
     if args.uavs < 1 or args.seconds <= 0:
         raise ValueError("--uavs must be >= 1 and --seconds > 0")
-    for name in ("update_every", "updates_per_round", "sim_steps"):
+    for name in ("update_every", "updates_per_round", "sim_steps", "torch_threads"):
         v = getattr(args, name)
         if v is not None and v < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     base = TrainConfig()
-    torch.set_num_threads(base.torch_threads)
+    threads = args.torch_threads or base.torch_threads
+    torch.set_num_threads(threads)
     if args.malloc == "retain":
         from mardpg_train.malloc import retain_freed_memory
 
@@ -181,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.skip_paper_size:
         sizes = {"paper": {"batch_size": 128, "window": 80, "burn_in": 20}, **sizes}
     out: dict = {
-        "torch_threads": base.torch_threads,
+        "torch_threads": threads,
         "malloc": args.malloc,
         "uavs": args.uavs,
         "learner": {},
@@ -207,7 +214,8 @@ def run(args: argparse.Namespace) -> int:
             }
             print(
                 f"learner {key:16s} batch {cfg.batch_size:3d} x {cfg.window}+{cfg.burn_in} steps, "
-                f"{args.uavs} UAVs: {ups:7.2f} updates/s, {fig['page_faults_per_update']} page "
+                f"{args.uavs} UAVs, {threads} torch thread(s): {ups:7.2f} updates/s, "
+                f"{fig['page_faults_per_update']} page "
                 f"faults and {fig['kernel_ms_per_update']:.0f} ms kernel CPU per update",
                 flush=True,
             )
