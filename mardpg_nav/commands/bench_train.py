@@ -59,7 +59,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--torch-threads",
         type=int,
         default=None,
-        help="torch intra-op threads of the learner figures (default: the training default, 1)",
+        help="torch intra-op threads of this process: the learner figures and the torch actor "
+        "step (collector workers keep one; default: the training default, 1)",
     )
     parser.add_argument(
         "--malloc",
@@ -215,8 +216,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"learner {key:16s} batch {cfg.batch_size:3d} x {cfg.window}+{cfg.burn_in} steps, "
                 f"{args.uavs} UAVs, {threads} torch thread(s): {ups:7.2f} updates/s, "
-                f"{fig['page_faults_per_update']} page "
-                f"faults and {fig['kernel_ms_per_update']:.0f} ms kernel CPU per update",
+                f"{fig['page_faults_per_update']} page faults and "
+                f"{fig['kernel_ms_per_update']:.0f} ms kernel CPU per update",
                 flush=True,
             )
             if args.profile and algo == algos[0]:
