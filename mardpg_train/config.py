@@ -62,6 +62,7 @@ RECIPES: dict[str, dict[str, Any]] = {
         "eval_every": 300,
         "eval_episodes": 16,
         "keep_eval_actors": True,
+        "select_episodes": 25,
         "wall_minutes": 130.0,
     },
 }
@@ -219,6 +220,18 @@ class TrainConfig:
         "and their uniform weight average as RUN/evals/average.pt, to choose a policy "
         "afterwards on more worlds than the in-run evaluation flies",
     )
+    select_episodes: int = _f(
+        0,
+        "when the run ends on its budget, fly every kept target evaluation (RUN/evals/*.pt, their "
+        "average included) on select_seed's worlds, this many episodes per scene family of the "
+        "target, and copy the best to RUN/selected.pt (mardpg eval --select); 0 = off; needs "
+        "keep_eval_actors",
+    )
+    select_seed: int = _f(
+        2,
+        "base seed of the selection's worlds (the run's evaluations fly eval_seed's, the "
+        "Table I report seed 0's)",
+    )
     log_every: int = _f(20, "updates between loss logs")
     ray: bool = _f(
         False,
@@ -326,6 +339,7 @@ class TrainConfig:
             "n_workers",
             "bc_decay_updates",
             "lr_decay_updates",
+            "select_episodes",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -367,6 +381,11 @@ class TrainConfig:
         if self.response not in RESPONSES:
             raise ValueError(
                 f"unknown response {self.response!r}; expected one of {list(RESPONSES)}"
+            )
+        if self.select_episodes and not self.keep_eval_actors:
+            raise ValueError(
+                f"--select-episodes {self.select_episodes} chooses among the kept evaluations: "
+                "it needs --keep-eval-actors (or --select-episodes 0)"
             )
         if self.collision_penalty > 0:
             raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")

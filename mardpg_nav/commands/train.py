@@ -110,4 +110,62 @@ def run(args: argparse.Namespace) -> int:
         print(f"run folder: {tr.run_dir}", file=sys.stderr)
         res = tr.train()
     print(json.dumps(res, indent=2, default=str))
-    return 130 if res["interrupted"] else 0
+    if res["interrupted"]:
+        return 130
+    if tr.cfg.select_episodes:
+        select_kept(tr.cfg, tr.run_dir)
+    return 0
+
+
+def selection_conditions(cfg) -> list:
+    """The run's target worlds, one condition per family (the four for ``--scene all``: for
+    ``--recipe table1`` the conditions of ``mardpg eval --sweep table1``)."""
+    from mardpg_sim.evaluation import Condition
+    from mardpg_train.config import SCENES
+
+    families = SCENES[:-1] if cfg.scene == "all" else (cfg.scene,)
+    return [
+        Condition(
+            scene,
+            cfg.density,
+            cfg.uavs,
+            cfg.range_sigma,
+            cfg.max_steps,
+            density_scale=cfg.density_scale,
+            response=cfg.response,
+        )
+        for scene in families
+    ]
+
+
+def select_kept(cfg, run_dir) -> None:
+    """``mardpg eval --select`` over a finished run's kept evaluations (``RUN/evals/*.pt``) on
+    ``select_seed``'s worlds, ``select_episodes`` per family of the target (each of the four for
+    ``--scene all``): writes ``RUN/selected.pt`` and ``RUN/selection.json``; the documented
+    two-command selection, run by the trainer's own command."""
+    from pathlib import Path
+
+    from mardpg_nav.cli import build_parser
+    from mardpg_nav.commands import eval as ev
+
+    run_dir = Path(run_dir)
+    kept = sorted(str(p) for p in (run_dir / "evals").glob("*.pt"))
+    if not kept:
+        print(
+            f"selection: {run_dir / 'evals'} holds no kept evaluation (the run did not reach "
+            "its target stage); nothing selected",
+            file=sys.stderr,
+        )
+        return
+    args = build_parser().parse_args(
+        ["eval", "--policy", *kept, "--seed", str(cfg.select_seed)]
+        + ["--episodes", str(cfg.select_episodes), "--density-scale", cfg.density_scale]
+        + ["--quiet", "--json", str(run_dir / "selection.json")]
+        + ["--select", str(run_dir / "selected.pt")]
+    )
+    conditions = selection_conditions(cfg)
+    factories = ev.build_policies(args, kept)
+    ev.check_selectable(factories)
+    report = ev.evaluate(args, factories, conditions)
+    ev.write_outputs(args, report, factories, conditions)
+    ev.write_selection(args, report, factories)
