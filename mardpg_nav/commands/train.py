@@ -123,19 +123,20 @@ def selection_conditions(cfg) -> list:
     from mardpg_sim.evaluation import Condition
     from mardpg_train.config import SCENES
 
+    target = Condition(**{k: getattr(cfg, k) for k in _CONDITION_FIELDS})
     families = SCENES[:-1] if cfg.scene == "all" else (cfg.scene,)
-    return [
-        Condition(
-            scene,
-            cfg.density,
-            cfg.uavs,
-            cfg.range_sigma,
-            cfg.max_steps,
-            density_scale=cfg.density_scale,
-            response=cfg.response,
-        )
-        for scene in families
-    ]
+    return [dataclasses.replace(target, scene=scene) for scene in families]
+
+
+# the TrainConfig fields that make an evaluation Condition (the same names on both)
+_CONDITION_FIELDS = (
+    "density",
+    "uavs",
+    "range_sigma",
+    "max_steps",
+    "density_scale",
+    "response",
+)
 
 
 def select_kept(cfg, run_dir) -> None:
