@@ -164,9 +164,4 @@ def select_kept(cfg, run_dir) -> None:
         + ["--quiet", "--json", str(run_dir / "selection.json")]
         + ["--select", str(run_dir / "selected.pt")]
     )
-    conditions = selection_conditions(cfg)
-    factories = ev.build_policies(args, kept)
-    ev.check_selectable(factories)
-    report = ev.evaluate(args, factories, conditions)
-    ev.write_outputs(args, report, factories, conditions)
-    ev.write_selection(args, report, factories)
+    ev.evaluate_cli(args, kept, selection_conditions(cfg))
