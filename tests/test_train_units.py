@@ -419,7 +419,9 @@ def test_renamed_fields_load_under_their_current_name():
     with pytest.raises(ValueError, match="both 'noise_sigma' and its current name 'range_sigma'"):
         TrainConfig.from_dict(dict(new, noise_sigma=0.5))
     root = Path(__file__).resolve().parents[1]
-    saved = sorted(root.glob("onnx_models/*/actors.pt")) + sorted(root.glob("docs/notes/data/*.pt"))
+    saved = sorted(root.glob("onnx_models/*/actors.pt")) + sorted(
+        root.glob("docs/notes/data/**/*.pt")
+    )
     configs = {
         str(p.relative_to(root)): torch.load(p, map_location="cpu", weights_only=False)["meta"][
             "train_config"
@@ -427,7 +429,7 @@ def test_renamed_fields_load_under_their_current_name():
         for p in saved
     }
     before = [n for n, tc in configs.items() if "noise_sigma" in tc]
-    assert len(saved) == 15 and len(before) == 5, sorted(configs)  # 10 saved after the rename
+    assert len(saved) == 16 and len(before) == 5, sorted(configs)  # 11 saved after the rename
     retired = {n for n, tc in configs.items() if tc.get("noise_type", "gaussian") != "gaussian"}
     assert retired == {"docs/notes/data/mardpg_ar1_curriculum_table1_u5_best.pt"}
     for name, tc in configs.items():
