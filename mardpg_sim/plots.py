@@ -376,11 +376,11 @@ def plot_eval_curves(
             spec = json.loads(cfg.read_text()).get("curriculum", "") if cfg.exists() else ""
             names = [s.strip() for s in spec.split(",")] if spec else []
             for k in np.flatnonzero(np.diff(stage) > 0) + 1:  # first evaluation of a new stage
-                x = 0.5 * (t[k - 1] + t[k])
-                ax.axvline(x, color=colour, ls="--", lw=1.5)
+                at = 0.5 * (t[k - 1] + t[k])
+                ax.axvline(at, color=colour, ls="--", lw=1.5)
                 s = int(stage[k])
                 label = f"stage {s + 1}" + (f" ({names[s]})" if s < len(names) else "")
-                ax.text(x, 1.0, label, rotation=90, va="top", ha="right", fontsize=7)
+                ax.text(at, 1.0, label, rotation=90, va="top", ha="right", fontsize=7)
         n += 1
     if n == 0:
         plt.close(fig)

@@ -165,6 +165,19 @@ def test_eval_curves_mark_curriculum_stages(tmp_path):
     # two dashed lines, the axes' height, in the success line's colour (C0)
     c0 = {k: pixels_of(img, "C0") for k, img in imgs.items()}
     assert c0["curriculum"] - c0["flat"] > 600, c0
+    # a second curriculum run, the same wall times but 5000x the environment steps: against
+    # wall time it is drawn over the first (its stage lines must not switch the axis to steps)
+    twin = tmp_path / "twin"
+    twin.mkdir()
+    for f in ("config.json", "metrics.csv"):
+        (twin / f).write_text((tmp_path / "curriculum" / f).read_text())
+    far = [f"{60 * i},{5000 * i},{300 * i},{i},{i / 10},{1 - i / 10},0,0.8,1" for i in range(1, 8)]
+    (twin / "eval.csv").write_text("\n".join([header, *far]) + "\n")
+    both = read_png(
+        plots.plot_eval_curves([tmp_path / "curriculum", twin], tmp_path / "both.png"), (8, 4.5)
+    )
+    assert pixels_of(both, "C2") > 200
+    assert pixels_of(both, "C0") < c0["curriculum"] / 4
 
 
 def _fake_run(root, name, algo, uavs, succ, rewards):
