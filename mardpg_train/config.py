@@ -38,6 +38,10 @@ RETIRED: dict[str, Any] = {
     "noise_corr": 0.9,
     "scene_weights": "",
 }
+# Options that only chose, after a run's budget, which of its kept actors to copy out (never what
+# the run trained), retired when measured not to help: a saved config may name them at any value,
+# and they are dropped.
+RETIRED_AFTER_RUN = ("select_episodes", "select_seed")
 # Fields whose default changed after runs were saved without them: the value those runs used.
 # (runs saved before the paper density axis trained on the volume fraction)
 PREDATED: dict[str, Any] = {"critic_layout": "joint", "density_scale": "volume"}
@@ -50,7 +54,8 @@ SCENES = ("pillars", "cylinders", "forest", "rings", "all")
 RECIPES: dict[str, dict[str, Any]] = {
     # Table I's worlds (four families, 5 UAVs, paper density 0.3), no demonstrations: a
     # curriculum from one UAV in an empty world, the -50 collision extra once the team flies
-    # the target at -10, and the actors of every target evaluation kept for `--select`.
+    # the target at -10, and the actors of every target evaluation kept: their weight average,
+    # RUN/evals/average.pt, is the run's policy.
     "table1": {
         "scene": "all",
         "uavs": 5,
@@ -62,7 +67,6 @@ RECIPES: dict[str, dict[str, Any]] = {
         "eval_every": 300,
         "eval_episodes": 16,
         "keep_eval_actors": True,
-        "select_episodes": 25,
         "wall_minutes": 130.0,
     },
 }
@@ -220,18 +224,6 @@ class TrainConfig:
         "and their uniform weight average as RUN/evals/average.pt, to choose a policy "
         "afterwards on more worlds than the in-run evaluation flies",
     )
-    select_episodes: int = _f(
-        0,
-        "when the run ends on its budget, fly every kept target evaluation (RUN/evals/*.pt, their "
-        "average included) on select_seed's worlds, this many episodes per scene family of the "
-        "target, and copy the best to RUN/selected.pt (mardpg eval --select); 0 = off; needs "
-        "keep_eval_actors",
-    )
-    select_seed: int = _f(
-        2,
-        "base seed of the selection's worlds (the run's evaluations fly eval_seed's, the "
-        "Table I report seed 0's)",
-    )
     log_every: int = _f(20, "updates between loss logs")
     ray: bool = _f(
         False,
@@ -339,7 +331,6 @@ class TrainConfig:
             "n_workers",
             "bc_decay_updates",
             "lr_decay_updates",
-            "select_episodes",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
@@ -381,11 +372,6 @@ class TrainConfig:
         if self.response not in RESPONSES:
             raise ValueError(
                 f"unknown response {self.response!r}; expected one of {list(RESPONSES)}"
-            )
-        if self.select_episodes and not self.keep_eval_actors:
-            raise ValueError(
-                f"--select-episodes {self.select_episodes} chooses among the kept evaluations: "
-                "it needs --keep-eval-actors (or --select-episodes 0)"
             )
         if self.collision_penalty > 0:
             raise ValueError(f"collision_penalty must be <= 0, got {self.collision_penalty}")
@@ -440,14 +426,15 @@ def renamed(d: dict[str, Any], what: str) -> dict[str, Any]:
 
 def drop_retired(d: dict[str, Any], what: str) -> dict[str, Any]:
     """``d`` without the :data:`RETIRED` options at their old defaults; ValueError naming the
-    first one set to anything else (that config needs the research code it was made with)."""
+    first one set to anything else (that config needs the research code it was made with); the
+    :data:`RETIRED_AFTER_RUN` options are dropped at any value."""
     for name, default in RETIRED.items():
         if name in d and d[name] != default:
             raise ValueError(
                 f"{what} sets {name}={d[name]!r}: that option was retired from mardpg_train "
                 f"(only {name}={default!r} loads; see docs/notes/training-history.md)"
             )
-    return {k: v for k, v in d.items() if k not in RETIRED}
+    return {k: v for k, v in d.items() if k not in RETIRED and k not in RETIRED_AFTER_RUN}
 
 
 def train_command(cfg: dict[str, Any]) -> str:

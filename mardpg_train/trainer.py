@@ -46,8 +46,6 @@ RESUMABLE_OVERRIDES = (
     "eval_episodes",
     "checkpoint_every",
     "keep_eval_actors",
-    "select_episodes",
-    "select_seed",
     "log_every",
     "torch_threads",
     "device",

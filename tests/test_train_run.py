@@ -106,54 +106,33 @@ def test_keep_eval_actors_writes_the_actors_of_every_target_evaluation(tmp_path)
     assert not (tmp_path / "d" / "evals").exists()
 
 
-def test_a_finished_run_selects_among_its_kept_evaluations(tmp_path, capsys):
-    from mardpg_nav.commands.eval import selection_key
-    from mardpg_nav.commands.train import select_kept
-
-    cfg = _tiny(
-        scene="all", eval_every=4, eval_episodes=1, keep_eval_actors=True, select_episodes=1
+def test_train_ends_by_naming_the_average_as_the_policy_to_fly(tmp_path, capsys):
+    run = tmp_path / "cli"
+    argv = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    argv += ["--eval-every=2", "--eval-episodes=1", "--keep-eval-actors", "--no-progress"]
+    assert cli_main(["train", *argv, "--run-dir", str(run)]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert (run / "evals" / "average.pt").exists()
+    assert err[-1] == (
+        f"policy to fly: {run / 'evals' / 'average.pt'} "
+        "(the weight average of the kept target evaluations)"
     )
-    _train(cfg, tmp_path / "s")
-    capsys.readouterr()
-    select_kept(cfg, tmp_path / "s")
-    out = capsys.readouterr().out
-    kept = sorted((tmp_path / "s" / "evals").glob("*.pt"))
-    report = json.loads((tmp_path / "s" / "selection.json").read_text())
-    # every kept evaluation and their average, on the target's four families, one episode each
-    assert sorted(report["overall"]) == sorted(p.stem for p in kept) and len(kept) >= 3
-    scenes = sorted({c["scene"] for c in report["conditions"]})
-    assert scenes == ["cylinders", "forest", "pillars", "rings"]
-    assert len(report["conditions"]) == 4 * len(kept)  # one row per family and candidate
-    assert {(c["density"], c["uavs"]) for c in report["conditions"]} == {(0.0, TINY["uavs"])}
-    assert all(v["episodes"] == 4 for v in report["overall"].values())
-    best = max(report["overall"], key=lambda k: selection_key(report["overall"][k]))
-    assert f"selected {best}:" in out and f"the best of {len(kept)}" in out
-    sel = torch.load(tmp_path / "s" / "selected.pt", weights_only=False)
-    src = torch.load(tmp_path / "s" / "evals" / f"{best}.pt", weights_only=False)
-    assert sel["meta"]["selection"]["seed"] == cfg.select_seed == 2
-    for k, v in src["actors"].items():
-        assert torch.equal(v, sel["actors"][k]), k
-    # no kept evaluation (the target never reached): one line, nothing written
-    empty = tmp_path / "e"
-    (empty / "evals").mkdir(parents=True)
-    select_kept(cfg, empty)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "nothing selected" in err[0]
-    assert not (empty / "selected.pt").exists()
+    # without kept evaluations there is no average to name
+    assert cli_main(["train", *argv[:-2], "--no-progress", "--run-dir", str(tmp_path / "n")]) == 0
+    assert "policy to fly" not in capsys.readouterr().err
 
 
-def test_selection_needs_kept_evaluations_and_matches_the_table1_sweep():
-    from mardpg_nav.commands.train import selection_conditions
-    from mardpg_sim.sweeps import sweep_conditions
+def test_the_recipe_flies_its_average_and_older_configs_with_a_selection_still_load():
+    """The trainer's own best-of-N selection left the product (the weight average read as well
+    or better on fresh worlds): configs saved with it load, with any value, and resume the same
+    run; the recipe keeps the evaluations whose average is its policy."""
     from mardpg_train.config import RECIPES
 
-    with pytest.raises(ValueError, match="--select-episodes 25 .* needs --keep-eval-actors"):
-        _tiny(select_episodes=25).validate()
     recipe = TrainConfig(**RECIPES["table1"]).validate()
-    assert recipe.select_episodes == 25
-    got = [(c.scene, c.density, c.uavs, c.range_sigma) for c in selection_conditions(recipe)]
-    want = [(c.scene, c.density, c.uavs, c.range_sigma) for c in sweep_conditions("table1")]
-    assert got == want
+    assert recipe.keep_eval_actors and "select_episodes" not in RECIPES["table1"]
+    saved = dict(recipe.to_dict(), select_episodes=25, select_seed=2)
+    assert TrainConfig.from_dict(saved) == recipe
+    assert TrainConfig.from_dict(dict(saved, select_episodes=100, select_seed=7)) == recipe
 
 
 def test_actor_average_is_evaluated_saved_and_restarted_at_a_stage_advance(tmp_path, monkeypatch):
@@ -439,8 +418,10 @@ def test_recipe_sets_its_options_and_the_command_line_overrides_them(tmp_path):
     cfg, _, _ = config("--recipe", "table1", "--algo", "rdpg", "--seed", "3", "--wall-minutes", "5")
     assert (cfg.algo, cfg.sharing, cfg.seed, cfg.wall_minutes) == ("rdpg", "full", 3, 5.0)
     assert cfg.curriculum == RECIPES["table1"]["curriculum"]
-    cfg, _, _ = config("--recipe", "table1", "--no-keep-eval-actors", "--select-episodes", "0")
-    assert not cfg.keep_eval_actors and not cfg.select_episodes
+    cfg, _, _ = config("--recipe", "table1", "--no-keep-eval-actors")
+    assert not cfg.keep_eval_actors
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["train", "--select-episodes", "25"])
     with pytest.raises(ValueError, match="--recipe table1 sets up a new run"):
         config("--recipe", "table1", "--resume", str(tmp_path))
     with pytest.raises(SystemExit):

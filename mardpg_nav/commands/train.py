@@ -112,56 +112,10 @@ def run(args: argparse.Namespace) -> int:
     print(json.dumps(res, indent=2, default=str))
     if res["interrupted"]:
         return 130
-    if tr.cfg.select_episodes:
-        select_kept(tr.cfg, tr.run_dir)
-    return 0
-
-
-def selection_conditions(cfg) -> list:
-    """The run's target worlds, one condition per family (the four for ``--scene all``: for
-    ``--recipe table1`` the conditions of ``mardpg eval --sweep table1``)."""
-    from mardpg_sim.evaluation import Condition
-    from mardpg_train.config import SCENES
-
-    target = Condition(**{k: getattr(cfg, k) for k in _CONDITION_FIELDS})
-    families = SCENES[:-1] if cfg.scene == "all" else (cfg.scene,)
-    return [dataclasses.replace(target, scene=scene) for scene in families]
-
-
-# the TrainConfig fields that make an evaluation Condition (the same names on both)
-_CONDITION_FIELDS = (
-    "density",
-    "uavs",
-    "range_sigma",
-    "max_steps",
-    "density_scale",
-    "response",
-)
-
-
-def select_kept(cfg, run_dir) -> None:
-    """``mardpg eval --select`` over a finished run's kept evaluations (``RUN/evals/*.pt``) on
-    ``select_seed``'s worlds, ``select_episodes`` per family of the target (each of the four for
-    ``--scene all``): writes ``RUN/selected.pt`` and ``RUN/selection.json``; the documented
-    two-command selection, run by the trainer's own command."""
-    from pathlib import Path
-
-    from mardpg_nav.cli import build_parser
-    from mardpg_nav.commands import eval as ev
-
-    run_dir = Path(run_dir)
-    kept = sorted(str(p) for p in (run_dir / "evals").glob("*.pt"))
-    if not kept:
+    average = tr.run_dir / "evals" / "average.pt"
+    if tr.cfg.keep_eval_actors and average.exists():
         print(
-            f"selection: {run_dir / 'evals'} holds no kept evaluation (the run did not reach "
-            "its target stage); nothing selected",
+            f"policy to fly: {average} (the weight average of the kept target evaluations)",
             file=sys.stderr,
         )
-        return
-    args = build_parser().parse_args(
-        ["eval", "--policy", *kept, "--seed", str(cfg.select_seed)]
-        + ["--episodes", str(cfg.select_episodes), "--density-scale", cfg.density_scale]
-        + ["--quiet", "--json", str(run_dir / "selection.json")]
-        + ["--select", str(run_dir / "selected.pt")]
-    )
-    ev.evaluate_cli(args, kept, selection_conditions(cfg))
+    return 0
