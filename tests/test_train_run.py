@@ -122,7 +122,7 @@ def test_train_ends_by_naming_the_average_as_the_policy_to_fly(tmp_path, capsys)
     assert "policy to fly" not in capsys.readouterr().err
 
 
-def test_the_recipe_flies_its_average_and_older_configs_with_a_selection_still_load():
+def test_the_recipe_flies_its_average_and_older_configs_with_a_selection_still_load(tmp_path):
     """The trainer's own best-of-N selection left the product (the weight average read as well
     or better on fresh worlds): configs saved with it load, with any value, and resume the same
     run; the recipe keeps the evaluations whose average is its policy."""
@@ -133,6 +133,17 @@ def test_the_recipe_flies_its_average_and_older_configs_with_a_selection_still_l
     saved = dict(recipe.to_dict(), select_episodes=25, select_seed=2)
     assert TrainConfig.from_dict(saved) == recipe
     assert TrainConfig.from_dict(dict(saved, select_episodes=100, select_seed=7)) == recipe
+    # a run saved with it resumes: the config and checkpoint name it, the trainer drops it
+    run = tmp_path / "old"
+    cfg = _tiny(keep_eval_actors=True)
+    _train(cfg, run)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    ckpt["meta"]["train_config"].update(select_episodes=25, select_seed=2)
+    torch.save(ckpt, run / "checkpoint.pt")
+    saved = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps(dict(saved, select_episodes=25, select_seed=2)))
+    res, _, _ = _train(dataclasses.replace(cfg, total_steps=2 * cfg.total_steps), run, resume=True)
+    assert res["env_steps"] >= 2 * cfg.total_steps
 
 
 def test_actor_average_is_evaluated_saved_and_restarted_at_a_stage_advance(tmp_path, monkeypatch):
