@@ -221,8 +221,8 @@ class TrainConfig:
     keep_eval_actors: bool = _f(
         False,
         "also keep the actors of every evaluation on the target as RUN/evals/actors-UPDATES.pt, "
-        "and their uniform weight average as RUN/evals/average.pt, to choose a policy "
-        "afterwards on more worlds than the in-run evaluation flies",
+        "and their uniform weight average as RUN/evals/average.pt, the policy to fly (it reads "
+        "as well as or better than the best kept evaluation on fresh worlds)",
     )
     log_every: int = _f(20, "updates between loss logs")
     ray: bool = _f(

@@ -345,11 +345,10 @@ def run(args) -> int:
     return evaluate_cli(args, names)
 
 
-def evaluate_cli(args, names: list[str], conditions: list | None = None) -> int:
-    """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0.
-    ``conditions`` replaces those of ``args`` (``mardpg train --select-episodes``)."""
+def evaluate_cli(args, names: list[str]) -> int:
+    """``mardpg eval --policy …``: evaluate, print the table, write the JSON and plots; 0."""
     factories = build_policies(args, names)
-    conditions = build_conditions(args) if conditions is None else conditions
+    conditions = build_conditions(args)
     if args.select:
         check_selectable(factories)
     report = evaluate(args, factories, conditions)
