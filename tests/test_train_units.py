@@ -429,7 +429,7 @@ def test_renamed_fields_load_under_their_current_name():
         for p in saved
     }
     before = [n for n, tc in configs.items() if "noise_sigma" in tc]
-    assert len(saved) == 16 and len(before) == 5, sorted(configs)  # 11 saved after the rename
+    assert len(saved) == 18 and len(before) == 5, sorted(configs)  # 13 saved after the rename
     retired = {n for n, tc in configs.items() if tc.get("noise_type", "gaussian") != "gaussian"}
     assert retired == {"docs/notes/data/mardpg_ar1_curriculum_table1_u5_best.pt"}
     for name, tc in configs.items():
